@@ -1,0 +1,1 @@
+"""TriPilot-FF services: station, robot, ui, and the `tripilot` command line."""

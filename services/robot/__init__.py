@@ -1,0 +1,1 @@
+"""Robot service: followers, base, lidar and cameras behind one backend seam."""

@@ -1,0 +1,1 @@
+"""Station service: pedal and leader arms, the command stream, and the feedback cues."""

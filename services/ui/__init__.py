@@ -1,0 +1,1 @@
+"""ui service: the viser dashboard."""

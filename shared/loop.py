@@ -1,0 +1,148 @@
+"""The one fixed-rate loop helper, and latency sample statistics.
+
+:class:`RateLoop` ticks on the monotonic clock at absolute deadlines
+(``t0 + k * period``), so small delays do not accumulate into drift. A tick that
+starts more than one period late counts as an overrun and the schedule skips
+ahead instead of bursting to catch up (a burst of stale control outputs is
+worse than a skipped one). It keeps jitter statistics over a rolling window;
+:meth:`RateLoop.stats` reports them (services log them on exit and answer them
+on the ``stats`` queryable).
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+
+import numpy as np
+
+from .messages import LoopStats
+
+log = logging.getLogger(__name__)
+
+_WINDOW = 4096
+
+
+class Samples:
+    """A rolling window of float samples (milliseconds) with percentiles. Thread-safe."""
+
+    def __init__(self, window: int = _WINDOW) -> None:
+        self._buf: deque[float] = deque(maxlen=window)
+        self._lock = threading.Lock()
+        self.count = 0
+
+    def add(self, value: float) -> None:
+        with self._lock:
+            self._buf.append(value)
+            self.count += 1
+
+    def percentiles(self, *qs: float) -> list[float]:
+        with self._lock:
+            if not self._buf:
+                return [0.0 for _ in qs]
+            arr = np.fromiter(self._buf, dtype=np.float64)
+        return [float(np.percentile(arr, q)) for q in qs]
+
+    def summary(self) -> tuple[float, float, float, int]:
+        """(p50, p99, max, count)."""
+        with self._lock:
+            if not self._buf:
+                return (0.0, 0.0, 0.0, 0)
+            arr = np.fromiter(self._buf, dtype=np.float64)
+            count = self.count
+        return (float(np.percentile(arr, 50)), float(np.percentile(arr, 99)), float(arr.max()), count)
+
+    def clear(self) -> None:
+        with self._lock:
+            self._buf.clear()
+            self.count = 0
+
+
+class RateLoop:
+    """Run ``body(now_s)`` at ``rate_hz`` until ``stop`` is set.
+
+    ``body`` receives the tick's monotonic time in seconds. Exceptions propagate
+    (the service decides what is safe); the loop itself never swallows errors.
+    """
+
+    def __init__(self, name: str, rate_hz: float, *, warn_overruns: bool = True) -> None:
+        if rate_hz <= 0:
+            raise ValueError(f"loop {name}: rate_hz must be > 0, got {rate_hz}")
+        self.name = name
+        self.rate_hz = float(rate_hz)
+        self.period_s = 1.0 / self.rate_hz
+        self.ticks = 0
+        self.overruns = 0
+        self._period_ms = Samples()
+        self._jitter_ms = Samples()
+        self._busy_ms = Samples()
+        self._t_first: float | None = None
+        self._t_last: float | None = None
+        self._warn = warn_overruns
+        self._last_warn = 0.0
+
+    def run(self, body: Callable[[float], None], stop: threading.Event) -> None:
+        period = self.period_s
+        next_t = time.monotonic()
+        prev_start: float | None = None
+        while not stop.is_set():
+            now = time.monotonic()
+            delay = next_t - now
+            if delay > 0:
+                # No busy-wait: on a 2-core host a spinning loop starves its neighbours.
+                if stop.wait(delay):
+                    break
+                now = time.monotonic()
+            lateness = now - next_t
+            if lateness > period:
+                self.overruns += 1
+                skipped = int(lateness // period)
+                next_t += skipped * period
+                if self._warn and now - self._last_warn > 5.0:
+                    self._last_warn = now
+                    log.warning("loop %s overran: %.1f ms late (period %.1f ms); %d overruns so far",
+                                self.name, lateness * 1e3, period * 1e3, self.overruns)
+            self._jitter_ms.add(max(0.0, now - next_t) * 1e3)
+            if prev_start is not None:
+                self._period_ms.add((now - prev_start) * 1e3)
+            prev_start = now
+            if self._t_first is None:
+                self._t_first = now
+            self._t_last = now
+            body(now)
+            self.ticks += 1
+            self._busy_ms.add((time.monotonic() - now) * 1e3)
+            next_t += period
+
+    def stats(self) -> LoopStats:
+        period_p50, period_p99 = self._period_ms.percentiles(50, 99)
+        j50, j99, jmax, _ = self._jitter_ms.summary()
+        (busy_p99,) = self._busy_ms.percentiles(99)
+        achieved = 0.0
+        if self._t_first is not None and self._t_last is not None and self.ticks > 1:
+            span = self._t_last - self._t_first
+            achieved = (self.ticks - 1) / span if span > 0 else 0.0
+        return LoopStats(
+            name=self.name,
+            rate_hz=self.rate_hz,
+            ticks=self.ticks,
+            overruns=self.overruns,
+            achieved_hz=achieved,
+            period_p50_ms=period_p50,
+            period_p99_ms=period_p99,
+            jitter_p50_ms=j50,
+            jitter_p99_ms=j99,
+            jitter_max_ms=jmax,
+            busy_p99_ms=busy_p99,
+        )
+
+    def summary_line(self) -> str:
+        s = self.stats()
+        return (
+            f"loop {s.name}: {s.ticks} ticks at {s.achieved_hz:.1f}/{s.rate_hz:.0f} Hz, "
+            f"{s.overruns} overruns, jitter p50 {s.jitter_p50_ms:.3f} ms p99 {s.jitter_p99_ms:.3f} ms "
+            f"max {s.jitter_max_ms:.3f} ms, busy p99 {s.busy_p99_ms:.3f} ms"
+        )

@@ -1,0 +1,654 @@
+"""Typed, versioned messages: the only things that cross the network.
+
+Wire format (msgpack)::
+
+    [ "TP", <type name>, <schema version>, <body> ]
+
+``body`` is the message struct as a msgpack map. Every message starts with a
+:class:`Header` (schema version, source, sequence number, sender monotonic and
+wall-clock timestamps). Arrays travel as ``{dtype, shape, data}`` with the raw
+little-endian bytes; images travel as a small header plus their encoded bytes
+(JPEG colour, zlib-compressed 16-bit millimetre depth), never as packed arrays.
+
+Decoding never unpickles and never evaluates anything: :func:`decode` either
+returns a fully validated, immutable message or raises :class:`MessageError`
+with a ``kind`` (see :data:`tripilot.shared.errors.MESSAGE_ERROR_KINDS`).
+Validation rejects non-finite floats anywhere, arrays whose byte length does not
+match their shape, dtypes outside a small allow-list, and joint vectors whose
+length does not match their joint names. A rejected payload never reaches a
+control loop, so a bad message can never move the robot.
+
+Field names carry units: ``_rad``, ``_radps``, ``_nm`` (N·m), ``_m``, ``_mps``,
+``_ns``, ``_ms``, ``_hz``.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import socket
+import time
+from collections.abc import Iterator
+from typing import Any, ClassVar, Literal, TypeVar
+
+import msgspec
+import numpy as np
+
+from .errors import MessageError
+
+MAGIC = "TP"
+#: Upper bound for any payload; per-type limits are tighter (``Message.MAX_BYTES``).
+MAX_PAYLOAD_BYTES = 8 * 1024 * 1024
+_MAX_ARRAY_DIMS = 4
+_ALLOWED_DTYPES = frozenset({"<f4", "<f8", "<i2", "<u2", "<i4", "<u4", "<i8", "|u1", "|i1", "|b1"})
+
+
+# --------------------------------------------------------------------------- arrays
+
+
+def _enc_hook(obj: Any) -> Any:
+    if isinstance(obj, np.ndarray):
+        arr = np.ascontiguousarray(obj)
+        if arr.dtype.byteorder == ">":
+            arr = arr.astype(arr.dtype.newbyteorder("<"))
+        return {"dtype": arr.dtype.str, "shape": list(arr.shape), "data": arr.tobytes()}
+    if isinstance(obj, (np.floating, np.integer, np.bool_)):
+        return obj.item()
+    raise NotImplementedError(f"cannot encode {type(obj).__name__}")
+
+
+def _dec_hook(tp: Any, obj: Any) -> Any:
+    if tp is np.ndarray:
+        if not isinstance(obj, dict) or set(obj) != {"dtype", "shape", "data"}:
+            raise ValueError("array must be a map with exactly dtype, shape, data")
+        dtype, shape, data = obj["dtype"], obj["shape"], obj["data"]
+        if dtype not in _ALLOWED_DTYPES:
+            raise ValueError(f"array dtype {dtype!r} not allowed")
+        if (
+            not isinstance(shape, list)
+            or len(shape) > _MAX_ARRAY_DIMS
+            or not all(isinstance(n, int) and not isinstance(n, bool) and 0 <= n < 1 << 24 for n in shape)
+        ):
+            raise ValueError(f"bad array shape {shape!r}")
+        if not isinstance(data, bytes):
+            raise ValueError("array data must be bytes")
+        dt = np.dtype(dtype)
+        if math.prod(shape) * dt.itemsize != len(data):
+            raise ValueError(f"array of shape {shape} and dtype {dtype} needs {math.prod(shape) * dt.itemsize} bytes, got {len(data)}")
+        return np.frombuffer(data, dtype=dt).reshape(shape)
+    raise NotImplementedError(f"cannot decode {tp}")
+
+
+def _check_finite(name: str, value: Any) -> None:
+    if isinstance(value, float):
+        if not math.isfinite(value):
+            raise ValueError(f"{name} is not finite")
+    elif isinstance(value, np.ndarray):
+        if value.dtype.kind == "f" and not np.isfinite(value).all():
+            raise ValueError(f"{name} has non-finite values")
+
+
+def f64(values: Any) -> np.ndarray:
+    """A read-only float64 copy, the form arrays take inside messages."""
+    arr = np.array(values, dtype=np.float64)
+    arr.setflags(write=False)
+    return arr
+
+
+# --------------------------------------------------------------------------- base
+
+
+class Struct(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True):
+    """Base of every wire struct: rejects non-finite floats in any field."""
+
+    def __post_init__(self) -> None:
+        for field in self.__struct_fields__:
+            _check_finite(field, getattr(self, field))
+
+
+class Header(Struct, frozen=True):
+    """Stamped by the sender's publisher; see :class:`Stamper`."""
+
+    schema: int
+    source: str
+    seq: int
+    t_mono_ns: int
+    t_wall_ns: int
+
+
+class Message(Struct, frozen=True):
+    """A top-level message. Subclasses set ``TYPE``, ``VERSION`` and ``MAX_BYTES``."""
+
+    TYPE: ClassVar[str] = ""
+    VERSION: ClassVar[int] = 1
+    MAX_BYTES: ClassVar[int] = 64 * 1024
+
+    header: Header
+
+
+_REGISTRY: dict[str, type[Message]] = {}
+_DECODERS: dict[str, msgspec.msgpack.Decoder[Any]] = {}
+M = TypeVar("M", bound=Message)
+
+
+def register(cls: type[M]) -> type[M]:
+    """Class decorator: make a message type known to :func:`decode`."""
+    if not cls.TYPE or cls.TYPE in _REGISTRY:
+        raise ValueError(f"message type name {cls.TYPE!r} missing or taken")
+    _REGISTRY[cls.TYPE] = cls
+    _DECODERS[cls.TYPE] = msgspec.msgpack.Decoder(cls, dec_hook=_dec_hook)
+    return cls
+
+
+def message_types() -> dict[str, type[Message]]:
+    """Every registered message type by wire name."""
+    return dict(_REGISTRY)
+
+
+# --------------------------------------------------------------------------- codec
+
+_ENCODER = msgspec.msgpack.Encoder(enc_hook=_enc_hook)
+_ENVELOPE = msgspec.msgpack.Decoder(tuple[str, str, int, msgspec.Raw])
+
+
+def encode(msg: Message) -> bytes:
+    """Serialize a message with its envelope."""
+    if msg.header.schema != msg.VERSION:
+        raise ValueError(f"{msg.TYPE}: header schema {msg.header.schema} != {msg.VERSION}")
+    return _ENCODER.encode((MAGIC, msg.TYPE, msg.VERSION, msg))
+
+
+def decode(payload: bytes | bytearray | memoryview, expect: type[M] | None = None) -> M:
+    """Decode and validate a payload; raise :class:`MessageError` on any problem."""
+    if len(payload) > MAX_PAYLOAD_BYTES:
+        raise MessageError("oversized", f"{len(payload)} bytes > {MAX_PAYLOAD_BYTES}")
+    try:
+        magic, type_name, version, body = _ENVELOPE.decode(payload)
+    except (msgspec.DecodeError, msgspec.ValidationError) as exc:
+        raise MessageError("malformed", str(exc)) from None
+    if magic != MAGIC:
+        raise MessageError("malformed", f"bad magic {magic!r}")
+    cls = _REGISTRY.get(type_name)
+    if cls is None:
+        raise MessageError("unknown_type", f"unknown message type {type_name[:40]!r}")
+    if expect is not None and cls is not expect:
+        raise MessageError("unexpected_type", f"got {type_name}, expected {expect.TYPE}")
+    if version != cls.VERSION:
+        raise MessageError("wrong_version", f"{type_name} v{version}, this build speaks v{cls.VERSION}")
+    if len(payload) > cls.MAX_BYTES:
+        raise MessageError("oversized", f"{type_name} of {len(payload)} bytes > {cls.MAX_BYTES}")
+    try:
+        msg = _DECODERS[type_name].decode(body)
+    except msgspec.DecodeError as exc:
+        raise MessageError("malformed", f"{type_name}: {exc}") from None
+    except (msgspec.ValidationError, ValueError, TypeError) as exc:
+        raise MessageError("invalid", f"{type_name}: {exc}") from None
+    if msg.header.schema != version:
+        raise MessageError("wrong_version", f"{type_name}: header schema {msg.header.schema} != envelope {version}")
+    return msg  # type: ignore[return-value]
+
+
+class Stamper:
+    """Makes headers for one publisher: one sequence counter, this process's source name."""
+
+    def __init__(self, source: str, version: int = 1) -> None:
+        self.source = source
+        self.version = version
+        self._seq = 0
+
+    def __call__(self) -> Header:
+        self._seq += 1
+        return Header(
+            schema=self.version,
+            source=self.source,
+            seq=self._seq,
+            t_mono_ns=time.monotonic_ns(),
+            t_wall_ns=time.time_ns(),
+        )
+
+
+def source_name(service: str) -> str:
+    """``service@host:pid``: unique per process, so a restart shows as a new source."""
+    return f"{service}@{socket.gethostname()}:{os.getpid()}"
+
+
+# --------------------------------------------------------------------------- small value types
+
+
+class Twist2D(Struct, frozen=True):
+    """Planar base twist in the base frame."""
+
+    vx_mps: float = 0.0
+    vy_mps: float = 0.0
+    wz_radps: float = 0.0
+
+    def as_array(self) -> np.ndarray:
+        return np.array([self.vx_mps, self.vy_mps, self.wz_radps])
+
+    @staticmethod
+    def from_array(v: Any) -> Twist2D:
+        return Twist2D(vx_mps=float(v[0]), vy_mps=float(v[1]), wz_radps=float(v[2]))
+
+
+class Pose2D(Struct, frozen=True):
+    """Planar pose of the base in the odometry frame."""
+
+    x_m: float = 0.0
+    y_m: float = 0.0
+    yaw_rad: float = 0.0
+
+
+class Box2D(Struct, frozen=True):
+    """Axis-aligned rectangle in the base frame (footprint, carried object)."""
+
+    x_min_m: float
+    x_max_m: float
+    y_min_m: float
+    y_max_m: float
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if not (self.x_min_m < self.x_max_m and self.y_min_m < self.y_max_m):
+            raise ValueError("Box2D needs x_min < x_max and y_min < y_max")
+
+
+def _check_joint_vector(names: tuple[str, ...], **arrays: np.ndarray) -> None:
+    for label, arr in arrays.items():
+        if arr.shape != (len(names),):
+            raise ValueError(f"{label} has shape {arr.shape}, expected ({len(names)},) to match its joint names")
+
+
+Mode = Literal["DISABLED", "HOLD", "TELEOP", "POLICY", "ESTOP"]
+MODES: tuple[str, ...] = ("DISABLED", "HOLD", "TELEOP", "POLICY", "ESTOP")
+
+
+# --------------------------------------------------------------------------- station -> robot
+
+
+@register
+class WholeBodyCommand(Message, frozen=True):
+    """a_t = [u_b; q^L; q^R; grippers], published by the station at 100 Hz.
+
+    ``base_twist`` is the fused command u_b = u_pedal + v_intent; the two parts
+    travel beside it for logging. ``teleop`` is the operator's request to move:
+    false means "hold", and the robot holds.
+    """
+
+    TYPE: ClassVar[str] = "WholeBodyCommand"
+    MAX_BYTES: ClassVar[int] = 4096
+
+    base_twist: Twist2D
+    base_twist_pedal: Twist2D
+    base_twist_intent: Twist2D
+    arm_joint_names: tuple[str, ...]
+    arm_q_rad: np.ndarray
+    arm_dq_radps: np.ndarray
+    gripper_names: tuple[str, ...]
+    gripper_m: np.ndarray
+    teleop: bool = True
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _check_joint_vector(self.arm_joint_names, arm_q_rad=self.arm_q_rad, arm_dq_radps=self.arm_dq_radps)
+        _check_joint_vector(self.gripper_names, gripper_m=self.gripper_m)
+
+
+# --------------------------------------------------------------------------- robot -> everyone
+
+
+class ClampCounters(Struct, frozen=True):
+    """Cumulative counts of commands the robot had to clamp, by reason."""
+
+    joint_position: int = 0
+    joint_velocity: int = 0
+    gripper: int = 0
+    base_velocity: int = 0
+    base_acceleration: int = 0
+    start_ramp: int = 0
+
+
+@register
+class RobotState(Message, frozen=True):
+    """Proprioception, base odometry and the robot's own view of safety, 100-200 Hz.
+
+    ``arm_tau_nm`` is the measured motor effort (it includes gravity), read the
+    way PiPER reports it. ``command_age_ms`` is measured on the robot's clock.
+    """
+
+    TYPE: ClassVar[str] = "RobotState"
+    MAX_BYTES: ClassVar[int] = 8192
+
+    backend: str
+    mode: Mode
+    hold_reason: str
+    watchdog_tripped: bool
+    watchdog_events: int
+    command_age_ms: float
+    last_command_seq: int
+    arm_joint_names: tuple[str, ...]
+    arm_q_rad: np.ndarray
+    arm_dq_radps: np.ndarray
+    arm_tau_nm: np.ndarray
+    arm_q_target_rad: np.ndarray
+    gripper_names: tuple[str, ...]
+    gripper_m: np.ndarray
+    gripper_effort_nm: np.ndarray
+    base_pose: Pose2D
+    base_twist: Twist2D
+    base_twist_applied: Twist2D
+    clamps: ClampCounters
+    clamped_now: tuple[str, ...] = ()
+    faults: tuple[str, ...] = ()
+    bad_messages: int = 0
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _check_joint_vector(
+            self.arm_joint_names,
+            arm_q_rad=self.arm_q_rad,
+            arm_dq_radps=self.arm_dq_radps,
+            arm_tau_nm=self.arm_tau_nm,
+            arm_q_target_rad=self.arm_q_target_rad,
+        )
+        _check_joint_vector(self.gripper_names, gripper_m=self.gripper_m, gripper_effort_nm=self.gripper_effort_nm)
+
+
+@register
+class LidarScan(Message, frozen=True):
+    """One full revolution. Range 0 marks an invalid beam (as the C1 reports it).
+
+    ``mount`` is the lidar's pose in the base frame, so consumers need no config.
+    """
+
+    TYPE: ClassVar[str] = "LidarScan"
+    MAX_BYTES: ClassVar[int] = 256 * 1024
+
+    angles_rad: np.ndarray
+    ranges_m: np.ndarray
+    quality: np.ndarray
+    mount: Pose2D
+    range_min_m: float
+    range_max_m: float
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        n = self.angles_rad.shape
+        if len(n) != 1 or self.ranges_m.shape != n or self.quality.shape != n:
+            raise ValueError("angles_rad, ranges_m and quality must be 1-D and equally long")
+
+
+@register
+class ClearanceProfile(Message, frozen=True):
+    """Free distance r(d) from the robot's outline along planar directions, 10 Hz.
+
+    Bin ``i`` covers the direction ``angle_i = -pi + (i + 0.5) * 2*pi / n`` in the
+    base frame; ``clearance_m[i]`` is the distance an obstacle is from the
+    footprint (or the carried-object box, whichever sticks out further) along it.
+    ``scan_t_mono_ns`` is the scan's arrival time on the robot's clock (logging only).
+    """
+
+    TYPE: ClassVar[str] = "ClearanceProfile"
+    MAX_BYTES: ClassVar[int] = 64 * 1024
+
+    scan_seq: int
+    scan_t_mono_ns: int
+    clearance_m: np.ndarray
+    max_range_m: float
+    footprint: Box2D
+    carried_box: Box2D | None = None
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.clearance_m.ndim != 1 or self.clearance_m.shape[0] < 4:
+            raise ValueError("clearance_m must be 1-D with at least 4 bins")
+
+    def bin_angles_rad(self) -> np.ndarray:
+        n = self.clearance_m.shape[0]
+        return -math.pi + (np.arange(n) + 0.5) * (2 * math.pi / n)
+
+
+CameraStream = Literal["color", "depth"]
+ImageEncoding = Literal["jpeg", "zlib-u16-mm"]
+
+
+@register
+class CameraFrame(Message, frozen=True):
+    """An encoded image plus what is needed to back-project it.
+
+    Colour is JPEG; depth is uint16 millimetres, row-major, zlib-compressed
+    (lossless). ``T_base_camera`` is the camera pose in the base frame at capture
+    time (OpenCV convention: x right, y down, z forward).
+    """
+
+    TYPE: ClassVar[str] = "CameraFrame"
+    MAX_BYTES: ClassVar[int] = 4 * 1024 * 1024
+
+    camera: str
+    stream: CameraStream
+    encoding: ImageEncoding
+    width: int
+    height: int
+    fx_px: float
+    fy_px: float
+    cx_px: float
+    cy_px: float
+    T_base_camera: np.ndarray
+    data: bytes
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.T_base_camera.shape != (4, 4):
+            raise ValueError("T_base_camera must be 4x4")
+        if not (0 < self.width <= 4096 and 0 < self.height <= 4096):
+            raise ValueError("image size out of range")
+
+
+# --------------------------------------------------------------------------- station cues
+
+
+@register
+class PedalCue(Message, frozen=True):
+    """Collision-aware pedal resistance as rendered, one per pedal render tick.
+
+    Axes are (x, y, yaw). ``spring_centre_rad`` is what the pedal motors' MIT
+    loops are centred on; ``resistance_nm`` is the torque the cue adds at the
+    current pedal position; ``guidance_nm`` the reachability guidance torque.
+    """
+
+    TYPE: ClassVar[str] = "PedalCue"
+
+    enabled: bool
+    stale: bool
+    form: str
+    direction_rad: float
+    clearance_m: float
+    weight_raw: float
+    weight_filtered: float
+    spring_centre_rad: np.ndarray
+    resistance_nm: np.ndarray
+    guidance_nm: np.ndarray
+    pedal_q_rad: np.ndarray
+
+
+@register
+class ArmCue(Message, frozen=True):
+    """Leader-arm force reflection of eq. (1), per joint of both arms."""
+
+    TYPE: ClassVar[str] = "ArmCue"
+
+    enabled: bool
+    stale: bool
+    arm_joint_names: tuple[str, ...]
+    tau_ff_nm: np.ndarray
+    tau_residual_nm: np.ndarray
+    gravity_leader_nm: np.ndarray
+    clamped: np.ndarray
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _check_joint_vector(
+            self.arm_joint_names,
+            tau_ff_nm=self.tau_ff_nm,
+            tau_residual_nm=self.tau_residual_nm,
+            gravity_leader_nm=self.gravity_leader_nm,
+            clamped=self.clamped,
+        )
+
+
+@register
+class GuidanceCue(Message, frozen=True):
+    """Reachability guidance of eq. (2) for both arms (rows: left, right)."""
+
+    TYPE: ClassVar[str] = "GuidanceCue"
+
+    enabled: bool
+    stale: bool
+    arms: tuple[str, ...]
+    manipulability: np.ndarray
+    m_hat: np.ndarray
+    ee_pos_m: np.ndarray
+    stretched: np.ndarray
+    active: np.ndarray
+    v_guide: np.ndarray
+    base_twist_intent: Twist2D
+
+
+@register
+class CueStatus(Message, frozen=True):
+    """Freshness of every cue input, judged on the station's own clock."""
+
+    TYPE: ClassVar[str] = "CueStatus"
+
+    inputs: tuple[str, ...]
+    stale: np.ndarray
+    age_ms: np.ndarray
+    budget_ms: np.ndarray
+    stale_events: np.ndarray
+    channels_enabled: tuple[str, ...]
+
+
+# --------------------------------------------------------------------------- requests (queryables)
+
+
+@register
+class ModeRequest(Message, frozen=True):
+    """Ask the robot to change mode. ``mode`` may also be "RESET" (leave ESTOP)."""
+
+    TYPE: ClassVar[str] = "ModeRequest"
+    MAX_BYTES: ClassVar[int] = 2048
+
+    mode: Literal["HOLD", "TELEOP", "POLICY", "ESTOP", "RESET", "QUERY"]
+    reason: str = ""
+
+
+@register
+class ModeReply(Message, frozen=True):
+    """The mode actually applied, and why a request was refused if it was."""
+
+    TYPE: ClassVar[str] = "ModeReply"
+    MAX_BYTES: ClassVar[int] = 2048
+
+    ok: bool
+    mode: Mode
+    detail: str = ""
+
+
+@register
+class EStop(Message, frozen=True):
+    """Fire-and-forget emergency stop, for any process on the network."""
+
+    TYPE: ClassVar[str] = "EStop"
+    MAX_BYTES: ClassVar[int] = 2048
+
+    reason: str = ""
+
+
+@register
+class CarryRequest(Message, frozen=True):
+    """Set (or clear, with ``box=None``) the carried-object box on the robot."""
+
+    TYPE: ClassVar[str] = "CarryRequest"
+    MAX_BYTES: ClassVar[int] = 2048
+
+    box: Box2D | None = None
+
+
+@register
+class ChannelsRequest(Message, frozen=True):
+    """Switch feedback channels on the station; ``None`` leaves one as it is."""
+
+    TYPE: ClassVar[str] = "ChannelsRequest"
+    MAX_BYTES: ClassVar[int] = 2048
+
+    pedal: bool | None = None
+    force: bool | None = None
+    guidance: bool | None = None
+
+
+@register
+class ChannelsReply(Message, frozen=True):
+    TYPE: ClassVar[str] = "ChannelsReply"
+    MAX_BYTES: ClassVar[int] = 2048
+
+    pedal: bool
+    force: bool
+    guidance: bool
+
+
+@register
+class OperatorInput(Message, frozen=True):
+    """A virtual operator's intent (dashboard in simulation): pedal and hand targets.
+
+    ``pedal_target_rad`` is where the simulated foot pushes the pedal (x, y, yaw);
+    ``arm_q_target_rad`` is where the simulated hands pull the leader joints.
+    """
+
+    TYPE: ClassVar[str] = "OperatorInput"
+    MAX_BYTES: ClassVar[int] = 4096
+
+    pedal_target_rad: np.ndarray
+    arm_joint_names: tuple[str, ...]
+    arm_q_target_rad: np.ndarray
+    gripper_m: np.ndarray
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.pedal_target_rad.shape != (3,):
+            raise ValueError("pedal_target_rad must have 3 axes")
+        _check_joint_vector(self.arm_joint_names, arm_q_target_rad=self.arm_q_target_rad)
+
+
+class LoopStats(Struct, frozen=True):
+    """What :class:`tripilot.shared.loop.RateLoop` measured."""
+
+    name: str
+    rate_hz: float
+    ticks: int
+    overruns: int
+    achieved_hz: float
+    period_p50_ms: float
+    period_p99_ms: float
+    jitter_p50_ms: float
+    jitter_p99_ms: float
+    jitter_max_ms: float
+    busy_p99_ms: float
+
+
+@register
+class ServiceStats(Message, frozen=True):
+    """A service's loops, message counters and latencies, answered on request."""
+
+    TYPE: ClassVar[str] = "ServiceStats"
+
+    service: str
+    uptime_s: float
+    loops: tuple[LoopStats, ...]
+    bad_messages: dict[str, int]
+    counters: dict[str, float]
+    latencies_ms: dict[str, tuple[float, float, float, int]]
+
+
+def iter_fields(msg: Struct) -> Iterator[tuple[str, Any]]:
+    """Field name/value pairs, for recorders and the dashboard."""
+    for name in msg.__struct_fields__:
+        yield name, getattr(msg, name)

@@ -1,0 +1,365 @@
+"""Zenoh sessions and the per-service runtime (:class:`Node`).
+
+One factory, :func:`open_session`, builds every session from :class:`ZenohConfig`:
+client mode behind a router (the default; ``tripilot router`` is that router) or
+peer mode, explicit TCP endpoints, multicast scouting off. A client whose router
+is not up yet retries with exponential backoff, logging what it waits for, so
+services may start in any order.
+
+:class:`Node` wraps one session for one service: it declares the service's
+liveliness token, typed publishers that stamp headers, latest-value
+subscribers, queryables, a raw ping echo (the benchmarks' baseline) and the
+``stats`` queryable. Every payload is decoded and validated at the edge; a bad
+one is counted, logged once per kind, and dropped.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import struct
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, Generic, Literal, TypeVar
+
+import zenoh
+
+from . import keys
+from . import messages as m
+from .config import setting
+from .errors import MessageError, TransportError
+from .loop import RateLoop, Samples
+
+log = logging.getLogger(__name__)
+
+M = TypeVar("M", bound=m.Message)
+R = TypeVar("R", bound=m.Message)
+
+DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
+
+
+@dataclass(frozen=True)
+class ZenohConfig:
+    """How a service joins the Zenoh network."""
+
+    mode: Literal["client", "peer"] = setting(
+        "client", "client: talk through the router(s) in `connect`; peer: connect to other peers directly")
+    connect: tuple[str, ...] = setting((DEFAULT_ROUTER,), "Endpoints to connect to, e.g. tcp/10.0.0.2:7447")
+    listen: tuple[str, ...] = setting((), "Endpoints to listen on (peers, routers), e.g. tcp/0.0.0.0:7447")
+    multicast_scouting: bool = setting(False, "Discover peers by UDP multicast (off: explicit endpoints only)")
+    shared_memory: bool = setting(False, "Zenoh shared memory for large payloads on one host (bypasses shaped links)")
+    lease_ms: int = setting(3000, "Transport lease: a frozen peer is dropped after this long", min=500, unit="ms")
+    connect_timeout_s: float = setting(
+        0.0, "Give up connecting after this long (0 = keep retrying until stopped)", min=0.0, unit="s")
+
+    def validate(self) -> None:
+        for ep in self.connect + self.listen:
+            if "/" not in ep:
+                raise ValueError(f"endpoint {ep!r} must look like tcp/HOST:PORT")
+        if self.mode == "client" and not self.connect:
+            raise ValueError("mode 'client' needs at least one `connect` endpoint (the router)")
+
+
+def zenoh_config(cfg: ZenohConfig, mode: str | None = None) -> zenoh.Config:
+    """Translate our config into Zenoh's (json5 keys of zenoh 1.x)."""
+    zc = zenoh.Config()
+    zc.insert_json5("mode", json.dumps(mode or cfg.mode))
+    zc.insert_json5("connect/endpoints", json.dumps(list(cfg.connect)))
+    zc.insert_json5("listen/endpoints", json.dumps(list(cfg.listen)))
+    zc.insert_json5("scouting/multicast/enabled", json.dumps(cfg.multicast_scouting))
+    zc.insert_json5("transport/shared_memory/enabled", json.dumps(cfg.shared_memory))
+    zc.insert_json5("transport/link/tx/lease", json.dumps(cfg.lease_ms))
+    zc.insert_json5("transport/link/tx/keep_alive", json.dumps(4))
+    return zc
+
+
+def open_session(
+    cfg: ZenohConfig,
+    *,
+    mode: str | None = None,
+    stop: threading.Event | None = None,
+    what: str = "service",
+) -> zenoh.Session:
+    """Open a Zenoh session, retrying with backoff while the router is unreachable."""
+    delay = 0.2
+    t0 = time.monotonic()
+    attempt = 0
+    while True:
+        attempt += 1
+        try:
+            session = zenoh.open(zenoh_config(cfg, mode))
+        except zenoh.ZError as exc:
+            waited = time.monotonic() - t0
+            if cfg.connect_timeout_s and waited >= cfg.connect_timeout_s:
+                raise TransportError(
+                    f"{what}: could not reach {', '.join(cfg.connect)} within {cfg.connect_timeout_s:.0f} s: {exc}. "
+                    "Is `tripilot router` running there, and is the endpoint right (--connect tcp/HOST:PORT)?"
+                ) from None
+            level = logging.WARNING if attempt == 1 or attempt % 10 == 0 else logging.DEBUG
+            log.log(level, "%s: router %s not reachable yet (attempt %d): retrying in %.1f s",
+                    what, ", ".join(cfg.connect), attempt, delay)
+            if stop is not None and stop.wait(delay):
+                raise TransportError(f"{what}: stopped while waiting for the router") from None
+            if stop is None:
+                time.sleep(delay)
+            delay = min(delay * 2, 5.0)
+            continue
+        log.info("%s: zenoh session %s open (mode %s, connect %s, listen %s)", what, session.zid(),
+                 mode or cfg.mode, list(cfg.connect), list(cfg.listen))
+        return session
+
+
+_QOS: dict[str, dict[str, Any]] = {
+    "control": {"priority": zenoh.Priority.REAL_TIME, "express": True,
+                "congestion_control": zenoh.CongestionControl.DROP},
+    "cue": {"priority": zenoh.Priority.INTERACTIVE_HIGH, "express": True,
+            "congestion_control": zenoh.CongestionControl.DROP},
+    "bulk": {"priority": zenoh.Priority.DATA_LOW, "express": False,
+             "congestion_control": zenoh.CongestionControl.DROP},
+    "event": {"priority": zenoh.Priority.REAL_TIME, "express": True,
+              "congestion_control": zenoh.CongestionControl.BLOCK},
+    "raw": {"priority": zenoh.Priority.REAL_TIME, "express": True,
+            "congestion_control": zenoh.CongestionControl.DROP},
+}
+
+
+@dataclass(frozen=True)
+class Received(Generic[M]):
+    """A decoded message and when it arrived, on the receiver's monotonic clock."""
+
+    msg: M
+    t_recv_ns: int
+
+    def age_s(self, now_ns: int | None = None) -> float:
+        return ((now_ns if now_ns is not None else time.monotonic_ns()) - self.t_recv_ns) * 1e-9
+
+
+class Publisher(Generic[M]):
+    """Publishes one message type on one key, stamping headers."""
+
+    def __init__(self, node: Node, spec: keys.KeySpec, key: str) -> None:
+        self.spec = spec
+        self.key = key
+        cls = spec.message_type()
+        self._stamp = m.Stamper(node.source, cls.VERSION if cls else 1)
+        self._pub = node.session.declare_publisher(key, **_QOS[spec.qos])
+        self.sent = 0
+
+    def header(self) -> m.Header:
+        return self._stamp()
+
+    def put(self, msg: M) -> None:
+        self._pub.put(m.encode(msg))
+        self.sent += 1
+
+    def undeclare(self) -> None:
+        self._pub.undeclare()
+
+
+class Latest(Generic[M]):
+    """Latest-value subscriber: keeps only the newest message, never a queue.
+
+    Out-of-order or replayed messages from the same source (sequence not
+    increasing) are dropped and counted. ``on_message`` (optional) runs in
+    Zenoh's thread right after a message is accepted; keep it short.
+    """
+
+    def __init__(
+        self,
+        node: Node,
+        spec: keys.KeySpec,
+        key: str,
+        cls: type[M],
+        on_message: Callable[[Received[M]], None] | None = None,
+    ) -> None:
+        self.key = key
+        self.cls = cls
+        self._node = node
+        self._lock = threading.Lock()
+        self._latest: Received[M] | None = None
+        self._last_seq: dict[str, int] = {}
+        self._on_message = on_message
+        self.received = 0
+        self.dropped_old = 0
+        self.gaps = 0
+        self._sub = node.session.declare_subscriber(key, self._handle)
+
+    def _handle(self, sample: zenoh.Sample) -> None:
+        t_recv = time.monotonic_ns()
+        try:
+            msg = m.decode(sample.payload.to_bytes(), expect=self.cls)
+        except MessageError as exc:
+            self._node.bad_message(str(sample.key_expr), exc)
+            return
+        h = msg.header
+        with self._lock:
+            last = self._last_seq.get(h.source)
+            if last is not None and h.seq <= last:
+                self.dropped_old += 1
+                return
+            if last is not None and h.seq > last + 1:
+                self.gaps += h.seq - last - 1
+            self._last_seq[h.source] = h.seq
+            rec = Received(msg, t_recv)
+            self._latest = rec
+            self.received += 1
+        if self._on_message is not None:
+            try:
+                self._on_message(rec)
+            except Exception:  # a handler bug must not kill zenoh's thread silently
+                log.exception("handler for %s failed", self.key)
+
+    def get(self) -> Received[M] | None:
+        with self._lock:
+            return self._latest
+
+    def fresh(self, max_age_s: float, now_ns: int | None = None) -> Received[M] | None:
+        """The latest message if it arrived within ``max_age_s`` (receiver clock), else None."""
+        rec = self.get()
+        if rec is None or rec.age_s(now_ns) > max_age_s:
+            return None
+        return rec
+
+    def undeclare(self) -> None:
+        self._sub.undeclare()
+
+
+class Node:
+    """One service's presence on the network: session, token, endpoints, counters."""
+
+    def __init__(self, service: str, robot_id: str, cfg: ZenohConfig, *, stop: threading.Event | None = None,
+                 session: zenoh.Session | None = None) -> None:
+        self.service = service
+        self.robot_id = keys.check_robot_id(robot_id)
+        self.source = m.source_name(service)
+        self.t_start = time.monotonic()
+        self.session = session if session is not None else open_session(cfg, stop=stop, what=service)
+        self._owns_session = session is None
+        self._bad_lock = threading.Lock()
+        self.bad_counts: dict[str, int] = {}
+        self._bad_logged: set[tuple[str, str]] = set()
+        self.loops: list[RateLoop] = []
+        self.counters: dict[str, float] = {}
+        self.latencies: dict[str, Samples] = {}
+        self._declared: list[Any] = []
+        instance = self.source.split("@", 1)[1].replace(":", "-").replace(".", "-")
+        alive_key = keys.ALIVE.key(self.robot_id, service=service, instance=instance)
+        self._token = self.session.liveliness().declare_token(alive_key)
+        self._ping_echo = self.session.declare_publisher(
+            keys.PING_ECHO.key(self.robot_id, service=service), **_QOS["raw"])
+        self._declared.append(self.session.declare_subscriber(
+            keys.PING.key(self.robot_id, service=service), self._on_ping))
+        self.queryable(keys.STATS.key(self.robot_id, service=service), None, self._stats_reply)
+        log.info("%s: up as %s (robot id %s)", service, self.source, self.robot_id)
+
+    # -- endpoints -----------------------------------------------------------------
+
+    def publisher(self, spec: keys.KeySpec, **params: str) -> Publisher[Any]:
+        return Publisher(self, spec, spec.key(self.robot_id, **params))
+
+    def latest(self, spec: keys.KeySpec, cls: type[M], on_message: Callable[[Received[M]], None] | None = None,
+               **params: str) -> Latest[M]:
+        sub = Latest(self, spec, spec.key(self.robot_id, **params), cls, on_message)
+        self._declared.append(sub)
+        return sub
+
+    def queryable(self, key: str, request_cls: type[m.Message] | None,
+                  handler: Callable[[Any], m.Message]) -> None:
+        """Serve ``key``: decode the request (if a type is given), answer ``handler``'s reply."""
+
+        def on_query(query: zenoh.Query) -> None:
+            try:
+                req = None
+                if request_cls is not None:
+                    if query.payload is None:
+                        raise MessageError("malformed", "empty request")
+                    req = m.decode(query.payload.to_bytes(), expect=request_cls)
+                reply = handler(req)
+            except MessageError as exc:
+                self.bad_message(key, exc)
+                query.reply_err(str(exc).encode())
+                return
+            except Exception as exc:
+                log.exception("%s: query handler for %s failed", self.service, key)
+                query.reply_err(f"internal error: {exc}".encode())
+                return
+            query.reply(key, m.encode(reply))
+
+        self._declared.append(self.session.declare_queryable(key, on_query))
+
+    def request(self, key: str, req: m.Message | None, reply_cls: type[R], timeout_s: float = 2.0) -> R:
+        """Ask a queryable and return its validated reply; raise TransportError if none comes."""
+        payload = m.encode(req) if req is not None else None
+        errors: list[str] = []
+        for reply in self.session.get(key, payload=payload, timeout=timeout_s):
+            if reply.ok is not None:
+                try:
+                    return m.decode(reply.ok.payload.to_bytes(), expect=reply_cls)
+                except MessageError as exc:
+                    self.bad_message(key, exc)
+                    errors.append(str(exc))
+            else:
+                errors.append(reply.err.payload.to_bytes().decode(errors="replace"))
+        detail = "; ".join(errors) if errors else f"no answer within {timeout_s:.1f} s (is the service running?)"
+        raise TransportError(f"request to {key} failed: {detail}")
+
+    def header_stamper(self, cls: type[m.Message]) -> m.Stamper:
+        return m.Stamper(self.source, cls.VERSION)
+
+    # -- accounting ------------------------------------------------------------------
+
+    def bad_message(self, key: str, exc: MessageError) -> None:
+        """Count a rejected payload; log it once per (kind, key)."""
+        with self._bad_lock:
+            self.bad_counts[exc.kind] = self.bad_counts.get(exc.kind, 0) + 1
+            first = (exc.kind, key) not in self._bad_logged
+            self._bad_logged.add((exc.kind, key))
+        if first:
+            log.warning("%s: rejected a payload on %s (%s); further ones of this kind are counted, not logged",
+                        self.service, key, exc)
+        else:
+            log.debug("%s: rejected payload on %s: %s", self.service, key, exc)
+
+    @property
+    def bad_total(self) -> int:
+        with self._bad_lock:
+            return sum(self.bad_counts.values())
+
+    def latency(self, name: str) -> Samples:
+        s = self.latencies.get(name)
+        if s is None:
+            s = self.latencies[name] = Samples()
+        return s
+
+    def _on_ping(self, sample: zenoh.Sample) -> None:
+        t = time.monotonic_ns()
+        self._ping_echo.put(struct.pack("<q", t) + sample.payload.to_bytes())
+
+    def stats(self) -> m.ServiceStats:
+        with self._bad_lock:
+            bad = dict(self.bad_counts)
+        return m.ServiceStats(
+            header=m.Stamper(self.source)(),
+            service=self.service,
+            uptime_s=time.monotonic() - self.t_start,
+            loops=tuple(lp.stats() for lp in self.loops),
+            bad_messages=bad,
+            counters=dict(self.counters),
+            latencies_ms={k: v.summary() for k, v in self.latencies.items()},
+        )
+
+    def _stats_reply(self, _req: Any) -> m.Message:
+        return self.stats()
+
+    def close(self) -> None:
+        for lp in self.loops:
+            log.info("%s: %s", self.service, lp.summary_line())
+        try:
+            self._token.undeclare()
+        except zenoh.ZError:
+            pass
+        if self._owns_session:
+            self.session.close()
+        log.info("%s: stopped", self.service)
