@@ -35,8 +35,8 @@ def setting(
     default: Any,
     doc: str,
     *,
-    min: float | None = None,  # noqa: A002 - reads well at call sites
-    max: float | None = None,  # noqa: A002
+    min: float | None = None,
+    max: float | None = None,
     unit: str = "",
 ) -> Any:
     """Declare a config field: its default, a one-line doc, optional bounds and unit."""
@@ -116,7 +116,9 @@ def _convert(tp: Any, value: Any, path: str, meta: Mapping[str, Any], problems: 
         if len(value) != len(args):
             problems.add(path, f"expected {len(args)} values, got {len(value)}")
             return tuple(value)
-        return tuple(_convert(a, v, f"{path}[{i}]", meta, problems) for i, (a, v) in enumerate(zip(args, value)))
+        return tuple(
+            _convert(a, v, f"{path}[{i}]", meta, problems) for i, (a, v) in enumerate(zip(args, value, strict=False))
+        )
     if tp is bool:
         if not isinstance(value, bool):
             problems.add(path, f"expected true or false, got {value!r}")
@@ -259,7 +261,7 @@ def reference_markdown(cls: type[Any], title: str) -> str:
             if dataclasses.is_dataclass(tp):
                 walk(tp, f"{prefix}{f.name}.")  # type: ignore[arg-type]
                 continue
-            default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
+            default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[operator]
             bounds = []
             if f.metadata.get("min") is not None:
                 bounds.append(f"≥ {f.metadata['min']}")
@@ -267,9 +269,8 @@ def reference_markdown(cls: type[Any], title: str) -> str:
                 bounds.append(f"≤ {f.metadata['max']}")
             unit = f.metadata.get("unit") or ""
             extra = " ".join(x for x in (unit and f"[{unit}]", ", ".join(bounds)) if x)
-            lines.append(
-                f"| `{prefix}{f.name}` | {_type_name(tp)} | `{_fmt_default(default)}` | {doc}{' ' + extra if extra else ''} |"
-            )
+            meaning = f"{doc} {extra}".strip()
+            lines.append(f"| `{prefix}{f.name}` | {_type_name(tp)} | `{_fmt_default(default)}` | {meaning} |")
 
     walk(cls, "")
     return "\n".join(lines)

@@ -8,7 +8,7 @@ Every error a user can meet derives from :class:`TripilotError`::
     ├── TransportError         a Zenoh session could not be opened or was lost
     ├── DeviceError            a hardware device (or its simulated firmware) faulted
     │   ├── BusError           the bus itself failed (bus-off, error frames, interface down)
-    │   └── DeviceTimeout      a device went silent past its deadline
+    │   └── DeviceTimeoutError      a device went silent past its deadline
     └── SafetyError            a request was refused because it is unsafe (e.g. start-up deviation)
 
 Services catch MessageError per message (count, log once per kind, carry on)
@@ -66,7 +66,7 @@ class BusError(DeviceError):
     """The bus (CAN interface, serial port) itself failed."""
 
 
-class DeviceTimeout(DeviceError):
+class DeviceTimeoutError(DeviceError):
     """A device stopped sending feedback for longer than its deadline."""
 
 

@@ -58,46 +58,188 @@ def check_robot_id(robot_id: str) -> str:
 
 _P = "tripilot/{robot_id}"
 
-COMMAND = KeySpec("command", f"{_P}/station/command", "WholeBodyCommand", "station", "100 Hz", "control",
-                  "Whole-body command a_t = [u_b; q^L; q^R; grippers].")
-ROBOT_STATE = KeySpec("robot_state", f"{_P}/robot/state", "RobotState", "robot", "100 Hz (up to 200)", "control",
-                      "Joint positions, velocities, efforts; base odometry; mode, watchdog, clamps.")
-LIDAR_SCAN = KeySpec("lidar_scan", f"{_P}/robot/lidar/scan", "LidarScan", "robot", "10 Hz", "bulk",
-                     "One 360-degree lidar revolution (about 500 beams).")
-CLEARANCE = KeySpec("clearance", f"{_P}/robot/lidar/clearance", "ClearanceProfile", "robot", "10 Hz", "cue",
-                    "Free distance r(d) from the footprint/carried box along every planar direction.")
-CAMERA = KeySpec("camera", f"{_P}/robot/camera/{{camera}}/{{stream}}", "CameraFrame", "robot", "30 Hz", "bulk",
-                 "Camera image: stream `color` (JPEG) or `depth` (zlib uint16 mm).")
-PEDAL_CUE = KeySpec("pedal_cue", f"{_P}/station/cue/pedal", "PedalCue", "station", "50 Hz", "cue",
-                    "Pedal spring centre, obstacle weight, resistance and guidance torques.")
-ARM_CUE = KeySpec("arm_cue", f"{_P}/station/cue/arm", "ArmCue", "station", "50 Hz (loop runs at 200 Hz+)", "cue",
-                  "Reflected leader feed-forward torques of eq. (1) and their parts.")
-GUIDANCE_CUE = KeySpec("guidance_cue", f"{_P}/station/cue/guidance", "GuidanceCue", "station", "50 Hz", "cue",
-                       "Manipulability m-hat, guidance vector of eq. (2), base-intent velocity.")
-CUE_STATUS = KeySpec("cue_status", f"{_P}/station/cue/status", "CueStatus", "station", "10 Hz", "cue",
-                     "Staleness flags and ages of every cue input.")
-OPERATOR_INPUT = KeySpec("operator_input", f"{_P}/station/operator", "OperatorInput", "ui", "30 Hz", "control",
-                         "Virtual operator's pedal and hand targets (simulated station only).")
-ESTOP = KeySpec("estop", f"{_P}/robot/estop", "EStop", "any", "on event", "event",
-                "Fire-and-forget emergency stop; latched until a RESET mode request.")
-MODE = KeySpec("mode", f"{_P}/robot/mode", "ModeRequest -> ModeReply", "robot (queryable)", "on request", "query",
-               "Mode change: HOLD, TELEOP, POLICY, ESTOP, RESET, QUERY. Answers the mode applied.")
-CARRY = KeySpec("carry", f"{_P}/robot/carry", "CarryRequest -> CarryRequest", "robot (queryable)", "on request",
-                "query", "Set or clear the carried-object box used by the clearance profile.")
-CHANNELS = KeySpec("channels", f"{_P}/station/channels", "ChannelsRequest -> ChannelsReply", "station (queryable)",
-                   "on request", "query", "Switch feedback channels (pedal, force, guidance) for ablations.")
-STATS = KeySpec("stats", f"{_P}/stats/{{service}}", "ServiceStats", "every service (queryable)", "on request", "query",
-                "Loop rates, overruns, jitter, bad-message counters and latencies of a service.")
-PING = KeySpec("ping", f"{_P}/ping/{{service}}", "raw bytes", "benchmarks", "on request", "raw",
-               "Raw echo: the service answers on ping/<service>/echo with its receive time (baseline).")
-PING_ECHO = KeySpec("ping_echo", f"{_P}/ping/{{service}}/echo", "raw bytes", "every service", "on request", "raw",
-                    "Echo of a ping: 8-byte receive time (monotonic ns, little-endian) + the request.")
-ALIVE = KeySpec("alive", f"{_P}/alive/{{service}}/{{instance}}", "liveliness token", "every service", "while up",
-                "liveliness", "Presence of each running service, seen come and go by the dashboard.")
+COMMAND = KeySpec(
+    "command",
+    f"{_P}/station/command",
+    "WholeBodyCommand",
+    "station",
+    "100 Hz",
+    "control",
+    "Whole-body command a_t = [u_b; q^L; q^R; grippers].",
+)
+ROBOT_STATE = KeySpec(
+    "robot_state",
+    f"{_P}/robot/state",
+    "RobotState",
+    "robot",
+    "100 Hz (up to 200)",
+    "control",
+    "Joint positions, velocities, efforts; base odometry; mode, watchdog, clamps.",
+)
+LIDAR_SCAN = KeySpec(
+    "lidar_scan",
+    f"{_P}/robot/lidar/scan",
+    "LidarScan",
+    "robot",
+    "10 Hz",
+    "bulk",
+    "One 360-degree lidar revolution (about 500 beams).",
+)
+CLEARANCE = KeySpec(
+    "clearance",
+    f"{_P}/robot/lidar/clearance",
+    "ClearanceProfile",
+    "robot",
+    "10 Hz",
+    "cue",
+    "Free distance r(d) from the footprint/carried box along every planar direction.",
+)
+CAMERA = KeySpec(
+    "camera",
+    f"{_P}/robot/camera/{{camera}}/{{stream}}",
+    "CameraFrame",
+    "robot",
+    "30 Hz",
+    "bulk",
+    "Camera image: stream `color` (JPEG) or `depth` (zlib uint16 mm).",
+)
+PEDAL_CUE = KeySpec(
+    "pedal_cue",
+    f"{_P}/station/cue/pedal",
+    "PedalCue",
+    "station",
+    "50 Hz",
+    "cue",
+    "Pedal spring centre, obstacle weight, resistance and guidance torques.",
+)
+ARM_CUE = KeySpec(
+    "arm_cue",
+    f"{_P}/station/cue/arm",
+    "ArmCue",
+    "station",
+    "50 Hz (loop runs at 200 Hz+)",
+    "cue",
+    "Reflected leader feed-forward torques of eq. (1) and their parts.",
+)
+GUIDANCE_CUE = KeySpec(
+    "guidance_cue",
+    f"{_P}/station/cue/guidance",
+    "GuidanceCue",
+    "station",
+    "50 Hz",
+    "cue",
+    "Manipulability m-hat, guidance vector of eq. (2), base-intent velocity.",
+)
+CUE_STATUS = KeySpec(
+    "cue_status",
+    f"{_P}/station/cue/status",
+    "CueStatus",
+    "station",
+    "10 Hz",
+    "cue",
+    "Staleness flags and ages of every cue input.",
+)
+OPERATOR_INPUT = KeySpec(
+    "operator_input",
+    f"{_P}/station/operator",
+    "OperatorInput",
+    "ui",
+    "30 Hz",
+    "control",
+    "Virtual operator's pedal and hand targets (simulated station only).",
+)
+ESTOP = KeySpec(
+    "estop",
+    f"{_P}/robot/estop",
+    "EStop",
+    "any",
+    "on event",
+    "event",
+    "Fire-and-forget emergency stop; latched until a RESET mode request.",
+)
+MODE = KeySpec(
+    "mode",
+    f"{_P}/robot/mode",
+    "ModeRequest -> ModeReply",
+    "robot (queryable)",
+    "on request",
+    "query",
+    "Mode change: HOLD, TELEOP, POLICY, ESTOP, RESET, QUERY. Answers the mode applied.",
+)
+CARRY = KeySpec(
+    "carry",
+    f"{_P}/robot/carry",
+    "CarryRequest -> CarryRequest",
+    "robot (queryable)",
+    "on request",
+    "query",
+    "Set or clear the carried-object box used by the clearance profile.",
+)
+CHANNELS = KeySpec(
+    "channels",
+    f"{_P}/station/channels",
+    "ChannelsRequest -> ChannelsReply",
+    "station (queryable)",
+    "on request",
+    "query",
+    "Switch feedback channels (pedal, force, guidance) for ablations.",
+)
+STATS = KeySpec(
+    "stats",
+    f"{_P}/stats/{{service}}",
+    "ServiceStats",
+    "every service (queryable)",
+    "on request",
+    "query",
+    "Loop rates, overruns, jitter, bad-message counters and latencies of a service.",
+)
+PING = KeySpec(
+    "ping",
+    f"{_P}/ping/{{service}}",
+    "raw bytes",
+    "benchmarks",
+    "on request",
+    "raw",
+    "Raw echo: the service answers on ping/<service>/echo with its receive time (baseline).",
+)
+PING_ECHO = KeySpec(
+    "ping_echo",
+    f"{_P}/ping/{{service}}/echo",
+    "raw bytes",
+    "every service",
+    "on request",
+    "raw",
+    "Echo of a ping: 8-byte receive time (monotonic ns, little-endian) + the request.",
+)
+ALIVE = KeySpec(
+    "alive",
+    f"{_P}/alive/{{service}}/{{instance}}",
+    "liveliness token",
+    "every service",
+    "while up",
+    "liveliness",
+    "Presence of each running service, seen come and go by the dashboard.",
+)
 
 ALL: tuple[KeySpec, ...] = (
-    COMMAND, ROBOT_STATE, LIDAR_SCAN, CLEARANCE, CAMERA, PEDAL_CUE, ARM_CUE, GUIDANCE_CUE, CUE_STATUS,
-    OPERATOR_INPUT, ESTOP, MODE, CARRY, CHANNELS, STATS, PING, PING_ECHO, ALIVE,
+    COMMAND,
+    ROBOT_STATE,
+    LIDAR_SCAN,
+    CLEARANCE,
+    CAMERA,
+    PEDAL_CUE,
+    ARM_CUE,
+    GUIDANCE_CUE,
+    CUE_STATUS,
+    OPERATOR_INPUT,
+    ESTOP,
+    MODE,
+    CARRY,
+    CHANNELS,
+    STATS,
+    PING,
+    PING_ECHO,
+    ALIVE,
 )
 
 

@@ -103,8 +103,13 @@ class RateLoop:
                 next_t += skipped * period
                 if self._warn and now - self._last_warn > 5.0:
                     self._last_warn = now
-                    log.warning("loop %s overran: %.1f ms late (period %.1f ms); %d overruns so far",
-                                self.name, lateness * 1e3, period * 1e3, self.overruns)
+                    log.warning(
+                        "loop %s overran: %.1f ms late (period %.1f ms); %d overruns so far",
+                        self.name,
+                        lateness * 1e3,
+                        period * 1e3,
+                        self.overruns,
+                    )
             self._jitter_ms.add(max(0.0, now - next_t) * 1e3)
             if prev_start is not None:
                 self._period_ms.add((now - prev_start) * 1e3)

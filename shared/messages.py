@@ -74,7 +74,8 @@ def _dec_hook(tp: Any, obj: Any) -> Any:
             raise ValueError("array data must be bytes")
         dt = np.dtype(dtype)
         if math.prod(shape) * dt.itemsize != len(data):
-            raise ValueError(f"array of shape {shape} and dtype {dtype} needs {math.prod(shape) * dt.itemsize} bytes, got {len(data)}")
+            need = math.prod(shape) * dt.itemsize
+            raise ValueError(f"array of shape {shape} and dtype {dtype} needs {need} bytes, got {len(data)}")
         return np.frombuffer(data, dtype=dt).reshape(shape)
     raise NotImplementedError(f"cannot decode {tp}")
 
@@ -83,9 +84,8 @@ def _check_finite(name: str, value: Any) -> None:
     if isinstance(value, float):
         if not math.isfinite(value):
             raise ValueError(f"{name} is not finite")
-    elif isinstance(value, np.ndarray):
-        if value.dtype.kind == "f" and not np.isfinite(value).all():
-            raise ValueError(f"{name} has non-finite values")
+    elif isinstance(value, np.ndarray) and value.dtype.kind == "f" and not np.isfinite(value).all():
+        raise ValueError(f"{name} has non-finite values")
 
 
 def f64(values: Any) -> np.ndarray:
@@ -185,7 +185,7 @@ def decode(payload: bytes | bytearray | memoryview, expect: type[M] | None = Non
         raise MessageError("invalid", f"{type_name}: {exc}") from None
     if msg.header.schema != version:
         raise MessageError("wrong_version", f"{type_name}: header schema {msg.header.schema} != envelope {version}")
-    return msg  # type: ignore[return-value]
+    return msg  # type: ignore[no-any-return]
 
 
 class Stamper:
@@ -223,7 +223,7 @@ class Twist2D(Struct, frozen=True):
     wz_radps: float = 0.0
 
     def as_array(self) -> np.ndarray:
-        return np.array([self.vx_mps, self.vy_mps, self.wz_radps])
+        return np.asarray([self.vx_mps, self.vy_mps, self.wz_radps], dtype=np.float64)
 
     @staticmethod
     def from_array(v: Any) -> Twist2D:
@@ -403,8 +403,9 @@ class ClearanceProfile(Message, frozen=True):
             raise ValueError("clearance_m must be 1-D with at least 4 bins")
 
     def bin_angles_rad(self) -> np.ndarray:
-        n = self.clearance_m.shape[0]
-        return -math.pi + (np.arange(n) + 0.5) * (2 * math.pi / n)
+        n = int(self.clearance_m.shape[0])
+        out: np.ndarray = -math.pi + (np.arange(n, dtype=np.float64) + 0.5) * (2 * math.pi / n)
+        return out
 
 
 CameraStream = Literal["color", "depth"]

@@ -15,6 +15,7 @@ one is counted, logged once per kind, and dropped.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import struct
@@ -45,14 +46,16 @@ class ZenohConfig:
     """How a service joins the Zenoh network."""
 
     mode: Literal["client", "peer"] = setting(
-        "client", "client: talk through the router(s) in `connect`; peer: connect to other peers directly")
+        "client", "client: talk through the router(s) in `connect`; peer: connect to other peers directly"
+    )
     connect: tuple[str, ...] = setting((DEFAULT_ROUTER,), "Endpoints to connect to, e.g. tcp/10.0.0.2:7447")
     listen: tuple[str, ...] = setting((), "Endpoints to listen on (peers, routers), e.g. tcp/0.0.0.0:7447")
     multicast_scouting: bool = setting(False, "Discover peers by UDP multicast (off: explicit endpoints only)")
     shared_memory: bool = setting(False, "Zenoh shared memory for large payloads on one host (bypasses shaped links)")
     lease_ms: int = setting(3000, "Transport lease: a frozen peer is dropped after this long", min=500, unit="ms")
     connect_timeout_s: float = setting(
-        0.0, "Give up connecting after this long (0 = keep retrying until stopped)", min=0.0, unit="s")
+        0.0, "Give up connecting after this long (0 = keep retrying until stopped)", min=0.0, unit="s"
+    )
 
     def validate(self) -> None:
         for ep in self.connect + self.listen:
@@ -98,30 +101,49 @@ def open_session(
                     "Is `tripilot router` running there, and is the endpoint right (--connect tcp/HOST:PORT)?"
                 ) from None
             level = logging.WARNING if attempt == 1 or attempt % 10 == 0 else logging.DEBUG
-            log.log(level, "%s: router %s not reachable yet (attempt %d): retrying in %.1f s",
-                    what, ", ".join(cfg.connect), attempt, delay)
+            log.log(
+                level,
+                "%s: router %s not reachable yet (attempt %d): retrying in %.1f s",
+                what,
+                ", ".join(cfg.connect),
+                attempt,
+                delay,
+            )
             if stop is not None and stop.wait(delay):
                 raise TransportError(f"{what}: stopped while waiting for the router") from None
             if stop is None:
                 time.sleep(delay)
             delay = min(delay * 2, 5.0)
             continue
-        log.info("%s: zenoh session %s open (mode %s, connect %s, listen %s)", what, session.zid(),
-                 mode or cfg.mode, list(cfg.connect), list(cfg.listen))
+        log.info(
+            "%s: zenoh session %s open (mode %s, connect %s, listen %s)",
+            what,
+            session.zid(),
+            mode or cfg.mode,
+            list(cfg.connect),
+            list(cfg.listen),
+        )
         return session
 
 
 _QOS: dict[str, dict[str, Any]] = {
-    "control": {"priority": zenoh.Priority.REAL_TIME, "express": True,
-                "congestion_control": zenoh.CongestionControl.DROP},
-    "cue": {"priority": zenoh.Priority.INTERACTIVE_HIGH, "express": True,
-            "congestion_control": zenoh.CongestionControl.DROP},
-    "bulk": {"priority": zenoh.Priority.DATA_LOW, "express": False,
-             "congestion_control": zenoh.CongestionControl.DROP},
-    "event": {"priority": zenoh.Priority.REAL_TIME, "express": True,
-              "congestion_control": zenoh.CongestionControl.BLOCK},
-    "raw": {"priority": zenoh.Priority.REAL_TIME, "express": True,
-            "congestion_control": zenoh.CongestionControl.DROP},
+    "control": {
+        "priority": zenoh.Priority.REAL_TIME,
+        "express": True,
+        "congestion_control": zenoh.CongestionControl.DROP,
+    },
+    "cue": {
+        "priority": zenoh.Priority.INTERACTIVE_HIGH,
+        "express": True,
+        "congestion_control": zenoh.CongestionControl.DROP,
+    },
+    "bulk": {"priority": zenoh.Priority.DATA_LOW, "express": False, "congestion_control": zenoh.CongestionControl.DROP},
+    "event": {
+        "priority": zenoh.Priority.REAL_TIME,
+        "express": True,
+        "congestion_control": zenoh.CongestionControl.BLOCK,
+    },
+    "raw": {"priority": zenoh.Priority.REAL_TIME, "express": True, "congestion_control": zenoh.CongestionControl.DROP},
 }
 
 
@@ -229,8 +251,15 @@ class Latest(Generic[M]):
 class Node:
     """One service's presence on the network: session, token, endpoints, counters."""
 
-    def __init__(self, service: str, robot_id: str, cfg: ZenohConfig, *, stop: threading.Event | None = None,
-                 session: zenoh.Session | None = None) -> None:
+    def __init__(
+        self,
+        service: str,
+        robot_id: str,
+        cfg: ZenohConfig,
+        *,
+        stop: threading.Event | None = None,
+        session: zenoh.Session | None = None,
+    ) -> None:
         self.service = service
         self.robot_id = keys.check_robot_id(robot_id)
         self.source = m.source_name(service)
@@ -248,9 +277,11 @@ class Node:
         alive_key = keys.ALIVE.key(self.robot_id, service=service, instance=instance)
         self._token = self.session.liveliness().declare_token(alive_key)
         self._ping_echo = self.session.declare_publisher(
-            keys.PING_ECHO.key(self.robot_id, service=service), **_QOS["raw"])
-        self._declared.append(self.session.declare_subscriber(
-            keys.PING.key(self.robot_id, service=service), self._on_ping))
+            keys.PING_ECHO.key(self.robot_id, service=service), **_QOS["raw"]
+        )
+        self._declared.append(
+            self.session.declare_subscriber(keys.PING.key(self.robot_id, service=service), self._on_ping)
+        )
         self.queryable(keys.STATS.key(self.robot_id, service=service), None, self._stats_reply)
         log.info("%s: up as %s (robot id %s)", service, self.source, self.robot_id)
 
@@ -259,14 +290,14 @@ class Node:
     def publisher(self, spec: keys.KeySpec, **params: str) -> Publisher[Any]:
         return Publisher(self, spec, spec.key(self.robot_id, **params))
 
-    def latest(self, spec: keys.KeySpec, cls: type[M], on_message: Callable[[Received[M]], None] | None = None,
-               **params: str) -> Latest[M]:
+    def latest(
+        self, spec: keys.KeySpec, cls: type[M], on_message: Callable[[Received[M]], None] | None = None, **params: str
+    ) -> Latest[M]:
         sub = Latest(self, spec, spec.key(self.robot_id, **params), cls, on_message)
         self._declared.append(sub)
         return sub
 
-    def queryable(self, key: str, request_cls: type[m.Message] | None,
-                  handler: Callable[[Any], m.Message]) -> None:
+    def queryable(self, key: str, request_cls: type[m.Message] | None, handler: Callable[[Any], m.Message]) -> None:
         """Serve ``key``: decode the request (if a type is given), answer ``handler``'s reply."""
 
         def on_query(query: zenoh.Query) -> None:
@@ -300,7 +331,7 @@ class Node:
                 except MessageError as exc:
                     self.bad_message(key, exc)
                     errors.append(str(exc))
-            else:
+            elif reply.err is not None:
                 errors.append(reply.err.payload.to_bytes().decode(errors="replace"))
         detail = "; ".join(errors) if errors else f"no answer within {timeout_s:.1f} s (is the service running?)"
         raise TransportError(f"request to {key} failed: {detail}")
@@ -317,8 +348,12 @@ class Node:
             first = (exc.kind, key) not in self._bad_logged
             self._bad_logged.add((exc.kind, key))
         if first:
-            log.warning("%s: rejected a payload on %s (%s); further ones of this kind are counted, not logged",
-                        self.service, key, exc)
+            log.warning(
+                "%s: rejected a payload on %s (%s); further ones of this kind are counted, not logged",
+                self.service,
+                key,
+                exc,
+            )
         else:
             log.debug("%s: rejected payload on %s: %s", self.service, key, exc)
 
@@ -356,10 +391,8 @@ class Node:
     def close(self) -> None:
         for lp in self.loops:
             log.info("%s: %s", self.service, lp.summary_line())
-        try:
+        with contextlib.suppress(zenoh.ZError):
             self._token.undeclare()
-        except zenoh.ZError:
-            pass
         if self._owns_session:
             self.session.close()
         log.info("%s: stopped", self.service)

@@ -16,7 +16,6 @@ from dataclasses import dataclass, field
 from typing import Protocol, runtime_checkable
 
 import numpy as np
-
 from tripilot.shared.messages import Box2D, Pose2D, Twist2D
 
 

@@ -98,5 +98,6 @@ class LeaderArms(Protocol):
 class OperatorDriven(Protocol):
     """Simulated devices that an operator model (script, dashboard) pushes around."""
 
-    def set_operator_target(self, pedal_rad: np.ndarray | None, arm_q_rad: np.ndarray | None,
-                            gripper_m: np.ndarray | None) -> None: ...
+    def set_operator_target(
+        self, pedal_rad: np.ndarray | None, arm_q_rad: np.ndarray | None, gripper_m: np.ndarray | None
+    ) -> None: ...
