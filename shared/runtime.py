@@ -1,0 +1,65 @@
+"""What every service process shares: logging, signals, and the common config fields.
+
+A service module exposes a config dataclass whose first fields are those of
+:class:`ServiceBase` (``robot_id``, ``log_level``, ``zenoh``) and a
+``run(cfg, stop) -> int`` function. ``stop`` is set on SIGINT/SIGTERM; ``run``
+must then leave its devices in a safe state and return.
+"""
+
+from __future__ import annotations
+
+import logging
+import signal
+import sys
+import threading
+from dataclasses import dataclass
+from types import FrameType
+from typing import Literal
+
+from .config import section, setting
+from .transport import ZenohConfig
+
+LogLevel = Literal["DEBUG", "INFO", "WARNING", "ERROR"]
+
+
+@dataclass(frozen=True)
+class ServiceBase:
+    """Fields every service config starts with."""
+
+    robot_id: str = setting("robot", "Robot id; every key lives under tripilot/<robot_id>/")
+    log_level: LogLevel = setting("INFO", "Logging level")
+    zenoh: ZenohConfig = section(ZenohConfig, "Zenoh session")
+
+    def validate(self) -> None:
+        from .keys import check_robot_id
+
+        check_robot_id(self.robot_id)
+
+
+def setup_logging(level: str = "INFO") -> None:
+    """One line per event: time, level, logger, message."""
+    root = logging.getLogger()
+    if not any(getattr(h, "_tripilot", False) for h in root.handlers):
+        handler = logging.StreamHandler(sys.stderr)
+        handler.setFormatter(
+            logging.Formatter("%(asctime)s.%(msecs)03d %(levelname)-7s %(name)s: %(message)s", "%H:%M:%S")
+        )
+        handler._tripilot = True  # type: ignore[attr-defined]
+        root.addHandler(handler)
+    root.setLevel(level)
+    # Zenoh's own Rust logging is configured through RUST_LOG; keep Python-side noise down.
+    logging.getLogger("zenoh").setLevel(max(logging.WARNING, logging.getLevelName(level)))
+
+
+def install_stop_signals(stop: threading.Event) -> None:
+    """SIGINT/SIGTERM set ``stop``; a second signal exits at once."""
+
+    def handler(signum: int, _frame: FrameType | None) -> None:
+        if stop.is_set():
+            logging.getLogger(__name__).warning("second %s: exiting now", signal.Signals(signum).name)
+            raise SystemExit(130)
+        logging.getLogger(__name__).info("%s: shutting down", signal.Signals(signum).name)
+        stop.set()
+
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)
