@@ -22,7 +22,7 @@ import difflib
 import tomllib
 import types
 import typing
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, Literal, TypeVar, get_args, get_origin
 
@@ -47,9 +47,11 @@ def setting(
     return dataclasses.field(default=default, metadata=meta)
 
 
-def section(cls: type[T], doc: str) -> Any:
-    """Declare a nested section with its own defaults."""
-    return dataclasses.field(default_factory=cls, metadata={"doc": doc, "min": None, "max": None, "unit": ""})
+def section(cls: type[T], doc: str, factory: Callable[[], T] | None = None) -> Any:
+    """Declare a nested section with its own defaults (or those ``factory`` builds)."""
+    return dataclasses.field(
+        default_factory=factory or cls, metadata={"doc": doc, "min": None, "max": None, "unit": ""}
+    )
 
 
 # --------------------------------------------------------------------------- building
@@ -154,7 +156,8 @@ def _check_bounds(value: float, path: str, meta: Mapping[str, Any], problems: _P
         problems.add(path, f"{value} is above the maximum {hi}")
 
 
-def _build(cls: type[T], data: Mapping[str, Any], prefix: str, problems: _Problems) -> T:
+def _build(cls: type[T], data: Mapping[str, Any], prefix: str, problems: _Problems, base: Any = None) -> T:
+    """Build ``cls`` from ``data``; fields missing from ``data`` come from ``base`` (or the defaults)."""
     hints = typing.get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
     for key in data:
@@ -165,10 +168,20 @@ def _build(cls: type[T], data: Mapping[str, Any], prefix: str, problems: _Proble
     kwargs: dict[str, Any] = {}
     for name, f in fields.items():
         path = f"{prefix}{name}"
-        if name in data:
-            kwargs[name] = _convert(hints[name], data[name], path, f.metadata, problems)
-        elif dataclasses.is_dataclass(hints[name]):
-            kwargs[name] = _build(hints[name], {}, f"{path}.", problems)
+        tp = hints[name]
+        if dataclasses.is_dataclass(tp):
+            child_base = getattr(base, name) if base is not None else None
+            if child_base is None and f.default_factory is not dataclasses.MISSING:
+                child_base = f.default_factory()
+            child = data.get(name, {})
+            if not isinstance(child, Mapping):
+                problems.add(path, f"expected a table, got {child!r}")
+                continue
+            kwargs[name] = _build(tp, child, f"{path}.", problems, child_base)  # type: ignore[arg-type]
+        elif name in data:
+            kwargs[name] = _convert(tp, data[name], path, f.metadata, problems)
+        elif base is not None:
+            kwargs[name] = getattr(base, name)
     if problems.items:
         # Still construct with defaults for reporting; the caller raises.
         kwargs = {k: v for k, v in kwargs.items() if not dataclasses.is_dataclass(hints[k]) or v is not None}

@@ -164,7 +164,7 @@ def decode(payload: bytes | bytearray | memoryview, expect: type[M] | None = Non
         raise MessageError("oversized", f"{len(payload)} bytes > {MAX_PAYLOAD_BYTES}")
     try:
         magic, type_name, version, body = _ENVELOPE.decode(payload)
-    except (msgspec.DecodeError, msgspec.ValidationError) as exc:
+    except msgspec.DecodeError as exc:  # includes ValidationError: the envelope's shape is wrong
         raise MessageError("malformed", str(exc)) from None
     if magic != MAGIC:
         raise MessageError("malformed", f"bad magic {magic!r}")
@@ -179,10 +179,10 @@ def decode(payload: bytes | bytearray | memoryview, expect: type[M] | None = Non
         raise MessageError("oversized", f"{type_name} of {len(payload)} bytes > {cls.MAX_BYTES}")
     try:
         msg = _DECODERS[type_name].decode(body)
+    except (msgspec.ValidationError, ValueError, TypeError) as exc:  # ValidationError first: it is a DecodeError
+        raise MessageError("invalid", f"{type_name}: {exc}") from None
     except msgspec.DecodeError as exc:
         raise MessageError("malformed", f"{type_name}: {exc}") from None
-    except (msgspec.ValidationError, ValueError, TypeError) as exc:
-        raise MessageError("invalid", f"{type_name}: {exc}") from None
     if msg.header.schema != version:
         raise MessageError("wrong_version", f"{type_name}: header schema {msg.header.schema} != envelope {version}")
     return msg  # type: ignore[no-any-return]

@@ -1,0 +1,196 @@
+"""The `tripilot` command line: one entry point, one subcommand per piece.
+
+Subcommands are a registry (:data:`COMMANDS`), not an if/elif chain. Service
+subcommands (router, robot, station, ui) share the same options for joining
+the network, so starting services on separate hosts needs no config editing::
+
+    tripilot router  --listen tcp/0.0.0.0:7447
+    tripilot robot   --connect tcp/ROUTER_HOST:7447 --robot-id lab1
+    tripilot station --connect tcp/ROUTER_HOST:7447 --robot-id lab1
+    tripilot ui      --connect tcp/ROUTER_HOST:7447 --robot-id lab1
+
+Errors a user can fix (bad config, unreachable router) print one clear
+message and exit non-zero, without a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import sys
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+from tripilot.shared import config as config_mod
+from tripilot.shared.errors import ConfigError, TripilotError
+from tripilot.shared.runtime import install_stop_signals, setup_logging
+
+log = logging.getLogger("tripilot")
+
+EXIT_CONFIG = 2
+EXIT_RUNTIME = 3
+
+
+@dataclass(frozen=True)
+class Command:
+    """A subcommand: where its code lives and how it is wired."""
+
+    name: str
+    help: str
+    module: str
+    service: bool = False  # a long-running service taking the common network options
+    config_class: str = ""  # for services: the config dataclass in `module`
+
+
+COMMANDS: dict[str, Command] = {
+    c.name: c
+    for c in (
+        Command("router", "run a Zenoh router (the rendezvous point for clients)", "tripilot.services.router",
+                service=True, config_class="RouterServiceConfig"),
+        Command("robot", "run the robot service (followers, base, lidar, cameras; MuJoCo or hardware)",
+                "tripilot.services.robot.service", service=True, config_class="RobotServiceConfig"),
+        Command("station", "run the operator station (pedal, leader arms, feedback cues)",
+                "tripilot.services.station.service", service=True, config_class="StationServiceConfig"),
+        Command("ui", "serve the browser dashboard (viser)", "tripilot.services.ui.service", service=True,
+                config_class="UiServiceConfig"),
+        Command("demo", "start router, MuJoCo robot, scripted station and dashboard on this machine",
+                "tripilot.services.demo"),
+        Command("keys", "print every Zenoh key expression (key, message, publisher, rate)", "tripilot.services.keys_cli"),
+        Command("config", "print a service's effective config, or the reference of every field",
+                "tripilot.services.config_cli"),
+        Command("doctor", "check a rig config against this machine and name what is wrong", "tripilot.services.doctor"),
+        Command("field", "train or inspect the manipulability field artifact", "tripilot.services.field_cli"),
+    )
+}
+
+
+def add_network_arguments(p: argparse.ArgumentParser) -> None:
+    """The options every service shares; they override the config file."""
+    g = p.add_argument_group("network (override the config file)")
+    g.add_argument("--config", metavar="FILE", help="TOML config file for this service (default: built-in defaults)")
+    g.add_argument("--robot-id", metavar="ID", help="robot id: keys live under tripilot/<ID>/ (default: robot)")
+    g.add_argument("--connect", metavar="ENDPOINT", action="append", default=None,
+                   help="endpoint to connect to, e.g. tcp/10.0.0.2:7447 (repeatable; replaces the config's list)")
+    g.add_argument("--listen", metavar="ENDPOINT", action="append", default=None,
+                   help="endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable; replaces the config's list)")
+    g.add_argument("--mode", choices=("client", "peer"), help="client (behind a router) or peer (full mesh)")
+    g.add_argument("--set", metavar="KEY=VALUE", action="append", default=[], dest="overrides",
+                   help="override any config field, e.g. --set watchdog.deadline_ms=150 (repeatable)")
+    g.add_argument("--log-level", choices=("DEBUG", "INFO", "WARNING", "ERROR"), help="logging level")
+
+
+def service_overrides(args: argparse.Namespace) -> dict[str, Any]:
+    """Turn the common options into dotted config overrides."""
+    out: dict[str, Any] = {}
+    for text in args.overrides:
+        key, value = config_mod.parse_override(text)
+        out[key] = value
+    if args.robot_id:
+        out["robot_id"] = args.robot_id
+    if args.connect is not None:
+        out["zenoh.connect"] = list(args.connect)
+    if args.listen is not None:
+        out["zenoh.listen"] = list(args.listen)
+    if args.mode:
+        out["zenoh.mode"] = args.mode
+    if args.log_level:
+        out["log_level"] = args.log_level
+    return out
+
+
+def load_service_config(cmd: Command, args: argparse.Namespace, extra: dict[str, Any] | None = None) -> Any:
+    module = importlib.import_module(cmd.module)
+    cls = getattr(module, cmd.config_class)
+    overrides = service_overrides(args)
+    hook: Callable[[argparse.Namespace], dict[str, Any]] | None = getattr(module, "overrides_from_args", None)
+    if hook is not None:
+        overrides.update(hook(args))
+    overrides.update(extra or {})
+    return config_mod.load(cls, args.config, overrides, label=args.config or f"{cmd.name} config")
+
+
+def _run_service(cmd: Command, args: argparse.Namespace) -> int:
+    cfg = load_service_config(cmd, args)
+    setup_logging(cfg.log_level)
+    stop = threading.Event()
+    install_stop_signals(stop)
+    module = importlib.import_module(cmd.module)
+    result: int = module.run(cfg, stop)
+    return result
+
+
+def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="tripilot",
+        description="TriPilot-FF: feedback-guided whole-body teleoperation over Zenoh. "
+        "Start each service on its own host, or everything at once with `tripilot demo`.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="Run `tripilot <command> --help` for the options of one command.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="<command>")
+    only = _requested_command(argv)
+    for cmd in COMMANDS.values():
+        module = None
+        missing = ""
+        if only is None or only == cmd.name:
+            try:
+                module = importlib.import_module(cmd.module)
+            except ImportError as exc:  # an optional extra is not installed on this host
+                missing = f"{exc.name or exc}"
+        doc = (module.__doc__ if module is not None else None) or cmd.help
+        if missing:
+            doc += f"\n\nUnavailable on this host: module {missing!r} is missing (pip install 'tripilot-ff[ui]'?)."
+        p = sub.add_parser(cmd.name, help=cmd.help, description=doc.strip(),
+                           formatter_class=argparse.RawDescriptionHelpFormatter)
+        if cmd.service:
+            add_network_arguments(p)
+        add_args = getattr(module, "add_arguments", None)
+        if add_args is not None:
+            add_args(p)
+        p.set_defaults(_cmd=cmd, _missing=missing)
+    return parser
+
+
+def _requested_command(argv: list[str] | None) -> str | None:
+    """The subcommand named on the command line, so only its module is imported."""
+    words = sys.argv[1:] if argv is None else argv
+    for word in words:
+        if word in COMMANDS:
+            return word
+        if not word.startswith("-"):
+            return None
+    return None
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser(argv)
+    args = parser.parse_args(argv)
+    cmd: Command | None = getattr(args, "_cmd", None)
+    if cmd is None:
+        parser.print_help()
+        return EXIT_CONFIG
+    if args._missing:
+        print(f"tripilot {cmd.name}: needs the missing module {args._missing!r}; install the matching extra, "
+              "e.g. pip install 'tripilot-ff[ui]'", file=sys.stderr)
+        return EXIT_CONFIG
+    try:
+        if cmd.service:
+            return _run_service(cmd, args)
+        module = importlib.import_module(cmd.module)
+        result: int = module.run(args)
+        return result
+    except ConfigError as exc:
+        print(f"tripilot {cmd.name}: {exc}", file=sys.stderr)
+        return EXIT_CONFIG
+    except TripilotError as exc:
+        print(f"tripilot {cmd.name}: {exc}", file=sys.stderr)
+        return EXIT_RUNTIME
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

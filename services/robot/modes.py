@@ -1,0 +1,115 @@
+"""The robot's mode state machine: DISABLED -> HOLD -> TELEOP (or POLICY), ESTOP latched.
+
+Every transition goes through :meth:`ModeMachine.request` (the robot-side
+``mode`` queryable calls it) or one of the safety entry points (watchdog,
+e-stop, fault), and every transition is logged once. The machine itself only
+decides; the robot service carries out what a transition means for the
+hardware (hold the pose, zero the base).
+
+* ESTOP is latched from any state; only a RESET request leaves it (to HOLD).
+* The watchdog drops TELEOP to HOLD; fresh commands resume TELEOP only if the
+  operator still requests it (``teleop`` in the command) and no HOLD was asked
+  for since.
+* POLICY needs a policy source; this build has none, so it is refused with a reason.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from dataclasses import dataclass
+
+log = logging.getLogger(__name__)
+
+TRANSITIONS: dict[str, frozenset[str]] = {
+    "DISABLED": frozenset({"HOLD", "ESTOP"}),
+    "HOLD": frozenset({"TELEOP", "ESTOP", "HOLD"}),
+    "TELEOP": frozenset({"HOLD", "ESTOP", "TELEOP"}),
+    "POLICY": frozenset({"HOLD", "ESTOP", "TELEOP"}),
+    "ESTOP": frozenset({"ESTOP"}),
+}
+
+
+@dataclass(frozen=True)
+class Decision:
+    ok: bool
+    mode: str
+    detail: str
+    changed: bool
+
+
+class ModeMachine:
+    """Thread-safe: requests arrive from Zenoh threads, safety events from the control loop."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self.mode = "DISABLED"
+        self.hold_reason = "startup"
+        self.resume_teleop = False  # set when the watchdog (not the operator) took TELEOP away
+        self.transitions = 0
+
+    def _go(self, mode: str, reason: str) -> bool:
+        if mode == self.mode and reason == self.hold_reason:
+            return False
+        log.info("mode %s -> %s (%s)", self.mode, mode, reason)
+        self.mode = mode
+        self.hold_reason = reason if mode == "HOLD" or mode == "ESTOP" else ""
+        self.transitions += 1
+        return True
+
+    def enable(self) -> Decision:
+        with self._lock:
+            if self.mode != "DISABLED":
+                return Decision(True, self.mode, "already enabled", False)
+            changed = self._go("HOLD", "startup")
+            return Decision(True, self.mode, "enabled", changed)
+
+    def request(self, mode: str, reason: str = "request") -> Decision:
+        """Validate and apply a requested mode (or RESET); QUERY only reports."""
+        with self._lock:
+            if mode == "QUERY":
+                return Decision(True, self.mode, self.hold_reason, False)
+            if mode == "ESTOP":
+                return Decision(True, "ESTOP", reason, self._go("ESTOP", reason or "request"))
+            if mode == "RESET":
+                if self.mode != "ESTOP":
+                    return Decision(True, self.mode, "not in ESTOP; nothing to reset", False)
+                self.resume_teleop = False
+                return Decision(True, "HOLD", "reset from ESTOP", self._go("HOLD", "reset"))
+            if mode == "POLICY":
+                return Decision(False, self.mode, "POLICY needs a policy service, which this build does not have", False)
+            if mode not in TRANSITIONS[self.mode]:
+                hint = " (send RESET first)" if self.mode == "ESTOP" else ""
+                return Decision(False, self.mode, f"cannot go from {self.mode} to {mode}{hint}", False)
+            if mode == "HOLD":
+                self.resume_teleop = False
+                return Decision(True, "HOLD", "holding", self._go("HOLD", reason or "request"))
+            self.resume_teleop = False
+            return Decision(True, mode, "", self._go(mode, reason))
+
+    def watchdog_trip(self) -> bool:
+        """Commands went stale: TELEOP/POLICY -> HOLD, remembering to resume."""
+        with self._lock:
+            if self.mode not in ("TELEOP", "POLICY"):
+                return False
+            self.resume_teleop = self.mode == "TELEOP"
+            return self._go("HOLD", "watchdog")
+
+    def fresh_command(self, teleop_requested: bool) -> bool:
+        """Fresh commands after a watchdog hold resume TELEOP if the operator still asks for it."""
+        with self._lock:
+            if self.mode == "HOLD" and self.hold_reason == "watchdog" and self.resume_teleop and teleop_requested:
+                self.resume_teleop = False
+                return self._go("TELEOP", "fresh commands")
+            return False
+
+    def fault(self, reason: str) -> bool:
+        with self._lock:
+            if self.mode in ("ESTOP", "DISABLED"):
+                return False
+            self.resume_teleop = False
+            return self._go("HOLD", f"fault: {reason}")
+
+    def snapshot(self) -> tuple[str, str]:
+        with self._lock:
+            return self.mode, self.hold_reason

@@ -1,0 +1,173 @@
+"""Clamps, rate limits and the start-up ramp between a received command and the backend.
+
+Pure logic with explicit time, so tests drive it directly. Nothing is clamped
+silently: every clamp is counted by reason and the joints clamped by the
+latest command are reported in the robot state.
+
+* Joint positions are clamped to the description's limits minus a margin.
+* Joint targets move no faster than the joint velocity limits (a jump guard:
+  a glitching leader cannot fling the follower).
+* On engaging TELEOP the follower ramps from its measured pose to the
+  leader's at ``start_ramp_speed_radps``; it refuses to engage at all when
+  the two differ by more than ``start_max_deviation_rad`` (as GELLO does).
+* The base twist is clamped to speed limits and slewed to acceleration limits.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from tripilot.shared.config import setting
+from tripilot.shared.errors import SafetyError
+from tripilot.shared.messages import Twist2D
+
+from .backend import RobotSpec
+
+
+@dataclass(frozen=True)
+class SafetyConfig:
+    """Limits the robot service enforces on every command."""
+
+    joint_margin_rad: float = setting(0.01, "Keep joint targets this far inside the joint limits", min=0.0, unit="rad")
+    joint_velocity_scale: float = setting(
+        1.0, "Fraction of each joint's velocity limit a target may move at", min=0.05, max=1.0)
+    base_v_max_mps: float = setting(1.0, "Base translational speed limit per axis (<= the base's own)", min=0.0,
+                                    unit="m/s")
+    base_w_max_radps: float = setting(1.5708, "Base yaw-rate limit (<= the base's own)", min=0.0, unit="rad/s")
+    base_a_max_mps2: float = setting(1.5, "Base translational acceleration limit", min=0.05, unit="m/s^2")
+    base_alpha_max_radps2: float = setting(4.0, "Base yaw acceleration limit", min=0.05, unit="rad/s^2")
+    start_max_deviation_rad: float = setting(
+        0.8, "Refuse to engage when leader and follower differ by more than this on any joint", min=0.01, unit="rad")
+    start_ramp_speed_radps: float = setting(0.6, "Joint speed of the start-up ramp to the leader's pose", min=0.05,
+                                            unit="rad/s")
+    start_converged_rad: float = setting(0.02, "The ramp ends when every joint is this close to its target", min=0.001,
+                                         unit="rad")
+
+
+@dataclass
+class ClampTally:
+    joint_position: int = 0
+    joint_velocity: int = 0
+    gripper: int = 0
+    base_velocity: int = 0
+    base_acceleration: int = 0
+    start_ramp: int = 0
+
+
+@dataclass
+class CommandFilter:
+    """State between commands: the last safe targets and whether a start ramp is running."""
+
+    spec: RobotSpec
+    cfg: SafetyConfig
+    tally: ClampTally = field(default_factory=ClampTally)
+    q_prev: np.ndarray | None = None
+    t_prev_s: float | None = None
+    ramping: bool = False
+    base_prev: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    t_base_prev_s: float | None = None
+    clamped_now: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        m = self.cfg.joint_margin_rad
+        self._q_lo = self.spec.arm_q_min_rad + m
+        self._q_hi = self.spec.arm_q_max_rad - m
+        self._dq_max = self.spec.arm_dq_max_radps * self.cfg.joint_velocity_scale
+        self._names = np.array(self.spec.arm_joint_names)
+        s = self.spec
+        self._v_max = np.array([
+            min(self.cfg.base_v_max_mps, s.base_v_max_mps),
+            min(self.cfg.base_v_max_mps, s.base_v_max_mps),
+            min(self.cfg.base_w_max_radps, s.base_w_max_radps),
+        ])
+        self._a_max = np.array([
+            min(self.cfg.base_a_max_mps2, s.base_a_max_mps2),
+            min(self.cfg.base_a_max_mps2, s.base_a_max_mps2),
+            min(self.cfg.base_alpha_max_radps2, s.base_alpha_max_radps2),
+        ])
+
+    # -- arms --------------------------------------------------------------------
+
+    def hold(self, q_meas: np.ndarray, now_s: float) -> np.ndarray:
+        """Hold the measured pose: it becomes the reference for the next command."""
+        self.q_prev = np.clip(np.asarray(q_meas, dtype=np.float64), self._q_lo, self._q_hi)
+        self.t_prev_s = now_s
+        self.ramping = False
+        return self.q_prev.copy()
+
+    def check_engage(self, q_cmd: np.ndarray, q_meas: np.ndarray) -> None:
+        """Raise SafetyError naming the worst joint if leader and follower are too far apart."""
+        dev = np.abs(np.asarray(q_cmd) - np.asarray(q_meas))
+        worst = int(np.argmax(dev))
+        if dev[worst] > self.cfg.start_max_deviation_rad:
+            raise SafetyError(
+                f"leader and follower differ by {dev[worst]:.2f} rad on {self._names[worst]} "
+                f"(limit {self.cfg.start_max_deviation_rad:.2f} rad): move the leader arm close to the follower's pose "
+                "and engage again"
+            )
+
+    def begin_ramp(self, q_meas: np.ndarray, now_s: float) -> None:
+        self.hold(q_meas, now_s)
+        self.ramping = True
+
+    def arm(self, q_cmd: np.ndarray, now_s: float) -> np.ndarray:
+        """Clamp one arm command (12 joints) against limits, velocity and the start ramp."""
+        q = np.asarray(q_cmd, dtype=np.float64)
+        clamped = np.zeros(q.shape, dtype=bool)
+        q_lim = np.clip(q, self._q_lo, self._q_hi)
+        pos_clamped = q_lim != q
+        if pos_clamped.any():
+            self.tally.joint_position += 1
+            clamped |= pos_clamped
+        if self.q_prev is None or self.t_prev_s is None:
+            self.q_prev, self.t_prev_s = q_lim.copy(), now_s
+            self.clamped_now = tuple(self._names[clamped])
+            return q_lim
+        dt = float(np.clip(now_s - self.t_prev_s, 1e-3, 0.05))
+        if self.ramping:
+            step = np.full(q.shape, self.cfg.start_ramp_speed_radps * dt)
+        else:
+            step = self._dq_max * dt
+        delta = np.clip(q_lim - self.q_prev, -step, step)
+        out = self.q_prev + delta
+        vel_clamped = np.abs(out - q_lim) > 1e-12
+        if self.ramping:
+            if vel_clamped.any():
+                self.tally.start_ramp += 1
+            if np.max(np.abs(out - q_lim)) <= self.cfg.start_converged_rad:
+                self.ramping = False
+        elif vel_clamped.any():
+            self.tally.joint_velocity += 1
+            clamped |= vel_clamped
+        self.q_prev, self.t_prev_s = out, now_s
+        self.clamped_now = tuple(self._names[clamped])
+        return out
+
+    def gripper(self, g_cmd: np.ndarray) -> np.ndarray:
+        g = np.asarray(g_cmd, dtype=np.float64)
+        out = np.clip(g, self.spec.gripper_min_m, self.spec.gripper_max_m)
+        if (out != g).any():
+            self.tally.gripper += 1
+        return out
+
+    # -- base --------------------------------------------------------------------
+
+    def base(self, target: Twist2D | None, now_s: float) -> Twist2D:
+        """Slew the applied twist toward ``target`` (None = stop at once, no slew)."""
+        if target is None:
+            self.base_prev = np.zeros(3)
+            self.t_base_prev_s = now_s
+            return Twist2D()
+        v = target.as_array()
+        v_lim = np.clip(v, -self._v_max, self._v_max)
+        if (v_lim != v).any():
+            self.tally.base_velocity += 1
+        dt = 0.0 if self.t_base_prev_s is None else float(np.clip(now_s - self.t_base_prev_s, 0.0, 0.05))
+        step = self._a_max * dt
+        out = self.base_prev + np.clip(v_lim - self.base_prev, -step, step)
+        if np.abs(out - v_lim).max() > 1e-9 and np.abs(v_lim - self.base_prev).max() > step.max() + 1e-9:
+            self.tally.base_acceleration += 1
+        self.base_prev, self.t_base_prev_s = out, now_s
+        return Twist2D.from_array(out)

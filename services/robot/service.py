@@ -1,0 +1,478 @@
+"""The robot service: followers, base, lidar and cameras, behind one backend seam.
+
+Data flow (see the README's architecture section)::
+
+    station/command --(callback: validate, clamp, apply)--> backend.write_arms / write_base
+    control loop (500 Hz): backend.step -> watchdog -> base slew -> robot/state (100-200 Hz)
+    lidar revolution -> robot/lidar/scan + clearance profile -> robot/lidar/clearance (10 Hz)
+    camera thread: colour JPEG + depth zlib -> robot/camera/<name>/<stream> (30 Hz)
+
+Commands are applied in the Zenoh callback the moment they arrive, so the
+command path adds microseconds to the network's latency, not a loop period.
+The watchdog runs in the control loop on this host's monotonic clock: when
+the newest command is older than ``watchdog.deadline_ms`` the base twist goes
+to zero and the arms hold their current pose, and the state says so.
+"""
+
+from __future__ import annotations
+
+import io
+import logging
+import threading
+import time
+import zlib
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import numpy as np
+
+from tripilot.shared import keys
+from tripilot.shared import messages as m
+from tripilot.shared.config import section, setting
+from tripilot.shared.errors import DeviceError, SafetyError
+from tripilot.shared.feedback.clearance import ClearanceConfig, clearance_profile
+from tripilot.shared.loop import RateLoop
+from tripilot.shared.runtime import ServiceBase
+from tripilot.shared.transport import Node, Received
+
+from .backend import ArmTargets, CameraSource, LidarSource, RobotBackend
+from .modes import ModeMachine
+from .mujoco_backend import MujocoBackendConfig
+from .safety import CommandFilter, SafetyConfig
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class WatchdogConfig:
+    deadline_ms: float = setting(100.0, "Hold when the newest station command is older than this", min=5.0,
+                                 max=2000.0, unit="ms")
+
+
+@dataclass(frozen=True)
+class RatesConfig:
+    control_hz: float = setting(500.0, "Control loop: backend step, watchdog, base slew", min=50.0, max=2000.0,
+                                unit="Hz")
+    state_hz: float = setting(100.0, "Robot state publish rate", min=1.0, max=200.0, unit="Hz")
+    camera_hz: float = setting(30.0, "Camera publish rate (the backend captures at its own rate)", min=0.5, max=60.0,
+                               unit="Hz")
+    jpeg_quality: int = setting(80, "JPEG quality of colour frames", min=10, max=95)
+
+
+@dataclass(frozen=True)
+class FollowerGains:
+    """PiPER MIT wire values for the followers (tab:app_control)."""
+
+    kp: float = setting(7.0, "Follower MIT Kp (wire value; the backend maps it to joint stiffness)", min=0.0,
+                        max=500.0)
+    kd: float = setting(0.8, "Follower MIT Kd (wire value)", min=0.0, max=5.0)
+    velocity_feedforward: bool = setting(
+        False, "Send the leader's joint velocity as dq* (the paper: no feed-forward)")
+
+
+@dataclass(frozen=True)
+class CarryConfig:
+    box: tuple[float, float, float, float] | None = setting(
+        None, "Carried-object box [x_min, x_max, y_min, y_max] in the base frame, for the clearance profile",
+        unit="m")
+
+
+@dataclass(frozen=True)
+class RobotServiceConfig(ServiceBase):
+    backend: Literal["mujoco", "sim-can", "hardware"] = setting(
+        "mujoco", "What moves: the MuJoCo simulation, the real drivers over simulated buses, or the real rig")
+    rig_file: str = setting("", "Rig config (TOML) for backend hardware or sim-can; empty = built-in example rig")
+    mujoco: MujocoBackendConfig = section(MujocoBackendConfig, "MuJoCo backend")
+    watchdog: WatchdogConfig = section(WatchdogConfig, "Command watchdog")
+    rates: RatesConfig = section(RatesConfig, "Loop and stream rates")
+    gains: FollowerGains = section(FollowerGains, "Follower gains")
+    safety: SafetyConfig = section(SafetyConfig, "Clamps, rate limits and the start-up ramp")
+    clearance: ClearanceConfig = section(ClearanceConfig, "Lidar clearance profile")
+    carry: CarryConfig = section(CarryConfig, "Carried-object box")
+    start_mode: Literal["HOLD", "TELEOP"] = setting(
+        "HOLD", "Mode after start-up; TELEOP only engages once fresh commands arrive within the deviation limit")
+
+
+def add_arguments(p: Any) -> None:
+    p.add_argument("--hardware", choices=("mujoco", "sim-can", "hardware"),
+                   help="backend: mujoco (default), sim-can (real drivers, simulated firmware), hardware (the rig)")
+    p.add_argument("--scene", help="MuJoCo scene (room, corridor, empty)")
+
+
+def overrides_from_args(args: Any) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    if getattr(args, "hardware", None):
+        out["backend"] = args.hardware
+    if getattr(args, "scene", None):
+        out["mujoco.scene"] = args.scene
+    return out
+
+
+# --------------------------------------------------------------------------- backends
+
+
+def _mujoco_backend(cfg: RobotServiceConfig) -> RobotBackend:
+    from .mujoco_backend import MujocoBackend
+
+    return MujocoBackend(cfg.mujoco)
+
+
+def _rig_backend(cfg: RobotServiceConfig, simulated: bool) -> RobotBackend:
+    from tripilot.shared.config import load
+    from tripilot.shared.hardware.rig import RigConfig
+
+    from .hardware_backend import build_hardware_backend
+
+    rig = load(RigConfig, cfg.rig_file or None, label=cfg.rig_file or "built-in example rig")
+    return build_hardware_backend(rig.robot, simulated=simulated)
+
+
+BACKENDS: dict[str, Any] = {
+    "mujoco": _mujoco_backend,
+    "sim-can": lambda cfg: _rig_backend(cfg, simulated=True),
+    "hardware": lambda cfg: _rig_backend(cfg, simulated=False),
+}
+
+
+# --------------------------------------------------------------------------- service
+
+
+class RobotService:
+    """Owns the safety logic; the backend only executes already-safe targets."""
+
+    def __init__(self, cfg: RobotServiceConfig, backend: RobotBackend, node: Node) -> None:
+        self.cfg = cfg
+        self.backend = backend
+        self.node = node
+        self.spec = backend.spec
+        self.modes = ModeMachine()
+        self.filter = CommandFilter(self.spec, cfg.safety)
+        self._lock = threading.RLock()
+        n = len(self.spec.arm_joint_names)
+        self._kp = np.full(n, cfg.gains.kp)
+        self._kd = np.full(n, cfg.gains.kd)
+        self._zeros = np.zeros(n)
+        self._q_target = np.zeros(n)
+        self._g_target = np.full(len(self.spec.gripper_names), self.spec.gripper_max_m)
+        self._base_target: m.Twist2D | None = None
+        self._base_applied = m.Twist2D()
+        self._last_cmd_t_ns: int | None = None
+        self._last_cmd_seq = 0
+        self._mode_t_s = time.monotonic()
+        self.watchdog_events = 0
+        self.watchdog_tripped = False
+        self.commands_received = 0
+        self.commands_applied = 0
+        self.distance_m = 0.0
+        self._last_pose: m.Pose2D | None = None
+        self._carry: m.Box2D | None = m.Box2D(*cfg.carry.box) if cfg.carry.box else None  # type: ignore[misc]
+        self._last_faults: tuple[str, ...] = ()
+        self._state_pub = node.publisher(keys.ROBOT_STATE)
+        self._scan_pub = node.publisher(keys.LIDAR_SCAN)
+        self._clear_pub = node.publisher(keys.CLEARANCE)
+        self._cam_pubs: dict[tuple[str, str], Any] = {}
+        self._scan_count = 0
+        self._cmd_latency = node.latency("command_apply_ms")
+        self._commands = node.latest(keys.COMMAND, m.WholeBodyCommand, on_message=self._on_command)
+        node.latest(keys.ESTOP, m.EStop, on_message=self._on_estop)
+        node.queryable(keys.MODE.key(node.robot_id), m.ModeRequest, self._on_mode_request)
+        node.queryable(keys.CARRY.key(node.robot_id), m.CarryRequest, self._on_carry_request)
+        self._mode_stamp = node.header_stamper(m.ModeReply)
+        self._carry_stamp = node.header_stamper(m.CarryRequest)
+
+    # -- commands ------------------------------------------------------------------
+
+    def _on_command(self, rec: Received[m.WholeBodyCommand]) -> None:
+        cmd = rec.msg
+        if cmd.arm_joint_names != self.spec.arm_joint_names or cmd.gripper_names != self.spec.gripper_names:
+            from tripilot.shared.errors import MessageError
+
+            self.node.bad_message(self._commands.key, MessageError(
+                "invalid", f"joint names {cmd.arm_joint_names} do not match this robot's {self.spec.arm_joint_names}"))
+            return
+        now_s = rec.t_recv_ns * 1e-9
+        with self._lock:
+            self.commands_received += 1
+            self._last_cmd_t_ns = rec.t_recv_ns
+            self._last_cmd_seq = cmd.header.seq
+            if self.modes.fresh_command(cmd.teleop) and not self._engage(cmd, now_s):
+                return
+            mode, _ = self.modes.snapshot()
+            if mode != "TELEOP":
+                return
+            if not cmd.teleop:
+                self._hold("operator released")
+                return
+            self._apply(cmd, now_s)
+        self._cmd_latency.add((time.monotonic_ns() - cmd.header.t_mono_ns) * 1e-6)
+
+    def _apply(self, cmd: m.WholeBodyCommand, now_s: float) -> None:
+        q = self.filter.arm(cmd.arm_q_rad, now_s)
+        g = self.filter.gripper(cmd.gripper_m)
+        dq = cmd.arm_dq_radps if self.cfg.gains.velocity_feedforward and not self.filter.ramping else self._zeros
+        self._q_target, self._g_target = q, g
+        self.backend.write_arms(ArmTargets(q_rad=q, dq_radps=np.asarray(dq), kp=self._kp, kd=self._kd,
+                                           tau_ff_nm=self._zeros, gripper_m=g))
+        self._base_target = cmd.base_twist
+        self._base_applied = self.filter.base(cmd.base_twist, now_s)
+        self.backend.write_base(self._base_applied)
+        self.commands_applied += 1
+
+    def _engage(self, cmd: m.WholeBodyCommand, now_s: float) -> bool:
+        """Entering TELEOP: check the deviation, then ramp from the measured pose."""
+        sample = self.backend.read()
+        try:
+            self.filter.check_engage(cmd.arm_q_rad, sample.arm_q_rad)
+        except SafetyError as exc:
+            log.warning("refusing to resume: %s", exc)
+            self.modes.request("HOLD", "start deviation")
+            return False
+        self.filter.begin_ramp(sample.arm_q_rad, now_s)
+        self._mode_t_s = now_s
+        self.watchdog_tripped = False
+        return True
+
+    def _hold(self, reason: str) -> None:
+        """Base to zero at once, arms hold the measured pose."""
+        sample = self.backend.read()
+        now = time.monotonic()
+        q = self.filter.hold(sample.arm_q_rad, now)
+        self._q_target = q
+        self.filter.base(None, now)
+        self._base_target = None
+        self._base_applied = m.Twist2D()
+        self.backend.safe_stop()
+        self.backend.write_arms(ArmTargets(q_rad=q, dq_radps=self._zeros, kp=self._kp, kd=self._kd,
+                                           tau_ff_nm=self._zeros, gripper_m=self._g_target))
+        self.backend.write_base(m.Twist2D())
+        mode, _ = self.modes.snapshot()
+        if mode == "TELEOP":
+            self.modes.request("HOLD", reason)
+
+    def _on_estop(self, rec: Received[m.EStop]) -> None:
+        self.estop(rec.msg.reason or "e-stop message")
+
+    def estop(self, reason: str) -> None:
+        with self._lock:
+            self.modes.request("ESTOP", reason)
+            self._hold(reason)
+
+    def _on_mode_request(self, req: m.ModeRequest) -> m.ModeReply:
+        with self._lock:
+            if req.mode == "ESTOP":
+                self.estop(req.reason or "mode request")
+                mode, _ = self.modes.snapshot()
+                return m.ModeReply(header=self._mode_stamp(), ok=True, mode=mode, detail="e-stop latched")  # type: ignore[arg-type]
+            before, _ = self.modes.snapshot()
+            if req.mode == "TELEOP" and before != "TELEOP":
+                latest = self._commands.fresh(self.cfg.watchdog.deadline_ms * 1e-3)
+                if latest is not None:
+                    try:
+                        self.filter.check_engage(latest.msg.arm_q_rad, self.backend.read().arm_q_rad)
+                    except SafetyError as exc:
+                        return m.ModeReply(header=self._mode_stamp(), ok=False, mode=before, detail=str(exc))  # type: ignore[arg-type]
+            decision = self.modes.request(req.mode, req.reason or "request")
+            if decision.changed:
+                if decision.mode == "TELEOP":
+                    self.filter.begin_ramp(self.backend.read().arm_q_rad, time.monotonic())
+                    self._mode_t_s = time.monotonic()
+                    self.watchdog_tripped = False
+                elif decision.mode in ("HOLD", "ESTOP"):
+                    self._hold(req.reason or "request")
+            return m.ModeReply(header=self._mode_stamp(), ok=decision.ok, mode=decision.mode,  # type: ignore[arg-type]
+                               detail=decision.detail)
+
+    def _on_carry_request(self, req: m.CarryRequest) -> m.CarryRequest:
+        with self._lock:
+            self._carry = req.box
+        log.info("carried-object box set to %s", req.box)
+        return m.CarryRequest(header=self._carry_stamp(), box=self._carry)
+
+    # -- control loop ------------------------------------------------------------
+
+    def control_tick(self, now_s: float) -> None:
+        self.backend.step(now_s)
+        now_ns = int(now_s * 1e9)
+        with self._lock:
+            mode, _ = self.modes.snapshot()
+            if mode == "TELEOP":
+                ref_ns = self._last_cmd_t_ns if self._last_cmd_t_ns is not None else int(self._mode_t_s * 1e9)
+                ref_ns = max(ref_ns, int(self._mode_t_s * 1e9))
+                if (now_ns - ref_ns) * 1e-6 > self.cfg.watchdog.deadline_ms:
+                    if self.modes.watchdog_trip():
+                        self.watchdog_events += 1
+                        self.watchdog_tripped = True
+                        age = (now_ns - ref_ns) * 1e-6
+                        log.warning("watchdog: newest command is %.0f ms old (> %.0f ms): base stopped, arms holding",
+                                    age, self.cfg.watchdog.deadline_ms)
+                        self._hold("watchdog")
+                elif self._base_target is not None:
+                    self._base_applied = self.filter.base(self._base_target, now_s)
+                    self.backend.write_base(self._base_applied)
+                    self.watchdog_tripped = False
+
+    def state_tick(self, now_s: float) -> None:
+        sample = self.backend.read()
+        if self._last_pose is not None:
+            self.distance_m += float(np.hypot(sample.base_pose.x_m - self._last_pose.x_m,
+                                              sample.base_pose.y_m - self._last_pose.y_m))
+        self._last_pose = sample.base_pose
+        if sample.faults != self._last_faults:
+            log.warning("backend faults: %s", ", ".join(sample.faults) or "cleared")
+            self._last_faults = sample.faults
+            if sample.faults:
+                with self._lock:
+                    if self.modes.fault(", ".join(sample.faults)):
+                        self._hold("fault")
+        with self._lock:
+            mode, reason = self.modes.snapshot()
+            age_ms = -1.0 if self._last_cmd_t_ns is None else (time.monotonic_ns() - self._last_cmd_t_ns) * 1e-6
+            t = self.filter.tally
+            state = m.RobotState(
+                header=self._state_pub.header(),
+                backend=self.backend.name,
+                mode=mode,  # type: ignore[arg-type]
+                hold_reason=reason,
+                watchdog_tripped=self.watchdog_tripped,
+                watchdog_events=self.watchdog_events,
+                command_age_ms=age_ms,
+                last_command_seq=self._last_cmd_seq,
+                arm_joint_names=self.spec.arm_joint_names,
+                arm_q_rad=sample.arm_q_rad,
+                arm_dq_radps=sample.arm_dq_radps,
+                arm_tau_nm=sample.arm_tau_nm,
+                arm_q_target_rad=np.asarray(self._q_target, dtype=np.float64),
+                gripper_names=self.spec.gripper_names,
+                gripper_m=sample.gripper_m,
+                gripper_effort_nm=sample.gripper_effort_nm,
+                base_pose=sample.base_pose,
+                base_twist=sample.base_twist,
+                base_twist_applied=self._base_applied,
+                clamps=m.ClampCounters(
+                    joint_position=t.joint_position, joint_velocity=t.joint_velocity, gripper=t.gripper,
+                    base_velocity=t.base_velocity, base_acceleration=t.base_acceleration, start_ramp=t.start_ramp),
+                clamped_now=self.filter.clamped_now,
+                faults=sample.faults,
+                bad_messages=self.node.bad_total,
+            )
+        self._state_pub.put(state)
+        c = self.node.counters
+        c["commands_received"] = self.commands_received
+        c["commands_applied"] = self.commands_applied
+        c["watchdog_events"] = self.watchdog_events
+        c["distance_driven_m"] = self.distance_m
+        c["contacts_now"] = sample.contacts
+        c["collision_events"] = float(getattr(self.backend, "collision_events", 0))
+
+    def lidar_tick(self) -> None:
+        if not isinstance(self.backend, LidarSource):
+            return
+        rev = self.backend.poll_scan()
+        if rev is None:
+            return
+        info = self.backend.lidar_info
+        scan_header = self._scan_pub.header()
+        self._scan_pub.put(m.LidarScan(
+            header=scan_header, angles_rad=rev.angles_rad.astype(np.float32), ranges_m=rev.ranges_m.astype(np.float32),
+            quality=rev.quality.astype(np.uint8), mount=info.mount, range_min_m=info.range_min_m,
+            range_max_m=info.range_max_m))
+        with self._lock:
+            carry = self._carry
+        prof = clearance_profile(rev.angles_rad, rev.ranges_m, info.mount, self.spec.footprint, carry, self.cfg.clearance)
+        self._clear_pub.put(m.ClearanceProfile(
+            header=self._clear_pub.header(), scan_seq=scan_header.seq, scan_t_mono_ns=rev.t_mono_ns,
+            clearance_m=np.asarray(prof, dtype=np.float32), max_range_m=self.cfg.clearance.max_range_m,
+            footprint=self.spec.footprint, carried_box=carry))
+        self._scan_count += 1
+
+    def camera_tick(self, now_s: float) -> None:
+        if not isinstance(self.backend, CameraSource):
+            return
+        for img in self.backend.poll_images():
+            key = (img.camera, img.stream)
+            pub = self._cam_pubs.get(key)
+            if pub is None:
+                pub = self._cam_pubs[key] = self.node.publisher(keys.CAMERA, camera=img.camera, stream=img.stream)
+            pub.put(encode_image(pub.header(), img, self.cfg.rates.jpeg_quality))
+
+
+def encode_image(header: m.Header, img: Any, jpeg_quality: int) -> m.CameraFrame:
+    """Colour to JPEG, depth to zlib-compressed uint16 millimetres (lossless)."""
+    from PIL import Image
+
+    if img.stream == "color":
+        buf = io.BytesIO()
+        Image.fromarray(np.ascontiguousarray(img.pixels, dtype=np.uint8)).save(buf, format="JPEG", quality=jpeg_quality)
+        data, encoding = buf.getvalue(), "jpeg"
+    else:
+        data = zlib.compress(np.ascontiguousarray(img.pixels, dtype="<u2").tobytes(), 1)
+        encoding = "zlib-u16-mm"
+    h, w = img.pixels.shape[:2]
+    return m.CameraFrame(
+        header=header, camera=img.camera, stream=img.stream, encoding=encoding, width=w, height=h,  # type: ignore[arg-type]
+        fx_px=img.fx_px, fy_px=img.fy_px, cx_px=img.cx_px, cy_px=img.cy_px,
+        T_base_camera=np.asarray(img.T_base_camera, dtype=np.float64), data=data)
+
+
+def decode_image(frame: m.CameraFrame) -> np.ndarray:
+    """The inverse of :func:`encode_image`: (H, W, 3) uint8 or (H, W) uint16 mm."""
+    from PIL import Image
+
+    if frame.encoding == "jpeg":
+        return np.asarray(Image.open(io.BytesIO(frame.data)).convert("RGB"))
+    raw = zlib.decompress(frame.data)
+    return np.frombuffer(raw, dtype="<u2").reshape(frame.height, frame.width)
+
+
+def run(cfg: RobotServiceConfig, stop: threading.Event) -> int:
+    backend = BACKENDS[cfg.backend](cfg)
+    log.info("robot: connecting backend %s", cfg.backend)
+    backend.connect()
+    node: Node | None = None
+    try:
+        node = Node("robot", cfg.robot_id, cfg.zenoh, stop=stop)
+        svc = RobotService(cfg, backend, node)
+        svc.modes.enable()
+        svc._hold("startup")
+        if cfg.start_mode == "TELEOP":
+            svc.modes.request("TELEOP", "start_mode")
+            svc.filter.begin_ramp(backend.read().arm_q_rad, time.monotonic())
+        control = RateLoop("robot.control", cfg.rates.control_hz)
+        state_every = max(1, round(cfg.rates.control_hz / cfg.rates.state_hz))
+        node.loops.append(control)
+        counter = [0]
+
+        def body(now: float) -> None:
+            svc.control_tick(now)
+            counter[0] += 1
+            if counter[0] % state_every == 0:
+                svc.state_tick(now)
+            if counter[0] % 10 == 5:
+                svc.lidar_tick()
+
+        cam_thread = None
+        if isinstance(backend, CameraSource) and backend.camera_names:
+            cam_loop = RateLoop("robot.cameras", cfg.rates.camera_hz, warn_overruns=False)
+            node.loops.append(cam_loop)
+            cam_thread = threading.Thread(target=cam_loop.run, args=(svc.camera_tick, stop), name="cameras",
+                                          daemon=True)
+            cam_thread.start()
+        log.info("robot: running (%s backend, control %.0f Hz, state %.0f Hz, watchdog %.0f ms)", backend.name,
+                 cfg.rates.control_hz, cfg.rates.state_hz, cfg.watchdog.deadline_ms)
+        try:
+            control.run(body, stop)
+        except DeviceError as exc:
+            log.error("robot: device fault, stopping safely: %s", exc)
+            return 3
+        finally:
+            stop.set()
+            if cam_thread is not None:
+                cam_thread.join(timeout=2.0)
+            backend.safe_stop()
+            log.info("robot: %d commands received, %d applied, %.2f m driven, %d watchdog events",
+                     svc.commands_received, svc.commands_applied, svc.distance_m, svc.watchdog_events)
+    finally:
+        backend.close()
+        if node is not None:
+            node.close()
+    return 0

@@ -1,0 +1,269 @@
+"""Operator models that move the simulated station devices: a task script, or the dashboard.
+
+A *script* is a list of timed steps (drive, turn, reach, grip). The scripted
+operator turns each step into what a person would do with the devices: the
+foot pushes the pedal toward the displacement that maps to the wanted base
+twist (compensating for the pedal's neutral centring spring, as a person
+learns to), and the hands pull the leader arms toward the step's pose along
+a minimum-jerk path.
+
+The operator also *feels* the pedal: when the pedal pushes back harder than
+its neutral spring would (a rendered obstacle cue), the operator yields after
+a reaction time and stops pushing that axis until the next step. The script
+is the same with feedback on or off; only what the operator feels differs.
+
+Scripts come from the registry :data:`SCRIPTS` or from a TOML file::
+
+    [[step]]
+    label = "drive to the table"
+    duration_s = 4.0
+    twist = [0.3, 0.0, 0.0]          # v_x m/s, v_y m/s, omega rad/s
+    arms = "ready"                   # a named pose, or 12 joint angles in rad
+    gripper = [0.07, 0.07]           # stroke in m
+"""
+
+from __future__ import annotations
+
+import logging
+import tomllib
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from tripilot.shared.config import setting
+from tripilot.shared.errors import ConfigError
+from tripilot.shared.feedback.pedal import PedalCueConfig, twist_to_pedal
+from tripilot.shared.messages import Twist2D
+
+log = logging.getLogger(__name__)
+
+# Named leader poses (left joints 1-6, right joints 1-6), checked against FK in tests/test_station.py.
+_HOME = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+POSES: dict[str, tuple[float, ...]] = {
+    "home": _HOME + _HOME,
+    "ready": (0.0, 1.0, -1.0, 0.0, 0.6, 0.0) * 2,
+    "reach": (0.15, 1.6, -1.0, 0.0, 0.0, 0.0, -0.15, 1.6, -1.0, 0.0, 0.0, 0.0),
+    "reach_low": (0.0, 1.9, -0.8, 0.0, -0.3, 0.0) * 2,
+    "wide": (0.6, 1.2, -0.9, 0.0, 0.4, 0.0, -0.6, 1.2, -0.9, 0.0, 0.4, 0.0),
+}
+
+
+@dataclass(frozen=True)
+class Step:
+    label: str
+    duration_s: float
+    twist: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    arms: tuple[float, ...] | None = None
+    gripper: tuple[float, float] | None = None
+
+
+@dataclass(frozen=True)
+class Script:
+    name: str
+    steps: tuple[Step, ...]
+
+    @property
+    def duration_s(self) -> float:
+        return sum(s.duration_s for s in self.steps)
+
+
+def _pose(value: Any, where: str) -> tuple[float, ...]:
+    if isinstance(value, str):
+        if value not in POSES:
+            raise ConfigError(f"{where}: unknown pose {value!r}; known poses: {', '.join(POSES)}")
+        return POSES[value]
+    vals = tuple(float(v) for v in value)
+    if len(vals) != 12:
+        raise ConfigError(f"{where}: a pose needs 12 joint angles (left 1-6, right 1-6), got {len(vals)}")
+    return vals
+
+
+def parse_script(name: str, raw: dict[str, Any]) -> Script:
+    steps_raw = raw.get("step")
+    if not isinstance(steps_raw, list) or not steps_raw:
+        raise ConfigError(f"script {name}: needs at least one [[step]] table")
+    steps = []
+    allowed = {"label", "duration_s", "twist", "arms", "gripper"}
+    for i, s in enumerate(steps_raw):
+        where = f"script {name} step {i + 1}"
+        unknown = set(s) - allowed
+        if unknown:
+            raise ConfigError(f"{where}: unknown field(s) {', '.join(sorted(unknown))}; allowed: {', '.join(sorted(allowed))}")
+        try:
+            duration = float(s["duration_s"])
+        except (KeyError, TypeError, ValueError):
+            raise ConfigError(f"{where}: duration_s (seconds, > 0) is required") from None
+        if duration <= 0:
+            raise ConfigError(f"{where}: duration_s must be > 0, got {duration}")
+        twist = tuple(float(v) for v in s.get("twist", (0.0, 0.0, 0.0)))
+        if len(twist) != 3:
+            raise ConfigError(f"{where}: twist needs 3 values [v_x, v_y, omega]")
+        gripper = s.get("gripper")
+        if gripper is not None:
+            gripper = tuple(float(v) for v in gripper)
+            if len(gripper) != 2:
+                raise ConfigError(f"{where}: gripper needs 2 values [left, right] in m")
+        steps.append(Step(label=str(s.get("label", f"step {i + 1}")), duration_s=duration,
+                          twist=twist, arms=_pose(s["arms"], where) if "arms" in s else None,
+                          gripper=gripper))  # type: ignore[arg-type]
+    return Script(name, tuple(steps))
+
+
+def _script(name: str, *steps: Step) -> Script:
+    return Script(name, steps)
+
+
+S = Step
+SCRIPTS: dict[str, Script] = {
+    # The demo: drive through the small cluttered room of scene "room" and reach with both arms.
+    "demo": _script(
+        "demo",
+        S("settle", 1.0, arms=POSES["home"], gripper=(0.07, 0.07)),
+        S("arms to ready", 2.5, arms=POSES["ready"]),
+        S("drive forward", 3.0, twist=(0.35, 0.0, 0.0)),
+        S("slide left", 2.0, twist=(0.0, 0.25, 0.0)),
+        S("turn toward the table", 2.5, twist=(0.0, 0.0, 0.5)),
+        S("approach the table", 2.5, twist=(0.3, 0.0, 0.0)),
+        S("reach with both arms", 3.0, arms=POSES["reach"]),
+        S("close grippers", 1.5, gripper=(0.01, 0.01)),
+        S("back to ready", 2.5, arms=POSES["ready"], gripper=(0.07, 0.07)),
+        S("back away", 2.0, twist=(-0.3, 0.0, 0.0)),
+        S("home", 2.5, arms=POSES["home"]),
+    ),
+    # The feedback experiment: drive straight at the obstacle wall of scene "corridor".
+    "approach": _script(
+        "approach",
+        S("settle", 1.0, arms=POSES["home"]),
+        S("drive at the wall", 9.0, twist=(0.4, 0.0, 0.0)),
+        S("stop", 1.0),
+    ),
+    "hold": _script("hold", S("hold still", 3600.0, arms=POSES["home"])),
+}
+
+
+def load_script(name_or_path: str) -> Script:
+    if name_or_path in SCRIPTS:
+        return SCRIPTS[name_or_path]
+    p = Path(name_or_path)
+    if p.suffix == ".toml":
+        if not p.is_file():
+            raise ConfigError(f"script file {p} does not exist")
+        try:
+            return parse_script(p.stem, tomllib.loads(p.read_text()))
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(f"script file {p}: not valid TOML: {exc}") from None
+    raise ConfigError(f"unknown script {name_or_path!r}: use one of {', '.join(SCRIPTS)} or a path to a .toml file")
+
+
+@dataclass(frozen=True)
+class OperatorConfig:
+    script: str = setting("demo", f"Task script: one of {', '.join(SCRIPTS)}, or a path to a TOML script")
+    loop: bool = setting(False, "Start the script again when it ends")
+    haptic_reaction: bool = setting(True, "The operator yields when the pedal pushes back (a person would)")
+    yield_threshold_nm: float = setting(0.5, "Extra pedal push-back the operator notices", min=0.0, unit="N m")
+    reaction_time_s: float = setting(0.25, "Operator reaction time to a felt cue", min=0.0, unit="s")
+    foot_stiffness_nm_per_rad: float = setting(20.0, "The foot stiffness the operator's plan assumes", min=0.1,
+                                               unit="N m/rad")
+
+
+def _min_jerk(s: float) -> float:
+    s = min(max(s, 0.0), 1.0)
+    return float(s * s * s * (10 - 15 * s + 6 * s * s))
+
+
+@dataclass
+class OperatorOutput:
+    pedal_target_rad: np.ndarray
+    arm_q_rad: np.ndarray
+    gripper_m: np.ndarray
+    step: str
+    done: bool
+    yielded: np.ndarray = field(default_factory=lambda: np.zeros(3, dtype=bool))
+
+
+class ScriptedOperator:
+    """Plays a :class:`Script`; call :meth:`step` at the station's command rate."""
+
+    def __init__(self, script: Script, cfg: OperatorConfig, pedal_cfg: PedalCueConfig,
+                 q_start: Sequence[float] | None = None) -> None:
+        self.script = script
+        self.cfg = cfg
+        self.pedal_cfg = pedal_cfg
+        self._t0: float | None = None
+        self._index = -1
+        self._arm_from = np.asarray(q_start if q_start is not None else POSES["home"], dtype=np.float64)
+        self._arm_to = self._arm_from.copy()
+        self._arm_now = self._arm_from.copy()
+        self._gripper = np.full(2, 0.07)
+        self._step_t0 = 0.0
+        self._yielded = np.zeros(3, dtype=bool)
+        self._felt_since: list[float | None] = [None, None, None]
+        self.done = False
+
+    def _enter(self, index: int, now_s: float) -> None:
+        self._index = index
+        step = self.script.steps[index]
+        self._step_t0 = now_s
+        self._arm_from = self._arm_now.copy()
+        if step.arms is not None:
+            self._arm_to = np.asarray(step.arms, dtype=np.float64)
+        if step.gripper is not None:
+            self._gripper = np.asarray(step.gripper, dtype=np.float64)
+        self._yielded[:] = False
+        self._felt_since = [None, None, None]
+        log.info("operator: step %d/%d: %s (%.1f s)", index + 1, len(self.script.steps), step.label, step.duration_s)
+
+    def intent(self, twist: tuple[float, float, float]) -> np.ndarray:
+        """Foot target for a wanted twist, compensating the neutral centring spring."""
+        q_des = twist_to_pedal(Twist2D.from_array(twist), self.pedal_cfg)
+        kp = np.array([self.pedal_cfg.kp_xy, self.pedal_cfg.kp_xy, self.pedal_cfg.kp_yaw])
+        k_f = self.cfg.foot_stiffness_nm_per_rad
+        out: np.ndarray = q_des * (k_f + kp) / k_f
+        return out
+
+    def step(self, now_s: float, pedal_q_rad: np.ndarray | None = None) -> OperatorOutput:
+        if self._t0 is None:
+            self._t0 = now_s
+            self._enter(0, now_s)
+        step = self.script.steps[self._index]
+        while now_s - self._step_t0 >= step.duration_s:
+            if self._index + 1 < len(self.script.steps):
+                self._enter(self._index + 1, self._step_t0 + step.duration_s)
+            elif self.cfg.loop:
+                self._enter(0, self._step_t0 + step.duration_s)
+            else:
+                self.done = True
+                break
+            step = self.script.steps[self._index]
+        s = (now_s - self._step_t0) / max(min(step.duration_s, 2.0), 1e-3)
+        self._arm_now = self._arm_from + (self._arm_to - self._arm_from) * _min_jerk(s)
+        target = np.zeros(3) if self.done else self.intent(step.twist)
+        if pedal_q_rad is not None and self.cfg.haptic_reaction and not self.done:
+            self._react(now_s, target, np.asarray(pedal_q_rad))
+        target = np.where(self._yielded, 0.0, target)
+        return OperatorOutput(pedal_target_rad=target, arm_q_rad=self._arm_now.copy(), gripper_m=self._gripper.copy(),
+                              step=step.label, done=self.done, yielded=self._yielded.copy())
+
+    def _react(self, now_s: float, target: np.ndarray, q: np.ndarray) -> None:
+        """Yield an axis once its push-back exceeds the neutral spring's by the threshold for the reaction time."""
+        kp = np.array([self.pedal_cfg.kp_xy, self.pedal_cfg.kp_xy, self.pedal_cfg.kp_yaw])
+        k_f = self.cfg.foot_stiffness_nm_per_rad
+        q_expected = k_f * target / (k_f + kp)
+        extra = k_f * (q_expected - q) * np.sign(target)  # > 0: pushed back harder than the neutral spring
+        for axis in range(3):
+            if target[axis] == 0.0 or self._yielded[axis]:
+                self._felt_since[axis] = None
+                continue
+            if extra[axis] > self.cfg.yield_threshold_nm:
+                since = self._felt_since[axis]
+                if since is None:
+                    self._felt_since[axis] = now_s
+                elif now_s - since >= self.cfg.reaction_time_s:
+                    self._yielded[axis] = True
+                    log.info("operator: felt the pedal push back on axis %d (%.2f N m extra): easing off", axis,
+                             extra[axis])
+            else:
+                self._felt_since[axis] = None

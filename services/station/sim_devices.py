@@ -1,0 +1,243 @@
+"""Simulated station devices: the foot pedal and the two leader arms, with an operator in the loop.
+
+Both obey the same MIT law as the real motors, tau = kp(q* - q) + kd(dq* - dq)
++ tau_ff, so a rendered cue acts physically on them:
+
+* :class:`SimPedal` - three axes (x, y, yaw), each a rotor with inertia and
+  friction behind a DM-J4310-like MIT loop (torque limit 10 N·m), between
+  mechanical stops. The operator's foot is a compliant spring-damper toward
+  the displacement the operator intends. A spring-centre shift therefore
+  really moves the pedal's equilibrium and so the commanded velocity.
+* :class:`SimLeaderArms` - two PiPER arms simulated in MuJoCo from the shared
+  description (gravity included), driven by the leader MIT command (low gains
+  plus the reflected feed-forward) and by the operator's hands, modelled as
+  joint-space spring-dampers toward the operator's intended pose.
+
+The simulations advance lazily: every ``read``/``write`` first integrates up
+to the current monotonic time in fixed 1 ms steps, so there is no extra
+thread and the result does not depend on how often the station polls.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from tripilot.shared import description as desc
+from tripilot.shared.config import setting
+
+from .devices import LeaderCommand, LeaderSample, PedalCommand, PedalSample
+
+log = logging.getLogger(__name__)
+
+_DT_S = 0.001
+_MAX_CATCHUP_S = 0.2
+
+
+@dataclass(frozen=True)
+class SimPedalConfig:
+    rotor_inertia_kgm2: float = setting(0.004, "Inertia of one pedal axis (rotor, linkage and plate)", min=1e-5,
+                                        unit="kg m^2")
+    friction_nms: float = setting(0.05, "Viscous friction of one axis", min=0.0, unit="N m s/rad")
+    travel_rad: tuple[float, float, float] = setting((0.40, 0.40, 0.60), "Mechanical stops per axis (x, y, yaw)",
+                                                     unit="rad")
+    tau_max_nm: float = setting(10.0, "Motor torque limit (DM-J4310 T_MAX)", min=0.1, unit="N m")
+    foot_stiffness_nm_per_rad: float = setting(20.0, "Operator's foot: stiffness toward the intended displacement",
+                                               min=0.1, unit="N m/rad")
+    foot_damping_nms: float = setting(0.6, "Operator's foot: damping", min=0.0, unit="N m s/rad")
+
+
+class SimPedal:
+    """Three simulated pedal axes behind MIT loops, with the operator's foot."""
+
+    name = "sim-pedal"
+
+    def __init__(self, cfg: SimPedalConfig | None = None) -> None:
+        self.cfg = cfg or SimPedalConfig()
+        self._lock = threading.Lock()
+        self._q = np.zeros(3)
+        self._dq = np.zeros(3)
+        self._tau = np.zeros(3)
+        self._cmd = PedalCommand(centre_rad=np.zeros(3), kp=np.zeros(3), kd=np.zeros(3), tau_ff_nm=np.zeros(3))
+        self._foot = np.zeros(3)
+        self._foot_on = np.ones(3, dtype=bool)
+        self._t: float | None = None
+        self._stop = np.asarray(self.cfg.travel_rad, dtype=np.float64)
+
+    def connect(self) -> None:
+        self._t = time.monotonic()
+        log.info("sim pedal: connected (3 axes, foot stiffness %.1f N m/rad)", self.cfg.foot_stiffness_nm_per_rad)
+
+    def close(self) -> None:
+        self.limp()
+
+    def limp(self) -> None:
+        with self._lock:
+            self._advance()
+            self._cmd = PedalCommand(centre_rad=np.zeros(3), kp=np.zeros(3), kd=np.zeros(3), tau_ff_nm=np.zeros(3))
+
+    def write(self, cmd: PedalCommand) -> None:
+        with self._lock:
+            self._advance()
+            self._cmd = cmd
+
+    def read(self) -> PedalSample:
+        with self._lock:
+            self._advance()
+            return PedalSample(t_mono_ns=time.monotonic_ns(), q_rad=self._q.copy(), dq_radps=self._dq.copy(),
+                               tau_nm=self._tau.copy())
+
+    def set_foot_target(self, target_rad: np.ndarray | None) -> None:
+        """Where the operator's foot pushes the pedal; None lifts the foot off."""
+        with self._lock:
+            self._advance()
+            if target_rad is None:
+                self._foot_on[:] = False
+            else:
+                self._foot = np.clip(np.asarray(target_rad, dtype=np.float64), -self._stop, self._stop)
+                self._foot_on[:] = True
+
+    def foot_torque(self) -> np.ndarray:
+        """The torque the foot currently exerts: what the operator feels as resistance."""
+        with self._lock:
+            return self._foot_torque()
+
+    def _foot_torque(self) -> np.ndarray:
+        c = self.cfg
+        tau = c.foot_stiffness_nm_per_rad * (self._foot - self._q) - c.foot_damping_nms * self._dq
+        return np.where(self._foot_on, tau, 0.0)
+
+    def _advance(self) -> None:
+        now = time.monotonic()
+        if self._t is None:
+            self._t = now
+            return
+        span = min(now - self._t, _MAX_CATCHUP_S)
+        n = int(span / _DT_S)
+        if n <= 0:
+            return
+        c, cmd = self.cfg, self._cmd
+        for _ in range(n):
+            motor = cmd.kp * (cmd.centre_rad - self._q) - cmd.kd * self._dq + cmd.tau_ff_nm
+            motor = np.clip(motor, -c.tau_max_nm, c.tau_max_nm)
+            acc = (motor + self._foot_torque() - c.friction_nms * self._dq) / c.rotor_inertia_kgm2
+            self._dq = self._dq + acc * _DT_S
+            self._q = self._q + self._dq * _DT_S
+            hit = np.abs(self._q) > self._stop
+            if hit.any():
+                self._q = np.clip(self._q, -self._stop, self._stop)
+                self._dq = np.where(hit, 0.0, self._dq)
+            self._tau = motor
+        self._t += n * _DT_S
+
+
+@dataclass(frozen=True)
+class SimLeaderConfig:
+    hand_stiffness_nm_per_rad: tuple[float, float, float, float, float, float] = setting(
+        (25.0, 25.0, 20.0, 6.0, 6.0, 3.0), "Operator's hand: joint stiffness toward the intended pose",
+        unit="N m/rad")
+    hand_damping_nms: tuple[float, float, float, float, float, float] = setting(
+        (2.0, 2.0, 1.5, 0.4, 0.4, 0.2), "Operator's hand: joint damping", unit="N m s/rad")
+    kp_scale: tuple[float, float, float, float, float, float] = setting(
+        (100.0, 100.0, 100.0, 40.0, 40.0, 20.0), "Joint stiffness per unit of MIT wire Kp (as on the followers)")
+    kd_scale: tuple[float, float, float, float, float, float] = setting(
+        (10.0, 10.0, 10.0, 2.0, 2.0, 1.0), "Joint damping per unit of MIT wire Kd (as on the followers)")
+
+
+class SimLeaderArms:
+    """Two PiPER leader arms in MuJoCo, pushed by the MIT command and by the operator's hands."""
+
+    name = "sim-leaders"
+
+    def __init__(self, cfg: SimLeaderConfig | None = None, q0: np.ndarray | None = None) -> None:
+        self.cfg = cfg or SimLeaderConfig()
+        self._lock = threading.Lock()
+        self._model = mujoco.MjModel.from_xml_string(desc.arm_mjcf())
+        self._model.opt.timestep = _DT_S
+        self._data = [mujoco.MjData(self._model) for _ in desc.SIDES]
+        self._qadr = np.array([self._model.joint(n).qposadr[0] for n in desc.ARM_JOINTS])
+        self._vadr = np.array([self._model.joint(n).dofadr[0] for n in desc.ARM_JOINTS])
+        q_init = np.zeros(12) if q0 is None else np.asarray(q0, dtype=np.float64)
+        for i, d in enumerate(self._data):
+            d.qpos[self._qadr] = q_init[6 * i: 6 * i + 6]
+            mujoco.mj_forward(self._model, d)
+        self._hand_q = q_init.copy()
+        self._hand_on = True
+        self._gripper = np.full(2, desc.PIPER.gripper_max_m)
+        self._cmd = LeaderCommand(q_rad=q_init.copy(), dq_radps=np.zeros(12), kp=np.zeros(12), kd=np.zeros(12),
+                                  tau_ff_nm=np.zeros(12))
+        self._motor = np.zeros(12)
+        self._kp_scale = np.tile(np.asarray(self.cfg.kp_scale), 2)
+        self._kd_scale = np.tile(np.asarray(self.cfg.kd_scale), 2)
+        self._k_hand = np.tile(np.asarray(self.cfg.hand_stiffness_nm_per_rad), 2)
+        self._d_hand = np.tile(np.asarray(self.cfg.hand_damping_nms), 2)
+        self._tau_max = np.tile(desc.PIPER.tau_max_nm, 2)
+        self._t: float | None = None
+
+    def connect(self) -> None:
+        self._t = time.monotonic()
+        log.info("sim leaders: connected (two PiPER arms in MuJoCo)")
+
+    def close(self) -> None:
+        with self._lock:
+            self._cmd = LeaderCommand(q_rad=self._q(), dq_radps=np.zeros(12), kp=np.zeros(12), kd=np.zeros(12),
+                                      tau_ff_nm=np.zeros(12))
+
+    def write(self, cmd: LeaderCommand) -> None:
+        with self._lock:
+            self._advance()
+            self._cmd = cmd
+
+    def read(self) -> LeaderSample:
+        with self._lock:
+            self._advance()
+            return LeaderSample(t_mono_ns=time.monotonic_ns(), q_rad=self._q(), dq_radps=self._dq(),
+                                tau_nm=self._motor.copy(), gripper_m=self._gripper.copy())
+
+    def set_hand_target(self, q_rad: np.ndarray | None, gripper_m: np.ndarray | None = None) -> None:
+        """Where the operator's hands pull the leader joints; None lets go."""
+        with self._lock:
+            self._advance()
+            if q_rad is None:
+                self._hand_on = False
+            else:
+                self._hand_q = np.asarray(q_rad, dtype=np.float64).copy()
+                self._hand_on = True
+            if gripper_m is not None:
+                self._gripper = np.clip(np.asarray(gripper_m, dtype=np.float64), 0.0, desc.PIPER.gripper_max_m)
+
+    def _q(self) -> np.ndarray:
+        return np.concatenate([d.qpos[self._qadr] for d in self._data])
+
+    def _dq(self) -> np.ndarray:
+        return np.concatenate([d.qvel[self._vadr] for d in self._data])
+
+    def _advance(self) -> None:
+        now = time.monotonic()
+        if self._t is None:
+            self._t = now
+            return
+        span = min(now - self._t, _MAX_CATCHUP_S)
+        n = int(span / _DT_S)
+        if n <= 0:
+            return
+        cmd = self._cmd
+        kp = cmd.kp * self._kp_scale
+        kd = cmd.kd * self._kd_scale
+        for _ in range(n):
+            q, dq = self._q(), self._dq()
+            motor = np.clip(kp * (cmd.q_rad - q) + kd * (cmd.dq_radps - dq) + cmd.tau_ff_nm, -self._tau_max,
+                            self._tau_max)
+            hand = self._k_hand * (self._hand_q - q) - self._d_hand * dq if self._hand_on else np.zeros(12)
+            total = motor + hand
+            for i, d in enumerate(self._data):
+                d.qfrc_applied[:] = 0.0
+                d.qfrc_applied[self._vadr] = total[6 * i: 6 * i + 6]
+                mujoco.mj_step(self._model, d)
+            self._motor = motor
+        self._t += n * _DT_S

@@ -1,0 +1,76 @@
+"""Config loading: defaults, files, overrides, and errors that name the field and what is allowed."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import pytest
+
+from tripilot.shared import config
+from tripilot.shared.config import section, setting
+from tripilot.shared.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class Inner:
+    rate_hz: float = setting(100.0, "rate", min=1.0, max=200.0, unit="Hz")
+    mode: Literal["a", "b"] = setting("a", "mode")
+    ids: tuple[int, ...] = setting((1, 2), "ids")
+
+
+@dataclass(frozen=True)
+class Outer:
+    name: str = setting("x", "name")
+    enabled: bool = setting(True, "enabled")
+    box: tuple[float, float] | None = setting(None, "optional pair")
+    inner: Inner = section(Inner, "inner section")
+
+
+def test_defaults_without_a_file():
+    cfg = config.load(Outer)
+    assert cfg == Outer() and cfg.inner.rate_hz == 100.0
+
+
+def test_file_and_overrides(tmp_path):
+    f = tmp_path / "c.toml"
+    f.write_text('name = "y"\n[inner]\nrate_hz = 150\nmode = "b"\n')
+    cfg = config.load(Outer, f, {"inner.ids": [3], "box": [1, 2]})
+    assert (cfg.name, cfg.inner.rate_hz, cfg.inner.mode, cfg.inner.ids, cfg.box) == ("y", 150.0, "b", (3,), (1.0, 2.0))
+
+
+def test_every_problem_is_reported_with_its_field_and_allowed_values(tmp_path):
+    f = tmp_path / "bad.toml"
+    f.write_text('enabld = true\nenabled = "yes"\n[inner]\nrate_hz = 500\nmode = "c"\n')
+    with pytest.raises(ConfigError) as info:
+        config.load(Outer, f)
+    text = str(info.value)
+    assert "4 problems" in text
+    assert "enabld: unknown field; did you mean 'enabled'?" in text
+    assert "enabled: expected true or false, got 'yes'" in text
+    assert "inner.rate_hz: 500.0 is above the maximum 200.0" in text
+    assert "inner.mode: 'c' is not one of 'a', 'b'" in text
+
+
+def test_missing_file_and_bad_toml_are_clear(tmp_path):
+    with pytest.raises(ConfigError, match="does not exist"):
+        config.load(Outer, tmp_path / "nope.toml")
+    f = tmp_path / "broken.toml"
+    f.write_text("name = \n")
+    with pytest.raises(ConfigError, match="not valid TOML"):
+        config.load(Outer, f)
+
+
+def test_override_parsing():
+    assert config.parse_override("inner.rate_hz=150") == ("inner.rate_hz", 150)
+    assert config.parse_override("name=hello") == ("name", "hello")
+    assert config.parse_override("inner.ids=[1, 2]") == ("inner.ids", [1, 2])
+    with pytest.raises(ConfigError):
+        config.parse_override("novalue")
+
+
+def test_reference_lists_every_leaf_field():
+    ref = config.reference_markdown(Outer, "Outer")
+    for key in ("`name`", "`enabled`", "`box`", "`inner.rate_hz`", "`inner.mode`", "`inner.ids`"):
+        assert key in ref
+    assert "≤ 200.0" in ref and "[Hz]" in ref

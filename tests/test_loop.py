@@ -1,0 +1,67 @@
+"""The fixed-rate loop helper: schedule, overrun accounting, statistics."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import pytest
+
+from tripilot.shared.loop import RateLoop, Samples
+
+
+def run_for(loop: RateLoop, body, seconds: float) -> None:
+    stop = threading.Event()
+    timer = threading.Timer(seconds, stop.set)
+    timer.start()
+    loop.run(body, stop)
+    timer.cancel()
+
+
+def test_ticks_follow_absolute_deadlines_without_drift():
+    loop = RateLoop("t", 100.0)
+    stamps: list[float] = []
+    run_for(loop, stamps.append, 0.5)
+    assert 40 <= loop.ticks <= 51
+    # Deadlines are t0 + k*period: the k-th tick is never early.
+    t0 = stamps[0]
+    assert all(t >= t0 + k * 0.01 - 1e-4 for k, t in enumerate(stamps))
+
+
+def test_a_slow_body_counts_overruns_and_skips_instead_of_bursting():
+    loop = RateLoop("slow", 200.0, warn_overruns=False)
+    stamps: list[float] = []
+
+    def body(now: float) -> None:
+        stamps.append(now)
+        if len(stamps) == 5:
+            time.sleep(0.05)  # ten periods late
+
+    run_for(loop, body, 0.3)
+    assert loop.overruns >= 1
+    gaps = [b - a for a, b in zip(stamps, stamps[1:])]
+    # After the stall the loop must not fire a burst of back-to-back catch-up ticks.
+    assert sum(1 for g in gaps[5:10] if g < 0.001) <= 1
+
+
+def test_stats_report_rate_and_jitter():
+    loop = RateLoop("s", 50.0)
+    run_for(loop, lambda now: None, 0.4)
+    s = loop.stats()
+    assert s.name == "s" and s.rate_hz == 50.0 and s.ticks == loop.ticks
+    assert 20 < s.achieved_hz < 60
+    assert 0.0 <= s.jitter_p50_ms <= s.jitter_p99_ms <= s.jitter_max_ms
+    assert "overruns" in loop.summary_line()
+
+
+def test_bad_rate_is_rejected():
+    with pytest.raises(ValueError, match="rate_hz"):
+        RateLoop("x", 0.0)
+
+
+def test_samples_percentiles():
+    s = Samples(window=100)
+    for v in range(1, 101):
+        s.add(float(v))
+    p50, p99, mx, n = s.summary()
+    assert (round(p50), round(p99), mx, n) == (50, 99, 100.0, 100)

@@ -1,0 +1,186 @@
+"""Zenoh transport: real router and client sessions on loopback."""
+
+from __future__ import annotations
+
+import struct
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from tests.conftest import free_port, wait_for, zenoh_cfg
+from tripilot.shared import keys
+from tripilot.shared import messages as m
+from tripilot.shared.errors import TransportError
+from tripilot.shared.transport import Node, ZenohConfig, open_session
+
+
+@pytest.fixture
+def router():
+    port = free_port()
+    cfg = ZenohConfig(mode="peer", connect=(), listen=(f"tcp/127.0.0.1:{port}",))
+    session = open_session(cfg, mode="router")
+    yield port
+    session.close()
+
+
+def estop(node: Node, reason: str = "t") -> m.EStop:
+    return m.EStop(header=node.header_stamper(m.EStop)(), reason=reason)
+
+
+def test_pub_sub_latest_value_and_stamped_headers(router):
+    a = Node("station", "r1", zenoh_cfg(router))
+    b = Node("robot", "r1", zenoh_cfg(router))
+    try:
+        sub = b.latest(keys.ESTOP, m.EStop)
+        pub = a.publisher(keys.ESTOP)
+        time.sleep(0.3)
+        for i in range(5):
+            pub.put(m.EStop(header=pub.header(), reason=f"r{i}"))
+        rec = wait_for(lambda: (r := sub.get()) is not None and r.msg.reason == "r4" and r, 3.0, "latest message")
+        assert rec.msg.header.seq == 5 and rec.msg.header.source.startswith("station@")
+        assert sub.received == 5 and rec.age_s() < 2.0
+    finally:
+        a.close()
+        b.close()
+
+
+def test_old_or_replayed_messages_are_dropped(router):
+    a = Node("station", "r1", zenoh_cfg(router))
+    b = Node("robot", "r1", zenoh_cfg(router))
+    try:
+        sub = b.latest(keys.ESTOP, m.EStop)
+        pub = a.publisher(keys.ESTOP)
+        time.sleep(0.3)
+        h_new = pub.header()
+        h_old = m.Header(schema=1, source=h_new.source, seq=h_new.seq - 1 if h_new.seq > 1 else 0,
+                         t_mono_ns=h_new.t_mono_ns, t_wall_ns=h_new.t_wall_ns)
+        pub.put(m.EStop(header=h_new, reason="new"))
+        wait_for(lambda: sub.get() is not None, 3.0, "first message")
+        pub.put(m.EStop(header=h_old, reason="old"))
+        wait_for(lambda: sub.dropped_old == 1, 3.0, "replay counted as dropped")
+        assert sub.get().msg.reason == "new"
+    finally:
+        a.close()
+        b.close()
+
+
+def test_bad_payloads_are_counted_and_do_not_reach_the_handler(router):
+    b = Node("robot", "r1", zenoh_cfg(router))
+    a = Node("rogue", "r1", zenoh_cfg(router))
+    seen: list[m.EStop] = []
+    try:
+        b.latest(keys.ESTOP, m.EStop, on_message=lambda rec: seen.append(rec.msg))
+        key = keys.ESTOP.key("r1")
+        time.sleep(0.3)
+        a.session.put(key, b"\x93garbage")
+        a.session.put(key, m.encode(m.ModeRequest(header=m.Stamper("x")(), mode="TELEOP")))
+        wait_for(lambda: b.bad_total == 2, 3.0, "two rejections")
+        assert b.bad_counts == {"malformed": 1, "unexpected_type": 1}
+        assert seen == []
+    finally:
+        a.close()
+        b.close()
+
+
+def test_queryable_request_reply_and_errors(router):
+    b = Node("robot", "r1", zenoh_cfg(router))
+    a = Node("ui", "r1", zenoh_cfg(router))
+    try:
+        key = keys.MODE.key("r1")
+        stamp = b.header_stamper(m.ModeReply)
+        b.queryable(key, m.ModeRequest, lambda req: m.ModeReply(header=stamp(), ok=True, mode="HOLD", detail=req.mode))
+        time.sleep(0.3)
+        reply = a.request(key, m.ModeRequest(header=a.header_stamper(m.ModeRequest)(), mode="QUERY"), m.ModeReply)
+        assert reply.ok and reply.detail == "QUERY"
+        with pytest.raises(TransportError, match="no answer"):
+            a.request(keys.MODE.key("nobody"), None, m.ModeReply, timeout_s=0.5)
+        stats = a.request(keys.STATS.key("r1", service="robot"), None, m.ServiceStats)
+        assert stats.service == "robot" and stats.uptime_s > 0
+    finally:
+        a.close()
+        b.close()
+
+
+def test_liveliness_tokens_come_and_go(router):
+    watcher = Node("ui", "r1", zenoh_cfg(router))
+    events: list[tuple[str, str]] = []
+    lock = threading.Lock()
+
+    def on(sample) -> None:
+        with lock:
+            events.append((str(sample.kind), str(sample.key_expr)))
+
+    watcher.session.liveliness().declare_subscriber(keys.alive_prefix("r1") + "/**", on, history=True)
+    try:
+        node = Node("station", "r1", zenoh_cfg(router))
+        wait_for(lambda: any("PUT" in k and "/alive/station/" in e for k, e in events), 3.0, "station appears")
+        node.close()
+        wait_for(lambda: any("DELETE" in k and "/alive/station/" in e for k, e in events), 3.0, "station leaves")
+    finally:
+        watcher.close()
+
+
+def test_ping_echo_reports_receive_time(router):
+    svc = Node("robot", "r1", zenoh_cfg(router))
+    bench = Node("bench", "r1", zenoh_cfg(router))
+    got: list[bytes] = []
+    try:
+        bench.session.declare_subscriber(keys.PING_ECHO.key("r1", service="robot"),
+                                         lambda s: got.append(s.payload.to_bytes()))
+        time.sleep(0.3)
+        t_send = time.monotonic_ns()
+        bench.session.put(keys.PING.key("r1", service="robot"), struct.pack("<q", t_send))
+        wait_for(lambda: got, 3.0, "echo")
+        t_recv, t_sent = struct.unpack("<qq", got[0][:16])
+        assert t_sent == t_send and 0 < t_recv - t_send < 1_000_000_000
+    finally:
+        svc.close()
+        bench.close()
+
+
+def test_a_client_may_start_before_its_router():
+    port = free_port()
+    result: dict[str, object] = {}
+
+    def start() -> None:
+        result["node"] = Node("station", "r1", zenoh_cfg(port))
+
+    t = threading.Thread(target=start)
+    t.start()
+    time.sleep(1.0)
+    assert t.is_alive(), "the client should still be waiting for its router"
+    session = open_session(ZenohConfig(mode="peer", connect=(), listen=(f"tcp/127.0.0.1:{port}",)), mode="router")
+    try:
+        t.join(timeout=15)
+        assert not t.is_alive() and "node" in result
+    finally:
+        node = result.get("node")
+        if isinstance(node, Node):
+            node.close()
+        session.close()
+
+
+def test_connect_timeout_gives_a_clear_error():
+    cfg = ZenohConfig(connect=(f"tcp/127.0.0.1:{free_port()}",), connect_timeout_s=0.5)
+    with pytest.raises(TransportError, match="tripilot router"):
+        open_session(cfg, what="test")
+
+
+def test_array_messages_cross_the_wire_intact(router):
+    a = Node("ui", "r1", zenoh_cfg(router))
+    b = Node("station", "r1", zenoh_cfg(router))
+    try:
+        sub = b.latest(keys.OPERATOR_INPUT, m.OperatorInput)
+        pub = a.publisher(keys.OPERATOR_INPUT)
+        time.sleep(0.3)
+        names = tuple(f"j{i}" for i in range(12))
+        q = np.linspace(-1, 1, 12)
+        pub.put(m.OperatorInput(header=pub.header(), pedal_target_rad=m.f64([0.1, 0, 0]), arm_joint_names=names,
+                                arm_q_target_rad=m.f64(q), gripper_m=m.f64([0.01, 0.02])))
+        rec = wait_for(sub.get, 3.0, "operator input")
+        np.testing.assert_array_equal(rec.msg.arm_q_target_rad, q)
+    finally:
+        a.close()
+        b.close()
