@@ -52,7 +52,7 @@ def _enc_hook(obj: Any) -> Any:
         if arr.dtype.byteorder == ">":
             arr = arr.astype(arr.dtype.newbyteorder("<"))
         return {"dtype": arr.dtype.str, "shape": list(arr.shape), "data": arr.tobytes()}
-    if isinstance(obj, (np.floating, np.integer, np.bool_)):
+    if isinstance(obj, (np.floating, np.integer, np.bool_, np.str_)):
         return obj.item()
     raise NotImplementedError(f"cannot encode {type(obj).__name__}")
 
@@ -312,7 +312,9 @@ class RobotState(Message, frozen=True):
     """Proprioception, base odometry and the robot's own view of safety, 100-200 Hz.
 
     ``arm_tau_nm`` is the measured motor effort (it includes gravity), read the
-    way PiPER reports it. ``command_age_ms`` is measured on the robot's clock.
+    way PiPER reports it. ``command_age_ms`` is measured on the robot's clock;
+    ``watchdog_trip_age_ms`` is how old the newest command was when the watchdog
+    last fired (-1 if it never did).
     """
 
     TYPE: ClassVar[str] = "RobotState"
@@ -323,6 +325,7 @@ class RobotState(Message, frozen=True):
     hold_reason: str
     watchdog_tripped: bool
     watchdog_events: int
+    watchdog_trip_age_ms: float
     command_age_ms: float
     last_command_seq: int
     arm_joint_names: tuple[str, ...]

@@ -123,7 +123,7 @@ class CommandFilter:
             clamped |= pos_clamped
         if self.q_prev is None or self.t_prev_s is None:
             self.q_prev, self.t_prev_s = q_lim.copy(), now_s
-            self.clamped_now = tuple(self._names[clamped])
+            self.clamped_now = tuple(str(n) for n in self._names[clamped])
             return q_lim
         dt = float(np.clip(now_s - self.t_prev_s, 1e-3, 0.05))
         if self.ramping:
@@ -142,7 +142,7 @@ class CommandFilter:
             self.tally.joint_velocity += 1
             clamped |= vel_clamped
         self.q_prev, self.t_prev_s = out, now_s
-        self.clamped_now = tuple(self._names[clamped])
+        self.clamped_now = tuple(str(n) for n in self._names[clamped])
         return out
 
     def gripper(self, g_cmd: np.ndarray) -> np.ndarray:

@@ -161,6 +161,8 @@ class RobotService:
         self._mode_t_s = time.monotonic()
         self.watchdog_events = 0
         self.watchdog_tripped = False
+        self.watchdog_trip_age_ms = -1.0
+        self._publish_now = False
         self.commands_received = 0
         self.commands_applied = 0
         self.distance_m = 0.0
@@ -303,6 +305,8 @@ class RobotService:
                         self.watchdog_events += 1
                         self.watchdog_tripped = True
                         age = (now_ns - ref_ns) * 1e-6
+                        self.watchdog_trip_age_ms = age
+                        self._publish_now = True
                         log.warning("watchdog: newest command is %.0f ms old (> %.0f ms): base stopped, arms holding",
                                     age, self.cfg.watchdog.deadline_ms)
                         self._hold("watchdog")
@@ -335,6 +339,7 @@ class RobotService:
                 hold_reason=reason,
                 watchdog_tripped=self.watchdog_tripped,
                 watchdog_events=self.watchdog_events,
+                watchdog_trip_age_ms=self.watchdog_trip_age_ms,
                 command_age_ms=age_ms,
                 last_command_seq=self._last_cmd_seq,
                 arm_joint_names=self.spec.arm_joint_names,
@@ -445,7 +450,8 @@ def run(cfg: RobotServiceConfig, stop: threading.Event) -> int:
         def body(now: float) -> None:
             svc.control_tick(now)
             counter[0] += 1
-            if counter[0] % state_every == 0:
+            if counter[0] % state_every == 0 or svc._publish_now:
+                svc._publish_now = False
                 svc.state_tick(now)
             if counter[0] % 10 == 5:
                 svc.lidar_tick()

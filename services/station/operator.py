@@ -140,6 +140,13 @@ SCRIPTS: dict[str, Script] = {
         S("drive at the wall", 9.0, twist=(0.4, 0.0, 0.0)),
         S("stop", 1.0),
     ),
+    # Steady driving for integration tests and benchmarks.
+    "cruise": _script(
+        "cruise",
+        S("settle", 0.5, arms=POSES["home"]),
+        S("arms to ready", 2.0, arms=POSES["ready"]),
+        S("cruise forward", 3600.0, twist=(0.2, 0.0, 0.0)),
+    ),
     "hold": _script("hold", S("hold still", 3600.0, arms=POSES["home"])),
 }
 
@@ -219,7 +226,7 @@ class ScriptedOperator:
     def intent(self, twist: tuple[float, float, float]) -> np.ndarray:
         """Foot target for a wanted twist, compensating the neutral centring spring."""
         q_des = twist_to_pedal(Twist2D.from_array(twist), self.pedal_cfg)
-        kp = np.array([self.pedal_cfg.kp_xy, self.pedal_cfg.kp_xy, self.pedal_cfg.kp_yaw])
+        kp = np.asarray(self.pedal_cfg.kp, dtype=np.float64)
         k_f = self.cfg.foot_stiffness_nm_per_rad
         out: np.ndarray = q_des * (k_f + kp) / k_f
         return out
@@ -249,7 +256,7 @@ class ScriptedOperator:
 
     def _react(self, now_s: float, target: np.ndarray, q: np.ndarray) -> None:
         """Yield an axis once its push-back exceeds the neutral spring's by the threshold for the reaction time."""
-        kp = np.array([self.pedal_cfg.kp_xy, self.pedal_cfg.kp_xy, self.pedal_cfg.kp_yaw])
+        kp = np.asarray(self.pedal_cfg.kp, dtype=np.float64)
         k_f = self.cfg.foot_stiffness_nm_per_rad
         q_expected = k_f * target / (k_f + kp)
         extra = k_f * (q_expected - q) * np.sign(target)  # > 0: pushed back harder than the neutral spring

@@ -1,0 +1,65 @@
+"""Helpers for the benchmarks: start services as processes, percentiles, printing."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import numpy as np
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+class Service:
+    """One `tripilot` service process with its log in a temporary folder."""
+
+    def __init__(self, name: str, args: Sequence[str]) -> None:
+        self.name = name
+        self.log = Path(tempfile.mkdtemp(prefix="tripilot-bench-")) / f"{name}.log"
+        env = dict(os.environ, PYTHONUNBUFFERED="1", MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
+        self.proc = subprocess.Popen([sys.executable, "-m", "tripilot.services.cli", *args],
+                                     stdout=open(self.log, "wb"), stderr=subprocess.STDOUT, env=env,  # noqa: SIM115
+                                     start_new_session=True)
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(15)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+
+
+def wait_for(pred: Callable[[], object], timeout_s: float, what: str) -> object:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        v = pred()
+        if v:
+            return v
+        time.sleep(0.05)
+    raise SystemExit(f"benchmark: timed out waiting for {what}")
+
+
+def pct(values: Sequence[float] | np.ndarray, *qs: float) -> list[float]:
+    arr = np.asarray(values, dtype=np.float64)
+    return [float(np.percentile(arr, q)) for q in qs]
+
+
+def row(label: str, values: Sequence[float] | np.ndarray, unit: str = "ms") -> str:
+    p50, p99 = pct(values, 50, 99)
+    return f"  {label:<44s} p50 {p50:8.3f} {unit}   p99 {p99:8.3f} {unit}   (n={len(values)})"
+
+
+def verdict(ok: bool) -> str:
+    return "PASS" if ok else "MISS"

@@ -1,0 +1,414 @@
+"""The station service: pedal and leader arms in, whole-body commands and feedback cues out.
+
+Three paths run here (see the README's data-flow section):
+
+* pedal -> base: ``command_tick`` (100 Hz) reads the pedal, maps it through the
+  cue-guarded velocity map (:func:`tripilot.shared.feedback.pedal.base_twist_with_cue`),
+  adds the reachability base intent, and publishes ``station/command``.
+* follower effort -> leader torque: ``haptics_tick`` (250 Hz) evaluates eq. (1)
+  with Pinocchio gravity on the newest fresh robot state and writes the
+  leaders' MIT feed-forward.
+* lidar -> pedal: the robot's clearance profile arrives here; ``command_tick``
+  looks up r(d) along the pedal's own direction locally and moves the pedal
+  motors' spring centre, so the cue follows the foot without a network round trip.
+
+Every cue input is judged fresh or stale on this host's clock; a stale input
+renders a zero cue (neutral spring centre, gravity compensation only, no
+guidance), flags it in ``station/cue/status`` and logs the transition.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+
+from tripilot.shared import description as desc
+from tripilot.shared import keys
+from tripilot.shared import messages as m
+from tripilot.shared.config import section, setting
+from tripilot.shared.errors import TransportError
+from tripilot.shared.feedback import freshness as fresh_mod
+from tripilot.shared.feedback.freshness import Freshness, FreshnessConfig
+from tripilot.shared.feedback.guidance import Guidance, GuidanceConfig, fuse_base_intent
+from tripilot.shared.feedback.pedal import PedalCue, PedalCueConfig
+from tripilot.shared.feedback.reflection import ForceReflection, ReflectionConfig
+from tripilot.shared.loop import RateLoop
+from tripilot.shared.runtime import ServiceBase
+from tripilot.shared.transport import Node, Received
+
+from .devices import LeaderArms, LeaderCommand, LeaderSample, OperatorDriven, PedalCommand, PedalDevice
+from .operator import POSES, OperatorConfig, ScriptedOperator, load_script
+from .sim_devices import SimLeaderArms, SimLeaderConfig, SimPedal, SimPedalConfig
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class ChannelsConfig:
+    """The paper's ablations: w/o pedal, w/o force, w/o guidance, w/o any."""
+
+    pedal: bool = setting(True, "Collision-aware pedal resistance (lidar clearance -> pedal spring centre)")
+    force: bool = setting(True, "Leader-follower force reflection (eq. 1); off = gravity compensation only")
+    guidance: bool = setting(True, "Reachability guidance (eq. 2): pedal guidance torque and base intent")
+
+
+@dataclass(frozen=True)
+class StationRatesConfig:
+    command_hz: float = setting(100.0, "Pedal sensing, pedal cue and the whole-body command", min=20.0, max=500.0,
+                                unit="Hz")
+    haptics_hz: float = setting(250.0, "Leader force-reflection loop", min=50.0, max=1000.0, unit="Hz")
+    cue_publish_hz: float = setting(50.0, "Pedal, arm and guidance cue messages", min=1.0, max=250.0, unit="Hz")
+    status_hz: float = setting(10.0, "Cue staleness status", min=0.5, max=100.0, unit="Hz")
+
+
+@dataclass(frozen=True)
+class StationServiceConfig(ServiceBase):
+    devices: Literal["sim", "sim-can", "hardware"] = setting(
+        "sim", "sim: simulated pedal and leaders; sim-can: real drivers on simulated buses; hardware: the rig")
+    rig_file: str = setting("", "Rig config (TOML) for devices sim-can or hardware; empty = built-in example rig")
+    operator_source: Literal["script", "dashboard", "none"] = setting(
+        "script", "Who moves the simulated devices: the task script, the dashboard's virtual operator, or nobody")
+    operator: OperatorConfig = section(OperatorConfig, "Scripted operator")
+    sim_pedal: SimPedalConfig = section(SimPedalConfig, "Simulated pedal")
+    sim_leader: SimLeaderConfig = section(SimLeaderConfig, "Simulated leader arms")
+    channels: ChannelsConfig = section(ChannelsConfig, "Feedback channels on/off")
+    rates: StationRatesConfig = section(StationRatesConfig, "Loop and publish rates")
+    pedal: PedalCueConfig = section(PedalCueConfig, "Pedal mapping and obstacle cue (tab:app_control)")
+    reflection: ReflectionConfig = section(ReflectionConfig, "Arm force reflection (tab:app_control)")
+    guidance: GuidanceConfig = section(GuidanceConfig, "Reachability guidance (tab:app_control)")
+    freshness: FreshnessConfig = section(FreshnessConfig, "Stale-input budgets (tab:app_timing)")
+    auto_engage: bool = setting(True, "Ask the robot for TELEOP once commands flow (and again after a robot restart)")
+
+
+def add_arguments(p: Any) -> None:
+    p.add_argument("--hardware", choices=("sim", "sim-can", "hardware"),
+                   help="devices: sim (default), sim-can (real drivers, simulated firmware), hardware (the rig)")
+    p.add_argument("--script", help="operator script name or .toml path")
+    p.add_argument("--no-pedal-feedback", action="store_true", help="ablation: w/o pedal feedback")
+    p.add_argument("--no-force-feedback", action="store_true", help="ablation: w/o force feedback")
+    p.add_argument("--no-guidance", action="store_true", help="ablation: w/o guidance")
+    p.add_argument("--no-feedback", action="store_true", help="ablation: w/o any feedback")
+
+
+def overrides_from_args(args: Any) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    if getattr(args, "hardware", None):
+        out["devices"] = args.hardware
+    if getattr(args, "script", None):
+        out["operator.script"] = args.script
+    if getattr(args, "no_pedal_feedback", False) or getattr(args, "no_feedback", False):
+        out["channels.pedal"] = False
+    if getattr(args, "no_force_feedback", False) or getattr(args, "no_feedback", False):
+        out["channels.force"] = False
+    if getattr(args, "no_guidance", False) or getattr(args, "no_feedback", False):
+        out["channels.guidance"] = False
+    return out
+
+
+# --------------------------------------------------------------------------- devices
+
+
+@dataclass
+class StationDeviceSet:
+    pedal: PedalDevice
+    leaders: LeaderArms
+    operator: OperatorDriven | None = None
+    extras: list[Any] = field(default_factory=list)
+
+
+class _SimOperatorBridge:
+    """Lets an operator model push the simulated pedal and leaders."""
+
+    def __init__(self, pedal: SimPedal, leaders: SimLeaderArms) -> None:
+        self.pedal, self.leaders = pedal, leaders
+
+    def set_operator_target(self, pedal_rad: np.ndarray | None, arm_q_rad: np.ndarray | None,
+                            gripper_m: np.ndarray | None) -> None:
+        if pedal_rad is not None:
+            self.pedal.set_foot_target(pedal_rad)
+        if arm_q_rad is not None or gripper_m is not None:
+            self.leaders.set_hand_target(arm_q_rad, gripper_m)
+
+
+def _sim_devices(cfg: StationServiceConfig) -> StationDeviceSet:
+    pedal = SimPedal(cfg.sim_pedal)
+    leaders = SimLeaderArms(cfg.sim_leader, q0=np.asarray(POSES["home"]))
+    return StationDeviceSet(pedal, leaders, _SimOperatorBridge(pedal, leaders))
+
+
+def _rig_devices(cfg: StationServiceConfig, simulated: bool) -> StationDeviceSet:
+    from tripilot.shared.config import load
+    from tripilot.shared.hardware.rig import RigConfig
+
+    from .hardware_devices import build_station_devices
+
+    rig = load(RigConfig, cfg.rig_file or None, label=cfg.rig_file or "built-in example rig")
+    devs = build_station_devices(rig.station, simulated=simulated)
+    return StationDeviceSet(devs.pedal, devs.leaders, getattr(devs, "operator", None), [devs])
+
+
+DEVICES: dict[str, Any] = {
+    "sim": _sim_devices,
+    "sim-can": lambda cfg: _rig_devices(cfg, simulated=True),
+    "hardware": lambda cfg: _rig_devices(cfg, simulated=False),
+}
+
+
+# --------------------------------------------------------------------------- service
+
+
+class StationService:
+    def __init__(self, cfg: StationServiceConfig, devices: StationDeviceSet, node: Node) -> None:
+        self.cfg = cfg
+        self.dev = devices
+        self.node = node
+        self._lock = threading.Lock()
+        self.channels = cfg.channels
+        self.freshness = Freshness.from_config(cfg.freshness)
+        self._budgets_s = {k: v * 1e-3 for k, v in cfg.freshness.budgets_ms().items()}
+        self.pedal_cue = PedalCue(cfg.pedal)
+        from tripilot.shared.dynamics import ArmModel
+
+        self.reflection = [ForceReflection(ArmModel(), cfg.reflection) for _ in desc.SIDES]
+        self.guidance = Guidance(ArmModel(), cfg=cfg.guidance)
+        self.script_operator: ScriptedOperator | None = None
+        if cfg.operator_source == "script":
+            self.script_operator = ScriptedOperator(load_script(cfg.operator.script), cfg.operator, cfg.pedal,
+                                                    q_start=POSES["home"])
+        self._leader: LeaderSample | None = None
+        self._guide_out: Any = None
+        self._pedal_out: Any = None
+        self._arm_outs: list[Any] = [None, None]
+        self._ticks = 0
+        self._haptic_ticks = 0
+        self._engaged_source: str | None = None
+        self._last_engage_try = 0.0
+        self._commands_sent = 0
+        # Network endpoints.
+        self._cmd_pub = node.publisher(keys.COMMAND)
+        self._pedal_pub = node.publisher(keys.PEDAL_CUE)
+        self._arm_pub = node.publisher(keys.ARM_CUE)
+        self._guide_pub = node.publisher(keys.GUIDANCE_CUE)
+        self._status_pub = node.publisher(keys.CUE_STATUS)
+        self._state = node.latest(keys.ROBOT_STATE, m.RobotState, on_message=self._on_state)
+        self._clearance = node.latest(keys.CLEARANCE, m.ClearanceProfile, on_message=self._on_clearance)
+        self._operator_input = node.latest(keys.OPERATOR_INPUT, m.OperatorInput)
+        node.queryable(keys.CHANNELS.key(node.robot_id), m.ChannelsRequest, self._on_channels)
+        self._channels_stamp = node.header_stamper(m.ChannelsReply)
+        self._mode_stamp = node.header_stamper(m.ModeRequest)
+        self._reflect_latency = node.latency("effort_to_leader_ms")
+        self._cmd_every = 1
+        self._cue_every = max(1, round(cfg.rates.command_hz / cfg.rates.cue_publish_hz))
+        self._status_every = max(1, round(cfg.rates.command_hz / cfg.rates.status_hz))
+        self._arm_cue_every = max(1, round(cfg.rates.haptics_hz / cfg.rates.cue_publish_hz))
+
+    # -- inputs --------------------------------------------------------------------
+
+    def _on_state(self, rec: Received[m.RobotState]) -> None:
+        self.freshness.update(fresh_mod.FOLLOWER_EFFORT, rec.t_recv_ns)
+        self.freshness.update(fresh_mod.JOINT_STATE, rec.t_recv_ns)
+
+    def _on_clearance(self, rec: Received[m.ClearanceProfile]) -> None:
+        self.freshness.update(fresh_mod.CLEARANCE, rec.t_recv_ns)
+
+    def _on_channels(self, req: m.ChannelsRequest) -> m.ChannelsReply:
+        with self._lock:
+            c = self.channels
+            self.channels = ChannelsConfig(
+                pedal=c.pedal if req.pedal is None else req.pedal,
+                force=c.force if req.force is None else req.force,
+                guidance=c.guidance if req.guidance is None else req.guidance,
+            )
+            c = self.channels
+        log.info("feedback channels: pedal %s, force %s, guidance %s", *("on" if x else "off" for x in
+                                                                         (c.pedal, c.force, c.guidance)))
+        return m.ChannelsReply(header=self._channels_stamp(), pedal=c.pedal, force=c.force, guidance=c.guidance)
+
+    def _fresh_state(self) -> Received[m.RobotState] | None:
+        return self._state.fresh(self._budgets_s[fresh_mod.FOLLOWER_EFFORT])
+
+    # -- haptics: follower effort -> leader torque -----------------------------------
+
+    def haptics_tick(self, now_s: float) -> None:
+        sample = self.dev.leaders.read()
+        with self._lock:
+            self._leader = sample
+            force_on = self.channels.force
+        rec = self._fresh_state()
+        cmds = []
+        for i in range(len(desc.SIDES)):
+            sl = slice(6 * i, 6 * i + 6)
+            tau_fol = q_fol = None
+            seq = None
+            if rec is not None:
+                tau_fol, q_fol, seq = rec.msg.arm_tau_nm[sl], rec.msg.arm_q_rad[sl], rec.msg.header.seq
+            out = self.reflection[i].step(sample.q_rad[sl], tau_fol, q_fol, now_s, sample_id=seq, enabled=force_on)
+            self._arm_outs[i] = out
+            cmds.append(out)
+        self.dev.leaders.write(LeaderCommand(
+            q_rad=np.concatenate([c.q_target_rad for c in cmds]), dq_radps=np.zeros(12),
+            kp=np.concatenate([c.kp for c in cmds]), kd=np.concatenate([c.kd for c in cmds]),
+            tau_ff_nm=np.concatenate([c.tau_ff_nm for c in cmds])))
+        if rec is not None and not cmds[0].stale:
+            self._reflect_latency.add((time.monotonic_ns() - rec.msg.header.t_mono_ns) * 1e-6)
+        self._haptic_ticks += 1
+        if self._haptic_ticks % self._arm_cue_every == 0:
+            self._arm_pub.put(m.ArmCue(
+                header=self._arm_pub.header(), enabled=force_on, stale=cmds[0].stale,
+                arm_joint_names=desc.ARM_JOINT_NAMES,
+                tau_ff_nm=m.f64(np.concatenate([c.tau_ff_nm for c in cmds])),
+                tau_residual_nm=m.f64(np.concatenate([c.tau_residual_nm for c in cmds])),
+                gravity_leader_nm=m.f64(np.concatenate([c.gravity_leader_nm for c in cmds])),
+                clamped=np.concatenate([c.limited for c in cmds]).astype(bool)))
+
+    # -- command: pedal -> base, leaders -> arm targets, clearance -> pedal ------------
+
+    def _drive_operator(self, now_s: float, pedal_q: np.ndarray) -> None:
+        bridge = self.dev.operator
+        if bridge is None:
+            return
+        if self.script_operator is not None:
+            out = self.script_operator.step(now_s, pedal_q)
+            bridge.set_operator_target(out.pedal_target_rad, out.arm_q_rad, out.gripper_m)
+        elif self.cfg.operator_source == "dashboard":
+            rec = self._operator_input.fresh(0.5)
+            if rec is None:
+                bridge.set_operator_target(np.zeros(3), None, None)  # the foot comes off a silent dashboard
+                return
+            op = rec.msg
+            if op.arm_joint_names == desc.ARM_JOINT_NAMES:
+                bridge.set_operator_target(np.asarray(op.pedal_target_rad), np.asarray(op.arm_q_target_rad),
+                                           np.asarray(op.gripper_m))
+
+    def command_tick(self, now_s: float) -> None:
+        pedal = self.dev.pedal.read()
+        self._drive_operator(now_s, pedal.q_rad)
+        with self._lock:
+            leader = self._leader
+            ch = self.channels
+        if leader is None:
+            leader = self.dev.leaders.read()
+        now_ns = int(now_s * 1e9)
+        state = self._fresh_state()
+        # Guidance runs on the leader's joints (local, no round trip), but only while the follower's joint
+        # state is fresh: the robot must be following for a reachability cue to mean anything.
+        joint_fresh = self.freshness.is_fresh(fresh_mod.JOINT_STATE, now_ns)
+        q_l, q_r = (leader.q_rad[:6], leader.q_rad[6:]) if joint_fresh else (None, None)
+        guide = self.guidance.step(q_l, q_r, now_s, enabled=ch.guidance)
+        self._guide_out = guide
+        clear_rec = self._clearance.fresh(self._budgets_s[fresh_mod.CLEARANCE])
+        clearance = np.asarray(clear_rec.msg.clearance_m) if clear_rec is not None and ch.pedal else None
+        cue = self.pedal_cue.step(pedal.q_rad, clearance, now_s, guidance_nm=guide.pedal_guidance_nm,
+                                  enabled=ch.pedal)
+        self._pedal_out = cue
+        self.dev.pedal.write(PedalCommand(centre_rad=cue.spring_centre_rad, kp=cue.kp, kd=cue.kd,
+                                          tau_ff_nm=cue.tau_ff_nm))
+        u_b = fuse_base_intent(cue.twist, guide.base_twist_intent)
+        self._cmd_pub.put(m.WholeBodyCommand(
+            header=self._cmd_pub.header(), base_twist=u_b, base_twist_pedal=cue.twist,
+            base_twist_intent=guide.base_twist_intent, arm_joint_names=desc.ARM_JOINT_NAMES,
+            arm_q_rad=m.f64(leader.q_rad), arm_dq_radps=m.f64(leader.dq_radps), gripper_names=desc.GRIPPER_NAMES,
+            gripper_m=m.f64(leader.gripper_m), teleop=True))
+        self._commands_sent += 1
+        self._ticks += 1
+        if self._ticks % self._cue_every == 0:
+            self._publish_cues(cue, guide, ch)
+        if self._ticks % self._status_every == 0:
+            self._publish_status(now_ns, ch)
+        if self.cfg.auto_engage:
+            self._maybe_engage(now_s)
+
+    def _publish_cues(self, cue: Any, guide: Any, ch: ChannelsConfig) -> None:
+        self._pedal_pub.put(m.PedalCue(
+            header=self._pedal_pub.header(), enabled=ch.pedal, stale=cue.stale, form=cue.form,
+            direction_rad=cue.direction_rad if cue.direction_rad is not None else 0.0,
+            clearance_m=cue.clearance_m if cue.clearance_m is not None else -1.0,
+            weight_raw=cue.weight_raw, weight_filtered=cue.weight_filtered,
+            spring_centre_rad=m.f64(cue.spring_centre_rad), resistance_nm=m.f64(cue.resistance_nm),
+            guidance_nm=m.f64(cue.guidance_nm), pedal_q_rad=m.f64(cue.pedal_q_rad)))
+        self._guide_pub.put(m.GuidanceCue(
+            header=self._guide_pub.header(), enabled=ch.guidance, stale=bool(np.any(guide.stale)), arms=desc.SIDES,
+            manipulability=m.f64(guide.manipulability), m_hat=m.f64(guide.m_hat), ee_pos_m=m.f64(guide.ee_pos_m),
+            stretched=np.asarray(guide.stretched, dtype=bool), active=np.asarray(guide.active, dtype=bool),
+            v_guide=m.f64(guide.v_guide), base_twist_intent=guide.base_twist_intent))
+
+    def _publish_status(self, now_ns: int, ch: ChannelsConfig) -> None:
+        snap = self.freshness.snapshot(now_ns)
+        on = tuple(name for name, flag in (("pedal", ch.pedal), ("force", ch.force), ("guidance", ch.guidance))
+                   if flag)
+        self._status_pub.put(m.CueStatus(
+            header=self._status_pub.header(), inputs=snap.inputs, stale=snap.stale, age_ms=snap.age_ms,
+            budget_ms=snap.budget_ms, stale_events=snap.stale_events, channels_enabled=on))
+        c = self.node.counters
+        c["commands_sent"] = self._commands_sent
+        for name, events in zip(snap.inputs, snap.stale_events):
+            c[f"stale_events_{name}"] = float(events)
+
+    def _maybe_engage(self, now_s: float) -> None:
+        """Request TELEOP once per robot instance (a restarted robot starts in HOLD)."""
+        rec = self._state.get()
+        if rec is None or self._commands_sent < 20:
+            return
+        st = rec.msg
+        if st.mode == "TELEOP":
+            self._engaged_source = st.header.source
+            return
+        if self._engaged_source == st.header.source or st.mode == "ESTOP":
+            return  # we engaged this robot before; a HOLD now is someone's decision (or the watchdog's)
+        if now_s - self._last_engage_try < 2.0:
+            return
+        self._last_engage_try = now_s
+        threading.Thread(target=self._request_teleop, args=(st.header.source,), daemon=True).start()
+
+    def _request_teleop(self, source: str) -> None:
+        try:
+            reply = self.node.request(keys.MODE.key(self.node.robot_id),
+                                      m.ModeRequest(header=self._mode_stamp(), mode="TELEOP", reason="station engage"),
+                                      m.ModeReply, timeout_s=2.0)
+        except TransportError as exc:
+            log.warning("station: TELEOP request failed: %s", exc)
+            return
+        if reply.ok and reply.mode == "TELEOP":
+            self._engaged_source = source
+            log.info("station: robot engaged in TELEOP")
+        else:
+            log.warning("station: robot refused TELEOP: %s", reply.detail)
+
+
+def run(cfg: StationServiceConfig, stop: threading.Event) -> int:
+    devices = DEVICES[cfg.devices](cfg)
+    devices.pedal.connect()
+    devices.leaders.connect()
+    node: Node | None = None
+    threads: list[threading.Thread] = []
+    try:
+        node = Node("station", cfg.robot_id, cfg.zenoh, stop=stop)
+        svc = StationService(cfg, devices, node)
+        haptics = RateLoop("station.haptics", cfg.rates.haptics_hz)
+        command = RateLoop("station.command", cfg.rates.command_hz)
+        node.loops += [haptics, command]
+        t = threading.Thread(target=haptics.run, args=(svc.haptics_tick, stop), name="haptics", daemon=True)
+        t.start()
+        threads.append(t)
+        c = cfg.channels
+        log.info("station: running (%s devices, operator %s, channels pedal %s force %s guidance %s)", cfg.devices,
+                 cfg.operator_source, c.pedal, c.force, c.guidance)
+        command.run(svc.command_tick, stop)
+    finally:
+        stop.set()
+        for t in threads:
+            t.join(timeout=2.0)
+        devices.pedal.close()
+        devices.leaders.close()
+        for extra in devices.extras:
+            close = getattr(extra, "close", None)
+            if callable(close):
+                close()
+        if node is not None:
+            node.close()
+    return 0

@@ -1,0 +1,187 @@
+"""Scene registry: the environments the robot can be built into.
+
+Each scene adds static and loose geometry to the world around a robot that starts at
+``start_pose`` (world = odometry frame). Environment geoms are in the lidar's geom
+group and collide with the robot. Names of documented positions are in ``landmarks``
+(metres, world frame), so tests and experiments use the same numbers the geometry does.
+
+* ``empty``: a floor.
+* ``room``: a 5 m x 4 m room with walls, boxes, a bin, and a table (top at 0.75 m)
+  with three small objects in front of the start pose, for the demo.
+* ``corridor``: a 2 m wide lane along +x with obstacle faces at known x in front of
+  the start pose and a 0.70 m passage, for the feedback on/off experiment.
+"""
+
+from __future__ import annotations
+
+import xml.etree.ElementTree as ET
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from types import MappingProxyType
+
+from ..errors import ConfigError
+from ..messages import Pose2D
+from ._xml import env_box, free_body
+
+_WALL_RGBA = (0.82, 0.80, 0.76, 1.0)
+_WALL_T = 0.05  # wall half-thickness
+_WALL_H = 0.5  # wall half-height (1 m walls)
+
+
+@dataclass(frozen=True)
+class Scene:
+    """One registered environment."""
+
+    name: str
+    doc: str
+    build: Callable[[ET.Element], None]
+    start_pose: Pose2D = field(default_factory=Pose2D)
+    landmarks: Mapping[str, float] = field(default_factory=lambda: MappingProxyType({}))
+
+
+def _build_empty(world: ET.Element) -> None:
+    del world  # the floor is part of every scene
+
+
+# --------------------------------------------------------------------------- room
+
+ROOM = MappingProxyType(
+    {
+        "wall_x_min_m": -1.5,
+        "wall_x_max_m": 3.5,
+        "wall_y_min_m": -2.0,
+        "wall_y_max_m": 2.0,
+        "table_x_min_m": 1.0,
+        "table_x_max_m": 1.6,
+        "table_y_half_m": 0.5,
+        "table_top_z_m": 0.75,
+        "cube_x_m": 1.12,
+        "cube_y_m": 0.20,
+        "can_x_m": 1.12,
+        "can_y_m": -0.20,
+        "block_x_m": 1.25,
+        "block_y_m": 0.0,
+        "bin_x_m": 2.6,
+        "bin_y_m": -1.4,
+    }
+)
+
+
+def _walls(world: ET.Element, prefix: str, x0: float, x1: float, y0: float, y1: float) -> None:
+    """Four walls whose inner faces are at x0, x1, y0, y1."""
+    t, h = _WALL_T, _WALL_H
+    cx, hx = 0.5 * (x0 + x1), 0.5 * (x1 - x0) + 2 * t
+    cy, hy = 0.5 * (y0 + y1), 0.5 * (y1 - y0)
+    env_box(world, f"{prefix}wall_back", (x0 - t, cy, h), (t, hy, h), _WALL_RGBA)
+    env_box(world, f"{prefix}wall_front", (x1 + t, cy, h), (t, hy, h), _WALL_RGBA)
+    env_box(world, f"{prefix}wall_right", (cx, y0 - t, h), (hx, t, h), _WALL_RGBA)
+    env_box(world, f"{prefix}wall_left", (cx, y1 + t, h), (hx, t, h), _WALL_RGBA)
+
+
+def _build_room(world: ET.Element) -> None:
+    r = ROOM
+    _walls(world, "room_", r["wall_x_min_m"], r["wall_x_max_m"], r["wall_y_min_m"], r["wall_y_max_m"])
+    # Table: 0.6 x 1.0 m top at 0.75 m on four legs (the lidar, at 0.355 m, sees the legs).
+    top_z, top_t = r["table_top_z_m"], 0.015
+    x0, x1, yh = r["table_x_min_m"], r["table_x_max_m"], r["table_y_half_m"]
+    wood = (0.55, 0.38, 0.22, 1.0)
+    env_box(world, "table_top", (0.5 * (x0 + x1), 0.0, top_z - top_t), (0.5 * (x1 - x0), yh, top_t), wood)
+    leg_h = 0.5 * (top_z - 2 * top_t)
+    for i, (lx, ly) in enumerate(
+        ((x0 + 0.04, -yh + 0.04), (x0 + 0.04, yh - 0.04), (x1 - 0.04, -yh + 0.04), (x1 - 0.04, yh - 0.04))
+    ):
+        env_box(world, f"table_leg{i}", (lx, ly, leg_h), (0.02, 0.02, leg_h), wood)
+    # Objects on the table, in reach of the left arm, the right arm, and both.
+    free_body(
+        world,
+        "cube",
+        (r["cube_x_m"], r["cube_y_m"], top_z + 0.02),
+        {"type": "box", "size": (0.02, 0.02, 0.02), "rgba": (0.85, 0.15, 0.12, 1.0)},
+        0.05,
+    )
+    free_body(
+        world,
+        "can",
+        (r["can_x_m"], r["can_y_m"], top_z + 0.05),
+        {"type": "cylinder", "size": (0.03, 0.05), "rgba": (0.15, 0.35, 0.85, 1.0)},
+        0.10,
+    )
+    free_body(
+        world,
+        "block",
+        (r["block_x_m"], r["block_y_m"], top_z + 0.015),
+        {"type": "box", "size": (0.025, 0.05, 0.015), "rgba": (0.2, 0.7, 0.25, 1.0)},
+        0.06,
+    )
+    # A bin (open box) on the floor and three boxes of different heights.
+    bx, by, bh, bt = r["bin_x_m"], r["bin_y_m"], 0.125, 0.01
+    grey = (0.35, 0.35, 0.38, 1.0)
+    env_box(world, "bin_floor", (bx, by, bt), (0.2, 0.15, bt), grey)
+    env_box(world, "bin_wall0", (bx - 0.2 + bt, by, bh), (bt, 0.15, bh), grey)
+    env_box(world, "bin_wall1", (bx + 0.2 - bt, by, bh), (bt, 0.15, bh), grey)
+    env_box(world, "bin_wall2", (bx, by - 0.15 + bt, bh), (0.2, bt, bh), grey)
+    env_box(world, "bin_wall3", (bx, by + 0.15 - bt, bh), (0.2, bt, bh), grey)
+    cardboard = (0.72, 0.56, 0.36, 1.0)
+    env_box(world, "box_a", (2.7, 1.35, 0.25), (0.25, 0.2, 0.25), cardboard)
+    env_box(world, "box_b", (-0.9, 1.45, 0.3), (0.2, 0.2, 0.3), cardboard)
+    env_box(world, "box_c", (0.6, -1.55, 0.2), (0.3, 0.15, 0.2), cardboard)
+
+
+# --------------------------------------------------------------------------- corridor
+
+CORRIDOR = MappingProxyType(
+    {
+        "side_wall_y_m": 1.0,
+        "back_wall_x_m": -1.0,
+        "box_left_face_x_m": 1.5,
+        "box_left_depth_m": 0.4,
+        "box_left_inner_y_m": 0.45,
+        "passage_face_x_m": 2.5,
+        "passage_exit_x_m": 2.9,
+        "passage_half_gap_m": 0.35,
+        "end_wall_x_m": 4.5,
+    }
+)
+
+
+def _build_corridor(world: ET.Element) -> None:
+    c = CORRIDOR
+    y_w, x_back, x_end = c["side_wall_y_m"], c["back_wall_x_m"], c["end_wall_x_m"]
+    _walls(world, "corridor_", x_back, x_end, -y_w, y_w)
+    # Box on the left: its face toward the robot at x = 1.5, leaving the centre lane free.
+    x0, d, yi = c["box_left_face_x_m"], c["box_left_depth_m"], c["box_left_inner_y_m"]
+    env_box(
+        world, "box_left", (x0 + 0.5 * d, 0.5 * (yi + y_w), 0.3), (0.5 * d, 0.5 * (y_w - yi), 0.3), (0.8, 0.45, 0.2, 1)
+    )
+    # Narrow passage: two blocks leave a 0.70 m gap (0.10 m each side of the 0.50 m base).
+    p0, p1, g = c["passage_face_x_m"], c["passage_exit_x_m"], c["passage_half_gap_m"]
+    half = (0.5 * (p1 - p0), 0.5 * (y_w - g), 0.3)
+    env_box(world, "passage_left", (0.5 * (p0 + p1), 0.5 * (g + y_w), 0.3), half, (0.3, 0.5, 0.7, 1))
+    env_box(world, "passage_right", (0.5 * (p0 + p1), -0.5 * (g + y_w), 0.3), half, (0.3, 0.5, 0.7, 1))
+
+
+SCENES: dict[str, Scene] = {
+    "empty": Scene("empty", "Floor only.", _build_empty),
+    "room": Scene(
+        "room",
+        "5 m x 4 m room: walls, three boxes, a bin, a table (top 0.75 m, near edge x = 1.0 m) with a cube, "
+        "a can and a block in reach once the base drives ~0.5 m forward.",
+        _build_room,
+        landmarks=ROOM,
+    ),
+    "corridor": Scene(
+        "corridor",
+        "2 m lane along +x: box face at x = 1.5 m (left side), 0.70 m passage from x = 2.5 to 2.9 m, "
+        "end wall at x = 4.5 m.",
+        _build_corridor,
+        landmarks=CORRIDOR,
+    ),
+}
+
+
+def get_scene(name: str) -> Scene:
+    """The registered scene ``name``; an unknown name lists the valid ones."""
+    scene = SCENES.get(name)
+    if scene is None:
+        raise ConfigError(f"unknown scene {name!r}; valid scenes: {', '.join(sorted(SCENES))}")
+    return scene

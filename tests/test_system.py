@@ -1,0 +1,262 @@
+"""The services as separate processes, talking over real Zenoh through a real router.
+
+Each test starts `tripilot router`, `tripilot robot` (MuJoCo) and `tripilot
+station` (simulated devices, scripted operator) through the CLI and watches
+the robot's state stream from the test process.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import time
+import uuid
+
+import numpy as np
+import pytest
+
+from tests.conftest import Proc, free_port, wait_for, zenoh_cfg
+from tripilot.shared import keys
+from tripilot.shared import messages as m
+from tripilot.shared.transport import Node
+
+pytestmark = pytest.mark.slow
+
+
+class System:
+    def __init__(self, procs: list[Proc], robot_id: str, script: str = "cruise", scene: str = "empty") -> None:
+        self.procs = procs
+        self.robot_id = robot_id
+        self.port = free_port()
+        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        self.script = script
+        self.scene = scene
+        self.net = ["--connect", self.endpoint, "--robot-id", robot_id]
+
+    def start_router(self) -> Proc:
+        p = Proc("router", ["router", "--listen", self.endpoint, "--robot-id", self.robot_id])
+        self.procs.append(p)
+        return p
+
+    def start_robot(self, *extra: str) -> Proc:
+        p = Proc("robot", ["robot", *self.net, "--scene", self.scene, "--set", "mujoco.cameras_enabled=false", *extra])
+        self.procs.append(p)
+        return p
+
+    def start_station(self, *extra: str) -> Proc:
+        p = Proc("station", ["station", *self.net, "--set", f"operator.script={self.script}", *extra])
+        self.procs.append(p)
+        return p
+
+    def monitor(self) -> Node:
+        return Node("test", self.robot_id, zenoh_cfg(self.port))
+
+
+def _state(sub) -> m.RobotState:
+    rec = sub.get()
+    assert rec is not None
+    return rec.msg
+
+
+@pytest.fixture
+def system(procs):
+    return System(procs, f"t{uuid.uuid4().hex[:8]}")
+
+
+def test_commands_from_the_station_move_the_base_and_arms(system):
+    system.start_router()
+    system.start_robot()
+    system.start_station()
+    node = system.monitor()
+    try:
+        sub = node.latest(keys.ROBOT_STATE, m.RobotState)
+        wait_for(lambda: sub.get() is not None, 60, "robot state")
+        wait_for(lambda: _state(sub).mode == "TELEOP", 60, "station engages TELEOP")
+        start = _state(sub)
+        wait_for(lambda: _state(sub).base_pose.x_m > start.base_pose.x_m + 0.3, 30, "base drives forward")
+        s = _state(sub)
+        assert s.watchdog_tripped is False and s.command_age_ms < 100
+        # The cruise script holds the arms in the "ready" pose: the followers got there from "home".
+        wait_for(lambda: abs(_state(sub).arm_q_rad[1] - 1.0) < 0.05, 30, "left joint2 reaches the ready pose")
+    finally:
+        node.close()
+
+
+def test_killing_the_station_stops_the_base_within_the_deadline_and_restarting_resumes(system):
+    system.start_router()
+    system.start_robot("--set", "watchdog.deadline_ms=100")
+    station = system.start_station()
+    node = system.monitor()
+    try:
+        trips: list[m.RobotState] = []
+        sub = node.latest(
+            keys.ROBOT_STATE,
+            m.RobotState,
+            on_message=lambda rec: trips.append(rec.msg) if rec.msg.watchdog_tripped else None,
+        )
+        wait_for(lambda: sub.get() is not None and _state(sub).mode == "TELEOP", 60, "TELEOP")
+        wait_for(lambda: _state(sub).base_twist.vx_mps > 0.1, 30, "base moving")
+        station.kill()
+        wait_for(lambda: trips, 5, "watchdog trip")
+        first = trips[0]
+        # Measured on the robot's own clock: the watchdog fired within the deadline plus a few control periods.
+        assert 100 <= first.watchdog_trip_age_ms <= 100 + 20, first.watchdog_trip_age_ms
+        assert first.mode == "HOLD" and first.hold_reason == "watchdog"
+        assert first.base_twist_applied == m.Twist2D()
+        held = first.arm_q_target_rad.copy()
+        wait_for(lambda: abs(_state(sub).base_twist.vx_mps) < 0.02, 3, "base at rest")
+        time.sleep(0.5)
+        s = _state(sub)
+        np.testing.assert_allclose(s.arm_q_target_rad, held)
+        assert np.max(np.abs(s.arm_q_rad - held)) < 0.03, "arms hold their pose"
+        x_stopped = s.base_pose.x_m
+        system.start_station()
+        wait_for(lambda: _state(sub).mode == "TELEOP", 60, "control resumes after the restart")
+        wait_for(lambda: _state(sub).base_pose.x_m > x_stopped + 0.2, 30, "base drives again")
+    finally:
+        node.close()
+
+
+def test_garbage_on_the_command_key_is_counted_and_never_moves_the_robot(system):
+    system.start_router()
+    system.start_robot()
+    node = system.monitor()
+    try:
+        sub = node.latest(keys.ROBOT_STATE, m.RobotState)
+        wait_for(lambda: sub.get() is not None, 60, "robot state")
+        key = keys.COMMAND.key(system.robot_id)
+        before = _state(sub).base_pose
+        for payload in (b"", b"\x00" * 10, os.urandom(300), b"\x94\xa2TP\xb0WholeBodyCommand\x01\xc0"):
+            node.session.put(key, payload)
+        wait_for(lambda: _state(sub).bad_messages >= 4, 5, "rejections counted in the state")
+        s = _state(sub)
+        assert s.mode == "HOLD" and abs(s.base_pose.x_m - before.x_m) < 1e-3
+    finally:
+        node.close()
+
+
+def test_headless_demo_runs_and_prints_a_summary(tmp_path):
+    out = subprocess.run(
+        ["tripilot", "demo", "--headless", "--duration", "12", "--no-cameras", "--log-dir", str(tmp_path)],
+        capture_output=True,
+        text=True,
+        timeout=180,
+        env=dict(os.environ, MUJOCO_GL="egl"),
+    )
+    assert out.returncode == 0, out.stderr[-3000:]
+    text = out.stdout
+    for needle in ("commands received by the robot", "distance driven", "watchdog events", "overruns"):
+        assert needle in text
+    received = int(text.split("commands received by the robot:")[1].split()[0])
+    assert received > 500
+
+
+NETNS_OK = shutil.which("ip") is not None and os.geteuid() == 0
+
+
+def _sh(*cmd: str) -> None:
+    subprocess.run(cmd, check=True, capture_output=True)
+
+
+@pytest.fixture
+def two_hosts():
+    """Two network namespaces (robot host, station host), each linked to the router host by its own veth."""
+    if not NETNS_OK:
+        pytest.skip("needs root and iproute2 to create network namespaces")
+    tag = uuid.uuid4().hex[:5]
+    hosts = {"robot": (f"tpr{tag}", "10.231.1"), "station": (f"tps{tag}", "10.231.2")}
+    made: list[str] = []
+    try:
+        for role, (ns, net) in hosts.items():
+            try:
+                _sh("ip", "netns", "add", ns)
+            except subprocess.CalledProcessError as exc:
+                pytest.skip(f"cannot create network namespaces here: {exc.stderr.decode().strip()}")
+            made.append(ns)
+            outer, inner = f"v{role[0]}{tag}o", f"v{role[0]}{tag}i"
+            _sh("ip", "link", "add", outer, "type", "veth", "peer", "name", inner)
+            _sh("ip", "link", "set", inner, "netns", ns)
+            _sh("ip", "addr", "add", f"{net}.1/24", "dev", outer)
+            _sh("ip", "link", "set", outer, "up")
+            _sh("ip", "netns", "exec", ns, "ip", "addr", "add", f"{net}.2/24", "dev", inner)
+            _sh("ip", "netns", "exec", ns, "ip", "link", "set", inner, "up")
+            _sh("ip", "netns", "exec", ns, "ip", "link", "set", "lo", "up")
+        yield hosts
+    finally:
+        for ns in made:
+            subprocess.run(["ip", "netns", "del", ns], capture_output=True)
+        for role in hosts:
+            subprocess.run(["ip", "link", "del", f"v{role[0]}{tag}o"], capture_output=True)
+
+
+@pytest.mark.netns
+def test_two_hosts_talk_only_through_the_router(procs, two_hosts):
+    robot_ns, robot_net = two_hosts["robot"]
+    station_ns, station_net = two_hosts["station"]
+    port = free_port()
+    rid = f"n{uuid.uuid4().hex[:6]}"
+    # The router host listens on its two link addresses only.
+    router = Proc(
+        "router",
+        [
+            "router",
+            "--robot-id",
+            rid,
+            "--listen",
+            f"tcp/{robot_net}.1:{port}",
+            "--listen",
+            f"tcp/{station_net}.1:{port}",
+        ],
+    )
+    procs.append(router)
+    procs.append(
+        Proc(
+            "robot",
+            [
+                "robot",
+                "--robot-id",
+                rid,
+                "--connect",
+                f"tcp/{robot_net}.1:{port}",
+                "--scene",
+                "empty",
+                "--set",
+                "mujoco.cameras_enabled=false",
+            ],
+            netns=robot_ns,
+        )
+    )
+    procs.append(
+        Proc(
+            "station",
+            [
+                "station",
+                "--robot-id",
+                rid,
+                "--connect",
+                f"tcp/{station_net}.1:{port}",
+                "--set",
+                "operator.script=cruise",
+            ],
+            netns=station_ns,
+        )
+    )
+    # The station host cannot reach the robot host directly: only the router's endpoint.
+    probe = (
+        "import socket,sys\ntry: socket.create_connection(('%s.2', 9), timeout=1)\n"
+        "except OSError: sys.exit(1)" % robot_net
+    )
+    direct = subprocess.run(["ip", "netns", "exec", station_ns, "python3", "-c", probe], capture_output=True)
+    assert direct.returncode != 0, "the two hosts must not have a direct route"
+    from tripilot.shared.transport import ZenohConfig
+
+    node = Node("test", rid, ZenohConfig(connect=(f"tcp/{robot_net}.1:{port}",), connect_timeout_s=20))
+    try:
+        sub = node.latest(keys.ROBOT_STATE, m.RobotState)
+        wait_for(lambda: sub.get() is not None, 60, "robot state across namespaces")
+        wait_for(lambda: _state(sub).mode == "TELEOP", 60, "station engages across namespaces")
+        x0 = _state(sub).base_pose.x_m
+        wait_for(lambda: _state(sub).base_pose.x_m > x0 + 0.3, 30, "commands from the station host drive the base")
+    finally:
+        node.close()
