@@ -104,6 +104,7 @@ def examples() -> list[m.Message]:
             hold_reason="startup",
             watchdog_tripped=False,
             watchdog_events=0,
+            watchdog_trip_age_ms=-1.0,
             command_age_ms=-1.0,
             last_command_seq=0,
             arm_joint_names=NAMES,
