@@ -133,11 +133,12 @@ SCRIPTS: dict[str, Script] = {
         S("back away", 2.0, twist=(-0.3, 0.0, 0.0)),
         S("home", 2.5, arms=POSES["home"]),
     ),
-    # The feedback experiment: drive straight at the obstacle wall of scene "corridor".
+    # The feedback experiment: drive straight down scene "corridor" at its end wall (4.1 m ahead) and keep
+    # pushing, as an operator whose camera view is blocked by a carried box would.
     "approach": _script(
         "approach",
         S("settle", 1.0, arms=POSES["home"]),
-        S("drive at the wall", 9.0, twist=(0.4, 0.0, 0.0)),
+        S("drive at the end wall", 16.0, twist=(0.4, 0.0, 0.0)),
         S("stop", 1.0),
     ),
     # Steady driving for integration tests and benchmarks.

@@ -1,0 +1,147 @@
+"""The feedback channels across the network, with the station and robot as separate processes."""
+
+from __future__ import annotations
+
+import time
+import uuid
+
+import numpy as np
+import pytest
+
+from tests.conftest import Proc, free_port, wait_for, zenoh_cfg
+from tripilot.shared import keys
+from tripilot.shared import messages as m
+from tripilot.shared.transport import Node
+
+pytestmark = pytest.mark.slow
+
+
+def _start(procs: list[Proc], scene: str, script: str, *station_extra: str) -> tuple[str, int]:
+    rid = f"f{uuid.uuid4().hex[:8]}"
+    port = free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    procs.append(Proc("router", ["router", "--listen", ep, "--robot-id", rid]))
+    procs.append(
+        Proc(
+            "robot",
+            ["robot", "--connect", ep, "--robot-id", rid, "--scene", scene, "--set", "mujoco.cameras_enabled=false"],
+        )
+    )
+    procs.append(
+        Proc(
+            "station",
+            ["station", "--connect", ep, "--robot-id", rid, "--set", f"operator.script={script}", *station_extra],
+        )
+    )
+    return rid, port
+
+
+def test_cues_flow_go_stale_with_the_robot_and_come_back(procs):
+    rid, port = _start(procs, "empty", "cruise")
+    node = Node("test", rid, zenoh_cfg(port))
+    try:
+        status = node.latest(keys.CUE_STATUS, m.CueStatus)
+        arm = node.latest(keys.ARM_CUE, m.ArmCue)
+        pedal = node.latest(keys.PEDAL_CUE, m.PedalCue)
+        guide = node.latest(keys.GUIDANCE_CUE, m.GuidanceCue)
+        wait_for(lambda: all(s.get() for s in (status, arm, pedal, guide)), 60, "all four cue streams")
+        wait_for(lambda: not status.get().msg.stale.any(), 30, "every cue input fresh")
+        assert set(status.get().msg.channels_enabled) == {"pedal", "force", "guidance"}
+        assert not arm.get().msg.stale
+        # Kill the robot: every input goes stale on the station's clock and the cues render zero.
+        robot = next(p for p in procs if p.name == "robot")
+        robot.kill()
+        wait_for(lambda: status.get().msg.stale.all(), 5, "inputs flagged stale")
+        wait_for(lambda: arm.get().msg.stale, 5, "arm cue stale")
+        a = arm.get().msg
+        np.testing.assert_allclose(a.tau_ff_nm, a.gravity_leader_nm, atol=0.1), "gravity compensation only"
+        assert np.allclose(a.tau_residual_nm, 0.0)
+        wait_for(lambda: guide.get().msg.stale and not guide.get().msg.active.any(), 5, "guidance off")
+        assert np.allclose(pedal.get().msg.spring_centre_rad, 0.0)
+        events = status.get().msg.stale_events
+        assert (events >= 1).all()
+        # A new robot brings every cue back.
+        procs.append(
+            Proc(
+                "robot",
+                [
+                    "robot",
+                    "--connect",
+                    f"tcp/127.0.0.1:{port}",
+                    "--robot-id",
+                    rid,
+                    "--scene",
+                    "empty",
+                    "--set",
+                    "mujoco.cameras_enabled=false",
+                ],
+            )
+        )
+        wait_for(lambda: not status.get().msg.stale.any(), 60, "inputs fresh again")
+        wait_for(lambda: not arm.get().msg.stale, 5, "reflection again")
+    finally:
+        node.close()
+
+
+def test_channel_toggles_apply_and_show_in_the_cue_stream(procs):
+    rid, port = _start(procs, "empty", "hold")
+    node = Node("test", rid, zenoh_cfg(port))
+    try:
+        status = node.latest(keys.CUE_STATUS, m.CueStatus)
+        pedal = node.latest(keys.PEDAL_CUE, m.PedalCue)
+        wait_for(lambda: status.get() and pedal.get(), 60, "cue streams")
+        req = m.ChannelsRequest(header=m.Stamper("test")(), pedal=False)
+        reply = node.request(keys.CHANNELS.key(rid), req, m.ChannelsReply)
+        assert (reply.pedal, reply.force, reply.guidance) == (False, True, True)
+        wait_for(lambda: "pedal" not in status.get().msg.channels_enabled, 5, "status shows pedal off")
+        wait_for(lambda: not pedal.get().msg.enabled, 5, "pedal cue disabled")
+        reply = node.request(
+            keys.CHANNELS.key(rid), m.ChannelsRequest(header=m.Stamper("test")(), pedal=True), m.ChannelsReply
+        )
+        assert reply.pedal
+        wait_for(lambda: pedal.get().msg.enabled, 5, "pedal cue enabled again")
+    finally:
+        node.close()
+
+
+def _approach(procs: list[Proc], pedal_on: bool) -> dict[str, float]:
+    """Drive the 'approach' script at the corridor's end wall; return speeds near it and collisions."""
+    rid, port = _start(procs, "corridor", "approach", "--set", f"channels.pedal={'true' if pedal_on else 'false'}")
+    node = Node("test", rid, zenoh_cfg(port))
+    near: list[float] = []
+    try:
+        state = node.latest(keys.ROBOT_STATE, m.RobotState)
+        wait_for(lambda: state.get() and state.get().msg.mode == "TELEOP", 60, "TELEOP")
+        from tripilot.shared import description as desc
+
+        front = desc.ROBOT.base.footprint.x_max_m
+        wall = desc.CORRIDOR["end_wall_x_m"]
+        t_end = time.monotonic() + 25
+        while time.monotonic() < t_end:
+            s = state.get().msg
+            gap = wall - (s.base_pose.x_m + front)
+            if gap < 0.35:
+                near.append(s.base_twist.vx_mps)
+            time.sleep(0.02)
+        stats = node.request(keys.STATS.key(rid, service="robot"), None, m.ServiceStats)
+        final_gap = wall - (state.get().msg.base_pose.x_m + front)
+    finally:
+        node.close()
+        for p in reversed(procs):
+            p.stop()
+        procs.clear()
+    return {
+        "speed_near_max": max(near) if near else 0.0,
+        "collisions": stats.counters["collision_events"],
+        "final_gap_m": final_gap,
+        "near_samples": len(near),
+    }
+
+
+def test_pedal_feedback_lowers_approach_speed_and_prevents_the_collision(procs):
+    off = _approach(procs, pedal_on=False)
+    on = _approach(procs, pedal_on=True)
+    assert off["collisions"] >= 1, off
+    assert on["collisions"] < off["collisions"], (on, off)
+    assert on["speed_near_max"] < 0.8 * off["speed_near_max"], (on, off)
+    assert on["final_gap_m"] > 0.0, on
