@@ -29,17 +29,16 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import Service, free_port, pct, row, verdict, wait_for  # noqa: E402
+from common import Service, free_port, pct, row, verdict, wait_for
 
-from tripilot.shared import description as desc  # noqa: E402
-from tripilot.shared import keys  # noqa: E402
-from tripilot.shared import messages as m  # noqa: E402
-from tripilot.shared.transport import Node, ZenohConfig  # noqa: E402
+from tripilot.shared import description as desc
+from tripilot.shared import keys
+from tripilot.shared import messages as m
+from tripilot.shared.transport import Node, ZenohConfig
 
 
 def measure(seconds: float, rate_hz: float, robot_id: str, endpoint: str) -> tuple[list[float], list[float], dict]:
     node = Node("bench-station", robot_id, ZenohConfig(connect=(endpoint,), connect_timeout_s=30))
-    pings: dict[int, int] = {}
     raw_ms: list[float] = []
     lock = threading.Lock()
 
@@ -59,15 +58,24 @@ def measure(seconds: float, rate_hz: float, robot_id: str, endpoint: str) -> tup
 
     def command() -> m.WholeBodyCommand:
         return m.WholeBodyCommand(
-            header=pub.header(), base_twist=m.Twist2D(), base_twist_pedal=m.Twist2D(), base_twist_intent=m.Twist2D(),
-            arm_joint_names=desc.ARM_JOINT_NAMES, arm_q_rad=m.f64(q_hold), arm_dq_radps=m.f64(np.zeros(12)),
-            gripper_names=desc.GRIPPER_NAMES, gripper_m=m.f64([0.05, 0.05]), teleop=True)
+            header=pub.header(),
+            base_twist=m.Twist2D(),
+            base_twist_pedal=m.Twist2D(),
+            base_twist_intent=m.Twist2D(),
+            arm_joint_names=desc.ARM_JOINT_NAMES,
+            arm_q_rad=m.f64(q_hold),
+            arm_dq_radps=m.f64(np.zeros(12)),
+            gripper_names=desc.GRIPPER_NAMES,
+            gripper_m=m.f64([0.05, 0.05]),
+            teleop=True,
+        )
 
     for _ in range(20):
         pub.put(command())
         time.sleep(0.01)
-    reply = node.request(keys.MODE.key(robot_id), m.ModeRequest(header=m.Stamper("bench")(), mode="TELEOP"),
-                         m.ModeReply)
+    reply = node.request(
+        keys.MODE.key(robot_id), m.ModeRequest(header=m.Stamper("bench")(), mode="TELEOP"), m.ModeReply
+    )
     if reply.mode != "TELEOP":
         raise SystemExit(f"benchmark: robot refused TELEOP: {reply.detail}")
     # Warm-up, then reset the robot's histogram by reading it once and subtracting counts below.
@@ -99,21 +107,35 @@ def main() -> int:
     endpoint = f"tcp/127.0.0.1:{port}"
     rid = "bench"
     router = Service("router", ["router", "--listen", endpoint, "--robot-id", rid])
-    robot = Service("robot", ["robot", "--connect", endpoint, "--robot-id", rid, "--scene", "empty",
-                              "--set", "mujoco.cameras_enabled=false"])
+    robot = Service(
+        "robot",
+        [
+            "robot",
+            "--connect",
+            endpoint,
+            "--robot-id",
+            rid,
+            "--scene",
+            "empty",
+            "--set",
+            "mujoco.cameras_enabled=false",
+        ],
+    )
     try:
         raw, _, extra = measure(args.seconds, args.rate, rid, endpoint)
     finally:
         robot.stop()
         router.stop()
     st: m.ServiceStats = extra["robot_stats"]
-    p50_c, p99_c, max_c, n_c = st.latencies_ms["command_apply_ms"]
-    p50_r, p99_r = pct(raw, 50, 99)
+    p50_c, p99_c, _max_c, n_c = st.latencies_ms["command_apply_ms"]
+    _p50_r, p99_r = pct(raw, 50, 99)
     ratio = p99_c / p99_r if p99_r > 0 else float("inf")
     print("Command path, station publish -> robot apply (loopback, client -> Python router -> client)")
     print(row("raw Zenoh one-way (baseline, same processes)", raw))
-    print(f"  {'WholeBodyCommand publish -> applied':<44s} p50 {p50_c:8.3f} ms   p99 {p99_c:8.3f} ms   (n={n_c}, "
-          f"robot-side window of the last 4096)")
+    print(
+        f"  {'WholeBodyCommand publish -> applied':<44s} p50 {p50_c:8.3f} ms   p99 {p99_c:8.3f} ms   (n={n_c}, "
+        f"robot-side window of the last 4096)"
+    )
     print(f"  p99 ratio command / raw = {ratio:.2f}  (goal <= 1.5)  {verdict(ratio <= 1.5)}")
     print("  the paper reports 21.8 ms pedal-to-base on its ROS stack")
     return 0

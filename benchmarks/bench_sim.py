@@ -35,6 +35,7 @@ import pinocchio as pin
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import pct, row, verdict
+
 from tripilot.services.robot.backend import ArmTargets
 from tripilot.services.robot.mujoco_backend import MujocoBackend, MujocoBackendConfig
 from tripilot.shared import description as desc

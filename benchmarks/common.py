@@ -28,9 +28,13 @@ class Service:
         self.name = name
         self.log = Path(tempfile.mkdtemp(prefix="tripilot-bench-")) / f"{name}.log"
         env = dict(os.environ, PYTHONUNBUFFERED="1", MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
-        self.proc = subprocess.Popen([sys.executable, "-m", "tripilot.services.cli", *args],
-                                     stdout=open(self.log, "wb"), stderr=subprocess.STDOUT, env=env,  # noqa: SIM115
-                                     start_new_session=True)
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "tripilot.services.cli", *args],
+            stdout=open(self.log, "wb"),  # noqa: SIM115 - the child owns it
+            stderr=subprocess.STDOUT,
+            env=env,
+            start_new_session=True,
+        )
 
     def stop(self) -> None:
         if self.proc.poll() is None:

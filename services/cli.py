@@ -48,19 +48,47 @@ class Command:
 COMMANDS: dict[str, Command] = {
     c.name: c
     for c in (
-        Command("router", "run a Zenoh router (the rendezvous point for clients)", "tripilot.services.router",
-                service=True, config_class="RouterServiceConfig"),
-        Command("robot", "run the robot service (followers, base, lidar, cameras; MuJoCo or hardware)",
-                "tripilot.services.robot.service", service=True, config_class="RobotServiceConfig"),
-        Command("station", "run the operator station (pedal, leader arms, feedback cues)",
-                "tripilot.services.station.service", service=True, config_class="StationServiceConfig"),
-        Command("ui", "serve the browser dashboard (viser)", "tripilot.services.ui.service", service=True,
-                config_class="UiServiceConfig"),
-        Command("demo", "start router, MuJoCo robot, scripted station and dashboard on this machine",
-                "tripilot.services.demo"),
-        Command("keys", "print every Zenoh key expression (key, message, publisher, rate)", "tripilot.services.keys_cli"),
-        Command("config", "print a service's effective config, or the reference of every field",
-                "tripilot.services.config_cli"),
+        Command(
+            "router",
+            "run a Zenoh router (the rendezvous point for clients)",
+            "tripilot.services.router",
+            service=True,
+            config_class="RouterServiceConfig",
+        ),
+        Command(
+            "robot",
+            "run the robot service (followers, base, lidar, cameras; MuJoCo or hardware)",
+            "tripilot.services.robot.service",
+            service=True,
+            config_class="RobotServiceConfig",
+        ),
+        Command(
+            "station",
+            "run the operator station (pedal, leader arms, feedback cues)",
+            "tripilot.services.station.service",
+            service=True,
+            config_class="StationServiceConfig",
+        ),
+        Command(
+            "ui",
+            "serve the browser dashboard (viser)",
+            "tripilot.services.ui.service",
+            service=True,
+            config_class="UiServiceConfig",
+        ),
+        Command(
+            "demo",
+            "start router, MuJoCo robot, scripted station and dashboard on this machine",
+            "tripilot.services.demo",
+        ),
+        Command(
+            "keys", "print every Zenoh key expression (key, message, publisher, rate)", "tripilot.services.keys_cli"
+        ),
+        Command(
+            "config",
+            "print a service's effective config, or the reference of every field",
+            "tripilot.services.config_cli",
+        ),
         Command("doctor", "check a rig config against this machine and name what is wrong", "tripilot.services.doctor"),
         Command("field", "train or inspect the manipulability field artifact", "tripilot.services.field_cli"),
     )
@@ -72,13 +100,29 @@ def add_network_arguments(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("network (override the config file)")
     g.add_argument("--config", metavar="FILE", help="TOML config file for this service (default: built-in defaults)")
     g.add_argument("--robot-id", metavar="ID", help="robot id: keys live under tripilot/<ID>/ (default: robot)")
-    g.add_argument("--connect", metavar="ENDPOINT", action="append", default=None,
-                   help="endpoint to connect to, e.g. tcp/10.0.0.2:7447 (repeatable; replaces the config's list)")
-    g.add_argument("--listen", metavar="ENDPOINT", action="append", default=None,
-                   help="endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable; replaces the config's list)")
+    g.add_argument(
+        "--connect",
+        metavar="ENDPOINT",
+        action="append",
+        default=None,
+        help="endpoint to connect to, e.g. tcp/10.0.0.2:7447 (repeatable; replaces the config's list)",
+    )
+    g.add_argument(
+        "--listen",
+        metavar="ENDPOINT",
+        action="append",
+        default=None,
+        help="endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable; replaces the config's list)",
+    )
     g.add_argument("--mode", choices=("client", "peer"), help="client (behind a router) or peer (full mesh)")
-    g.add_argument("--set", metavar="KEY=VALUE", action="append", default=[], dest="overrides",
-                   help="override any config field, e.g. --set watchdog.deadline_ms=150 (repeatable)")
+    g.add_argument(
+        "--set",
+        metavar="KEY=VALUE",
+        action="append",
+        default=[],
+        dest="overrides",
+        help="override any config field, e.g. --set watchdog.deadline_ms=150 (repeatable)",
+    )
     g.add_argument("--log-level", choices=("DEBUG", "INFO", "WARNING", "ERROR"), help="logging level")
 
 
@@ -143,8 +187,9 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
         doc = (module.__doc__ if module is not None else None) or cmd.help
         if missing:
             doc += f"\n\nUnavailable on this host: module {missing!r} is missing (pip install 'tripilot-ff[ui]'?)."
-        p = sub.add_parser(cmd.name, help=cmd.help, description=doc.strip(),
-                           formatter_class=argparse.RawDescriptionHelpFormatter)
+        p = sub.add_parser(
+            cmd.name, help=cmd.help, description=doc.strip(), formatter_class=argparse.RawDescriptionHelpFormatter
+        )
         if cmd.service:
             add_network_arguments(p)
         add_args = getattr(module, "add_arguments", None)
@@ -173,8 +218,11 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return EXIT_CONFIG
     if args._missing:
-        print(f"tripilot {cmd.name}: needs the missing module {args._missing!r}; install the matching extra, "
-              "e.g. pip install 'tripilot-ff[ui]'", file=sys.stderr)
+        print(
+            f"tripilot {cmd.name}: needs the missing module {args._missing!r}; install the matching extra, "
+            "e.g. pip install 'tripilot-ff[ui]'",
+            file=sys.stderr,
+        )
         return EXIT_CONFIG
     try:
         if cmd.service:

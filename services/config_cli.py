@@ -1,7 +1,7 @@
 """Show configuration: a service's effective config (file + overrides), or the full reference.
 
-    tripilot config robot --config deploy/robot.toml --set watchdog.deadline_ms=150
-    tripilot config --reference          # every field of every service (docs/config.md)
+tripilot config robot --config deploy/robot.toml --set watchdog.deadline_ms=150
+tripilot config --reference          # every field of every service (docs/config.md)
 """
 
 from __future__ import annotations
@@ -14,11 +14,21 @@ from tripilot.shared import config as config_mod
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("service", nargs="?", choices=("router", "robot", "station", "ui"),
-                   help="service whose effective config to print")
+    p.add_argument(
+        "service",
+        nargs="?",
+        choices=("router", "robot", "station", "ui"),
+        help="service whose effective config to print",
+    )
     p.add_argument("--config", metavar="FILE", help="the service's TOML file")
-    p.add_argument("--set", metavar="KEY=VALUE", action="append", default=[], dest="overrides",
-                   help="override a field (repeatable)")
+    p.add_argument(
+        "--set",
+        metavar="KEY=VALUE",
+        action="append",
+        default=[],
+        dest="overrides",
+        help="override a field (repeatable)",
+    )
     p.add_argument("--reference", action="store_true", help="print the reference of every field (Markdown)")
 
 

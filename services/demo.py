@@ -40,14 +40,25 @@ CHANNELS = ("pedal", "force", "guidance")
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--headless", action="store_true", help="no dashboard; run for --duration and print a summary")
-    p.add_argument("--duration", type=float, metavar="SECONDS",
-                   help="stop after this long (default: the script's length with --headless, else until Ctrl-C)")
+    p.add_argument(
+        "--duration",
+        type=float,
+        metavar="SECONDS",
+        help="stop after this long (default: the script's length with --headless, else until Ctrl-C)",
+    )
     p.add_argument("--scene", default="room", help="MuJoCo scene (default: room)")
     p.add_argument("--script", default="demo", help="station operator script (default: demo), or a .toml path")
-    p.add_argument("--operator", choices=("script", "dashboard"), default="script",
-                   help="who drives: the task script, or you from the dashboard's virtual operator")
-    p.add_argument("--channels", default="pedal,force,guidance",
-                   help="feedback channels on, comma-separated from pedal,force,guidance, or 'none'")
+    p.add_argument(
+        "--operator",
+        choices=("script", "dashboard"),
+        default="script",
+        help="who drives: the task script, or you from the dashboard's virtual operator",
+    )
+    p.add_argument(
+        "--channels",
+        default="pedal,force,guidance",
+        help="feedback channels on, comma-separated from pedal,force,guidance, or 'none'",
+    )
     p.add_argument("--no-cameras", action="store_true", help="do not render or stream the cameras")
     p.add_argument("--robot-id", default="demo", help="robot id (default: demo)")
     p.add_argument("--router-port", type=int, default=0, help="router TCP port on 127.0.0.1 (default: a free one)")
@@ -81,19 +92,23 @@ class Summary:
 
     def lines(self) -> list[str]:
         out = [f"demo ran for {self.duration_s:.1f} s"]
-        out.append(f"  commands received by the robot: {self.counter('robot', 'commands_received'):.0f}"
-                   f" (applied {self.counter('robot', 'commands_applied'):.0f})")
+        out.append(
+            f"  commands received by the robot: {self.counter('robot', 'commands_received'):.0f}"
+            f" (applied {self.counter('robot', 'commands_applied'):.0f})"
+        )
         out.append(f"  distance driven: {self.counter('robot', 'distance_driven_m'):.2f} m")
         out.append(f"  watchdog events: {self.counter('robot', 'watchdog_events'):.0f}")
         out.append(f"  collisions (robot-environment contact events): {self.counter('robot', 'collision_events'):.0f}")
         lat = self.stats.get("robot")
         if lat and "command_apply_ms" in lat.latencies_ms:
-            p50, p99, mx, n = lat.latencies_ms["command_apply_ms"]
+            p50, p99, _mx, n = lat.latencies_ms["command_apply_ms"]
             out.append(f"  command publish-to-apply latency: p50 {p50:.2f} ms, p99 {p99:.2f} ms ({n} samples)")
         for name, st in self.stats.items():
             for lp in st.loops:
-                out.append(f"  loop {lp.name}: {lp.ticks} ticks at {lp.achieved_hz:.1f}/{lp.rate_hz:.0f} Hz, "
-                           f"{lp.overruns} overruns, jitter p99 {lp.jitter_p99_ms:.2f} ms")
+                out.append(
+                    f"  loop {lp.name}: {lp.ticks} ticks at {lp.achieved_hz:.1f}/{lp.rate_hz:.0f} Hz, "
+                    f"{lp.overruns} overruns, jitter p99 {lp.jitter_p99_ms:.2f} ms"
+                )
             if st.bad_messages:
                 out.append(f"  {name}: rejected messages {st.bad_messages}")
         for name, code in self.exit_codes.items():
@@ -118,7 +133,9 @@ class Demo:
         channels = set() if args.channels == "none" else {c.strip() for c in args.channels.split(",") if c.strip()}
         unknown = channels - set(CHANNELS)
         if unknown:
-            raise TripilotError(f"--channels: unknown channel(s) {', '.join(sorted(unknown))}; use {', '.join(CHANNELS)}")
+            raise TripilotError(
+                f"--channels: unknown channel(s) {', '.join(sorted(unknown))}; use {', '.join(CHANNELS)}"
+            )
         self.channels = channels
 
     def _spawn(self, name: str, argv: list[str]) -> Child:
@@ -126,8 +143,13 @@ class Demo:
         logf = open(path, "wb")  # noqa: SIM115 - owned by the child's lifetime
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         env.setdefault("MUJOCO_GL", "egl")
-        proc = subprocess.Popen([sys.executable, "-m", "tripilot.services.cli", *argv], stdout=logf,
-                                stderr=subprocess.STDOUT, env=env, start_new_session=True)
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "tripilot.services.cli", *argv],
+            stdout=logf,
+            stderr=subprocess.STDOUT,
+            env=env,
+            start_new_session=True,
+        )
         child = Child(name, proc, path)
         self.children.append(child)
         log.info("started %s (pid %d), log %s", name, proc.pid, path)
@@ -159,8 +181,9 @@ class Demo:
                 with lock:
                     seen.add(parts[3])
 
-        node.session.liveliness().declare_subscriber(keys.alive_prefix(self.args.robot_id) + "/**", on_token,
-                                                     history=True)
+        node.session.liveliness().declare_subscriber(
+            keys.alive_prefix(self.args.robot_id) + "/**", on_token, history=True
+        )
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             self._check_children()
@@ -170,8 +193,10 @@ class Demo:
             time.sleep(0.1)
         with lock:
             missing = wanted - seen
-        raise TransportError(f"demo: {', '.join(sorted(missing))} did not come up within {timeout_s:.0f} s; "
-                             f"see the logs in {self.log_dir}")
+        raise TransportError(
+            f"demo: {', '.join(sorted(missing))} did not come up within {timeout_s:.0f} s; "
+            f"see the logs in {self.log_dir}"
+        )
 
     def _check_children(self) -> None:
         for c in self.children:
@@ -179,15 +204,18 @@ class Demo:
             if code is not None and c.returncode is None:
                 c.returncode = code
                 tail = c.log_path.read_text(errors="replace").strip().splitlines()[-15:]
-                raise TripilotError(f"demo: {c.name} exited early with code {code}; last lines of {c.log_path}:\n"
-                                    + "\n".join("    " + t for t in tail))
+                raise TripilotError(
+                    f"demo: {c.name} exited early with code {code}; last lines of {c.log_path}:\n"
+                    + "\n".join("    " + t for t in tail)
+                )
 
     def collect(self, node: Node) -> dict[str, m.ServiceStats]:
         out: dict[str, m.ServiceStats] = {}
         for name in ("robot", "station", "ui"):
             try:
-                out[name] = node.request(keys.STATS.key(self.args.robot_id, service=name), None, m.ServiceStats,
-                                         timeout_s=2.0)
+                out[name] = node.request(
+                    keys.STATS.key(self.args.robot_id, service=name), None, m.ServiceStats, timeout_s=2.0
+                )
             except TransportError:
                 continue
         return out

@@ -44,5 +44,5 @@ def run(cfg: RouterServiceConfig, stop: threading.Event) -> int:
         stop.wait()
     finally:
         node.close()
-        session.close()
+        session.close()  # type: ignore[no-untyped-call]
     return 0

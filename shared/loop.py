@@ -151,3 +151,28 @@ class RateLoop:
             f"{s.overruns} overruns, jitter p50 {s.jitter_p50_ms:.3f} ms p99 {s.jitter_p99_ms:.3f} ms "
             f"max {s.jitter_max_ms:.3f} ms, busy p99 {s.busy_p99_ms:.3f} ms"
         )
+
+
+class Every:
+    """A sub-rate inside a faster loop: ``due(now)`` is true at ``rate_hz`` on average, never bunched.
+
+    Unlike "every n-th tick" it keeps the exact rate when the loop rate is not a
+    multiple of it (200 Hz state inside a 500 Hz control loop).
+    """
+
+    def __init__(self, rate_hz: float) -> None:
+        if rate_hz <= 0:
+            raise ValueError(f"rate_hz must be > 0, got {rate_hz}")
+        self.period_s = 1.0 / rate_hz
+        self._next: float | None = None
+
+    def due(self, now_s: float) -> bool:
+        if self._next is None:
+            self._next = now_s + self.period_s
+            return True
+        if now_s < self._next:
+            return False
+        self._next += self.period_s
+        if now_s - self._next > self.period_s:  # fell far behind: resynchronise instead of bursting
+            self._next = now_s + self.period_s
+        return True

@@ -43,8 +43,9 @@ class Proc:
             cmd = ["ip", "netns", "exec", netns, *cmd]
         full_env = dict(os.environ, PYTHONUNBUFFERED="1", MUJOCO_GL="egl")
         full_env.update(env or {})
-        self.p = subprocess.Popen(cmd, stdout=self._log, stderr=subprocess.STDOUT, env=full_env, cwd=REPO,
-                                  start_new_session=True)
+        self.p = subprocess.Popen(
+            cmd, stdout=self._log, stderr=subprocess.STDOUT, env=full_env, cwd=REPO, start_new_session=True
+        )
 
     def output(self) -> str:
         self._log.flush()

@@ -7,6 +7,7 @@ import math
 import mujoco
 import numpy as np
 import pytest
+
 from tripilot.shared import description as desc
 from tripilot.shared.errors import ConfigError
 

@@ -9,6 +9,7 @@ import numpy as np
 import pinocchio as pin
 import pytest
 from test_description import dh_flange, random_arm_q
+
 from tripilot.shared import description as desc
 from tripilot.shared.dynamics import ArmModel
 from tripilot.shared.errors import ConfigError

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import threading
 import time
 
@@ -39,7 +40,7 @@ def test_a_slow_body_counts_overruns_and_skips_instead_of_bursting():
 
     run_for(loop, body, 0.3)
     assert loop.overruns >= 1
-    gaps = [b - a for a, b in zip(stamps, stamps[1:])]
+    gaps = [b - a for a, b in itertools.pairwise(stamps)]
     # After the stall the loop must not fire a burst of back-to-back catch-up ticks.
     assert sum(1 for g in gaps[5:10] if g < 0.001) <= 1
 

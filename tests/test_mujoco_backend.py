@@ -8,6 +8,7 @@ import time
 
 import numpy as np
 import pytest
+
 from tripilot.services.robot.backend import ArmTargets, CameraSource, LidarSource, RobotBackend
 from tripilot.services.robot.mujoco_backend import PIPER_MNM_PER_MA, MujocoBackend, MujocoBackendConfig
 from tripilot.shared import description as desc

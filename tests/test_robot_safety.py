@@ -17,11 +17,21 @@ NAMES = tuple(f"{s}_joint{i}" for s in ("left", "right") for i in range(1, 7))
 def spec() -> RobotSpec:
     lo = np.full(12, -2.0)
     lo[1] = 0.0  # like PiPER joint 2
-    return RobotSpec(arm_joint_names=NAMES, gripper_names=("l", "r"), arm_q_min_rad=lo, arm_q_max_rad=np.full(12, 2.0),
-                     arm_dq_max_radps=np.full(12, 3.0), arm_tau_max_nm=np.full(12, 8.0), gripper_min_m=0.0,
-                     gripper_max_m=0.07, base_v_max_mps=1.5, base_w_max_radps=4.8, base_a_max_mps2=2.0,
-                     base_alpha_max_radps2=6.0, footprint=Box2D(x_min_m=-0.37, x_max_m=0.37, y_min_m=-0.25,
-                                                                 y_max_m=0.25))
+    return RobotSpec(
+        arm_joint_names=NAMES,
+        gripper_names=("l", "r"),
+        arm_q_min_rad=lo,
+        arm_q_max_rad=np.full(12, 2.0),
+        arm_dq_max_radps=np.full(12, 3.0),
+        arm_tau_max_nm=np.full(12, 8.0),
+        gripper_min_m=0.0,
+        gripper_max_m=0.07,
+        base_v_max_mps=1.5,
+        base_w_max_radps=4.8,
+        base_a_max_mps2=2.0,
+        base_alpha_max_radps2=6.0,
+        footprint=Box2D(x_min_m=-0.37, x_max_m=0.37, y_min_m=-0.25, y_max_m=0.25),
+    )
 
 
 def test_modes_follow_the_documented_transitions():

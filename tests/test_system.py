@@ -244,8 +244,8 @@ def test_two_hosts_talk_only_through_the_router(procs, two_hosts):
     )
     # The station host cannot reach the robot host directly: only the router's endpoint.
     probe = (
-        "import socket,sys\ntry: socket.create_connection(('%s.2', 9), timeout=1)\n"
-        "except OSError: sys.exit(1)" % robot_net
+        f"import socket,sys\ntry: socket.create_connection(('{robot_net}.2', 9), timeout=1)\n"
+        "except OSError: sys.exit(1)"
     )
     direct = subprocess.run(["ip", "netns", "exec", station_ns, "python3", "-c", probe], capture_output=True)
     assert direct.returncode != 0, "the two hosts must not have a direct route"

@@ -54,8 +54,13 @@ def test_old_or_replayed_messages_are_dropped(router):
         pub = a.publisher(keys.ESTOP)
         time.sleep(0.3)
         h_new = pub.header()
-        h_old = m.Header(schema=1, source=h_new.source, seq=h_new.seq - 1 if h_new.seq > 1 else 0,
-                         t_mono_ns=h_new.t_mono_ns, t_wall_ns=h_new.t_wall_ns)
+        h_old = m.Header(
+            schema=1,
+            source=h_new.source,
+            seq=h_new.seq - 1 if h_new.seq > 1 else 0,
+            t_mono_ns=h_new.t_mono_ns,
+            t_wall_ns=h_new.t_wall_ns,
+        )
         pub.put(m.EStop(header=h_new, reason="new"))
         wait_for(lambda: sub.get() is not None, 3.0, "first message")
         pub.put(m.EStop(header=h_old, reason="old"))
@@ -127,8 +132,9 @@ def test_ping_echo_reports_receive_time(router):
     bench = Node("bench", "r1", zenoh_cfg(router))
     got: list[bytes] = []
     try:
-        bench.session.declare_subscriber(keys.PING_ECHO.key("r1", service="robot"),
-                                         lambda s: got.append(s.payload.to_bytes()))
+        bench.session.declare_subscriber(
+            keys.PING_ECHO.key("r1", service="robot"), lambda s: got.append(s.payload.to_bytes())
+        )
         time.sleep(0.3)
         t_send = time.monotonic_ns()
         bench.session.put(keys.PING.key("r1", service="robot"), struct.pack("<q", t_send))
@@ -177,8 +183,15 @@ def test_array_messages_cross_the_wire_intact(router):
         time.sleep(0.3)
         names = tuple(f"j{i}" for i in range(12))
         q = np.linspace(-1, 1, 12)
-        pub.put(m.OperatorInput(header=pub.header(), pedal_target_rad=m.f64([0.1, 0, 0]), arm_joint_names=names,
-                                arm_q_target_rad=m.f64(q), gripper_m=m.f64([0.01, 0.02])))
+        pub.put(
+            m.OperatorInput(
+                header=pub.header(),
+                pedal_target_rad=m.f64([0.1, 0, 0]),
+                arm_joint_names=names,
+                arm_q_target_rad=m.f64(q),
+                gripper_m=m.f64([0.01, 0.02]),
+            )
+        )
         rec = wait_for(sub.get, 3.0, "operator input")
         np.testing.assert_array_equal(rec.msg.arm_q_target_rad, q)
     finally:

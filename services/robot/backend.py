@@ -16,6 +16,8 @@ from dataclasses import dataclass, field
 from typing import Protocol, runtime_checkable
 
 import numpy as np
+
+from tripilot.shared.devices import CameraImage, CameraSource, LidarInfo, LidarRevolution, LidarSource
 from tripilot.shared.messages import Box2D, Pose2D, Twist2D
 
 
@@ -70,39 +72,6 @@ class RobotSample:
     contacts: int = 0
 
 
-@dataclass(frozen=True)
-class LidarRevolution:
-    """One assembled 360-degree scan, as the lidar (or its simulation) delivered it."""
-
-    t_mono_ns: int
-    angles_rad: np.ndarray
-    ranges_m: np.ndarray
-    quality: np.ndarray
-
-
-@dataclass(frozen=True)
-class LidarInfo:
-    mount: Pose2D
-    range_min_m: float
-    range_max_m: float
-    rate_hz: float
-
-
-@dataclass(frozen=True)
-class CameraImage:
-    """One captured camera image: colour (H, W, 3) uint8 or depth (H, W) uint16 millimetres."""
-
-    camera: str
-    stream: str
-    t_mono_ns: int
-    pixels: np.ndarray
-    fx_px: float
-    fy_px: float
-    cx_px: float
-    cy_px: float
-    T_base_camera: np.ndarray
-
-
 @runtime_checkable
 class RobotBackend(Protocol):
     """Arms and base. Everything else is optional (see LidarSource, CameraSource)."""
@@ -132,22 +101,6 @@ class RobotBackend(Protocol):
         """Immediate safe state: base twist zero, arms hold their current measured pose."""
 
 
-@runtime_checkable
-class LidarSource(Protocol):
-    lidar_info: LidarInfo
-
-    def poll_scan(self) -> LidarRevolution | None:
-        """A newly completed revolution since the last call, or None."""
-
-
-@runtime_checkable
-class CameraSource(Protocol):
-    camera_names: tuple[str, ...]
-
-    def poll_images(self) -> list[CameraImage]:
-        """Images captured since the last call (colour and depth per camera)."""
-
-
 @dataclass
 class BackendFaults:
     """Helper for backends: a set of active fault strings with change detection."""
@@ -164,3 +117,17 @@ class BackendFaults:
 
     def snapshot(self) -> tuple[str, ...]:
         return tuple(sorted(self.active))
+
+
+__all__ = [
+    "ArmTargets",
+    "BackendFaults",
+    "CameraImage",
+    "CameraSource",
+    "LidarInfo",
+    "LidarRevolution",
+    "LidarSource",
+    "RobotBackend",
+    "RobotSample",
+    "RobotSpec",
+]

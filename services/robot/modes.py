@@ -77,7 +77,9 @@ class ModeMachine:
                 self.resume_teleop = False
                 return Decision(True, "HOLD", "reset from ESTOP", self._go("HOLD", "reset"))
             if mode == "POLICY":
-                return Decision(False, self.mode, "POLICY needs a policy service, which this build does not have", False)
+                return Decision(
+                    False, self.mode, "POLICY needs a policy service, which this build does not have", False
+                )
             if mode not in TRANSITIONS[self.mode]:
                 hint = " (send RESET first)" if self.mode == "ESTOP" else ""
                 return Decision(False, self.mode, f"cannot go from {self.mode} to {mode}{hint}", False)

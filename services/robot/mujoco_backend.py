@@ -68,6 +68,7 @@ from typing import Any
 
 import mujoco
 import numpy as np
+
 from tripilot.shared import description as desc
 from tripilot.shared.config import setting
 from tripilot.shared.errors import ConfigError, DeviceError
@@ -119,10 +120,10 @@ class MujocoBackendConfig:
     )
     seed: int = setting(0, "Seed of the sensor-noise generator", min=0)
     kp_scale: tuple[float, ...] = setting(
-        (100.0, 200.0, 100.0, 15.0, 15.0, 15.0), "Joint kp (N·m/rad) per unit of MIT wire kp, joints 1-6"
+        desc.PIPER.mit_kp_scale, "Joint kp (N·m/rad) per unit of MIT wire kp, joints 1-6"
     )
     kd_scale: tuple[float, ...] = setting(
-        (45.0, 60.0, 25.0, 2.5, 2.5, 2.5), "Joint kd (N·m·s/rad) per unit of MIT wire kd, joints 1-6"
+        desc.PIPER.mit_kd_scale, "Joint kd (N·m·s/rad) per unit of MIT wire kd, joints 1-6"
     )
     effort_report_scale: tuple[float, ...] = setting(
         (1.0, 1.0, 1.0, 1.0, 1.0, 1.0),

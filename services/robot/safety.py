@@ -32,18 +32,23 @@ class SafetyConfig:
 
     joint_margin_rad: float = setting(0.01, "Keep joint targets this far inside the joint limits", min=0.0, unit="rad")
     joint_velocity_scale: float = setting(
-        1.0, "Fraction of each joint's velocity limit a target may move at", min=0.05, max=1.0)
-    base_v_max_mps: float = setting(1.0, "Base translational speed limit per axis (<= the base's own)", min=0.0,
-                                    unit="m/s")
+        1.0, "Fraction of each joint's velocity limit a target may move at", min=0.05, max=1.0
+    )
+    base_v_max_mps: float = setting(
+        1.0, "Base translational speed limit per axis (<= the base's own)", min=0.0, unit="m/s"
+    )
     base_w_max_radps: float = setting(1.5708, "Base yaw-rate limit (<= the base's own)", min=0.0, unit="rad/s")
     base_a_max_mps2: float = setting(1.5, "Base translational acceleration limit", min=0.05, unit="m/s^2")
     base_alpha_max_radps2: float = setting(4.0, "Base yaw acceleration limit", min=0.05, unit="rad/s^2")
     start_max_deviation_rad: float = setting(
-        0.8, "Refuse to engage when leader and follower differ by more than this on any joint", min=0.01, unit="rad")
-    start_ramp_speed_radps: float = setting(0.6, "Joint speed of the start-up ramp to the leader's pose", min=0.05,
-                                            unit="rad/s")
-    start_converged_rad: float = setting(0.02, "The ramp ends when every joint is this close to its target", min=0.001,
-                                         unit="rad")
+        0.8, "Refuse to engage when leader and follower differ by more than this on any joint", min=0.01, unit="rad"
+    )
+    start_ramp_speed_radps: float = setting(
+        0.6, "Joint speed of the start-up ramp to the leader's pose", min=0.05, unit="rad/s"
+    )
+    start_converged_rad: float = setting(
+        0.02, "The ramp ends when every joint is this close to its target", min=0.001, unit="rad"
+    )
 
 
 @dataclass
@@ -77,16 +82,20 @@ class CommandFilter:
         self._dq_max = self.spec.arm_dq_max_radps * self.cfg.joint_velocity_scale
         self._names = np.array(self.spec.arm_joint_names)
         s = self.spec
-        self._v_max = np.array([
-            min(self.cfg.base_v_max_mps, s.base_v_max_mps),
-            min(self.cfg.base_v_max_mps, s.base_v_max_mps),
-            min(self.cfg.base_w_max_radps, s.base_w_max_radps),
-        ])
-        self._a_max = np.array([
-            min(self.cfg.base_a_max_mps2, s.base_a_max_mps2),
-            min(self.cfg.base_a_max_mps2, s.base_a_max_mps2),
-            min(self.cfg.base_alpha_max_radps2, s.base_alpha_max_radps2),
-        ])
+        self._v_max = np.array(
+            [
+                min(self.cfg.base_v_max_mps, s.base_v_max_mps),
+                min(self.cfg.base_v_max_mps, s.base_v_max_mps),
+                min(self.cfg.base_w_max_radps, s.base_w_max_radps),
+            ]
+        )
+        self._a_max = np.array(
+            [
+                min(self.cfg.base_a_max_mps2, s.base_a_max_mps2),
+                min(self.cfg.base_a_max_mps2, s.base_a_max_mps2),
+                min(self.cfg.base_alpha_max_radps2, s.base_alpha_max_radps2),
+            ]
+        )
 
     # -- arms --------------------------------------------------------------------
 
@@ -143,7 +152,8 @@ class CommandFilter:
             clamped |= vel_clamped
         self.q_prev, self.t_prev_s = out, now_s
         self.clamped_now = tuple(str(n) for n in self._names[clamped])
-        return out
+        result: np.ndarray = out
+        return result
 
     def gripper(self, g_cmd: np.ndarray) -> np.ndarray:
         g = np.asarray(g_cmd, dtype=np.float64)

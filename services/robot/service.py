@@ -31,7 +31,7 @@ from tripilot.shared import messages as m
 from tripilot.shared.config import section, setting
 from tripilot.shared.errors import DeviceError, SafetyError
 from tripilot.shared.feedback.clearance import ClearanceConfig, clearance_profile
-from tripilot.shared.loop import RateLoop
+from tripilot.shared.loop import Every, RateLoop
 from tripilot.shared.runtime import ServiceBase
 from tripilot.shared.transport import Node, Received
 
@@ -45,17 +45,20 @@ log = logging.getLogger(__name__)
 
 @dataclass(frozen=True)
 class WatchdogConfig:
-    deadline_ms: float = setting(100.0, "Hold when the newest station command is older than this", min=5.0,
-                                 max=2000.0, unit="ms")
+    deadline_ms: float = setting(
+        100.0, "Hold when the newest station command is older than this", min=5.0, max=2000.0, unit="ms"
+    )
 
 
 @dataclass(frozen=True)
 class RatesConfig:
-    control_hz: float = setting(500.0, "Control loop: backend step, watchdog, base slew", min=50.0, max=2000.0,
-                                unit="Hz")
+    control_hz: float = setting(
+        500.0, "Control loop: backend step, watchdog, base slew", min=50.0, max=2000.0, unit="Hz"
+    )
     state_hz: float = setting(100.0, "Robot state publish rate", min=1.0, max=200.0, unit="Hz")
-    camera_hz: float = setting(30.0, "Camera publish rate (the backend captures at its own rate)", min=0.5, max=60.0,
-                               unit="Hz")
+    camera_hz: float = setting(
+        30.0, "Camera publish rate (the backend captures at its own rate)", min=0.5, max=60.0, unit="Hz"
+    )
     jpeg_quality: int = setting(80, "JPEG quality of colour frames", min=10, max=95)
 
 
@@ -63,24 +66,23 @@ class RatesConfig:
 class FollowerGains:
     """PiPER MIT wire values for the followers (tab:app_control)."""
 
-    kp: float = setting(7.0, "Follower MIT Kp (wire value; the backend maps it to joint stiffness)", min=0.0,
-                        max=500.0)
+    kp: float = setting(7.0, "Follower MIT Kp (wire value; the backend maps it to joint stiffness)", min=0.0, max=500.0)
     kd: float = setting(0.8, "Follower MIT Kd (wire value)", min=0.0, max=5.0)
-    velocity_feedforward: bool = setting(
-        False, "Send the leader's joint velocity as dq* (the paper: no feed-forward)")
+    velocity_feedforward: bool = setting(False, "Send the leader's joint velocity as dq* (the paper: no feed-forward)")
 
 
 @dataclass(frozen=True)
 class CarryConfig:
     box: tuple[float, float, float, float] | None = setting(
-        None, "Carried-object box [x_min, x_max, y_min, y_max] in the base frame, for the clearance profile",
-        unit="m")
+        None, "Carried-object box [x_min, x_max, y_min, y_max] in the base frame, for the clearance profile", unit="m"
+    )
 
 
 @dataclass(frozen=True)
 class RobotServiceConfig(ServiceBase):
     backend: Literal["mujoco", "sim-can", "hardware"] = setting(
-        "mujoco", "What moves: the MuJoCo simulation, the real drivers over simulated buses, or the real rig")
+        "mujoco", "What moves: the MuJoCo simulation, the real drivers over simulated buses, or the real rig"
+    )
     rig_file: str = setting("", "Rig config (TOML) for backend hardware or sim-can; empty = built-in example rig")
     mujoco: MujocoBackendConfig = section(MujocoBackendConfig, "MuJoCo backend")
     watchdog: WatchdogConfig = section(WatchdogConfig, "Command watchdog")
@@ -90,12 +92,16 @@ class RobotServiceConfig(ServiceBase):
     clearance: ClearanceConfig = section(ClearanceConfig, "Lidar clearance profile")
     carry: CarryConfig = section(CarryConfig, "Carried-object box")
     start_mode: Literal["HOLD", "TELEOP"] = setting(
-        "HOLD", "Mode after start-up; TELEOP only engages once fresh commands arrive within the deviation limit")
+        "HOLD", "Mode after start-up; TELEOP only engages once fresh commands arrive within the deviation limit"
+    )
 
 
 def add_arguments(p: Any) -> None:
-    p.add_argument("--hardware", choices=("mujoco", "sim-can", "hardware"),
-                   help="backend: mujoco (default), sim-can (real drivers, simulated firmware), hardware (the rig)")
+    p.add_argument(
+        "--hardware",
+        choices=("mujoco", "sim-can", "hardware"),
+        help="backend: mujoco (default), sim-can (real drivers, simulated firmware), hardware (the rig)",
+    )
     p.add_argument("--scene", help="MuJoCo scene (room, corridor, empty)")
 
 
@@ -167,7 +173,7 @@ class RobotService:
         self.commands_applied = 0
         self.distance_m = 0.0
         self._last_pose: m.Pose2D | None = None
-        self._carry: m.Box2D | None = m.Box2D(*cfg.carry.box) if cfg.carry.box else None  # type: ignore[misc]
+        self._carry: m.Box2D | None = _box(cfg.carry.box)
         self._last_faults: tuple[str, ...] = ()
         self._state_pub = node.publisher(keys.ROBOT_STATE)
         self._scan_pub = node.publisher(keys.LIDAR_SCAN)
@@ -189,8 +195,13 @@ class RobotService:
         if cmd.arm_joint_names != self.spec.arm_joint_names or cmd.gripper_names != self.spec.gripper_names:
             from tripilot.shared.errors import MessageError
 
-            self.node.bad_message(self._commands.key, MessageError(
-                "invalid", f"joint names {cmd.arm_joint_names} do not match this robot's {self.spec.arm_joint_names}"))
+            self.node.bad_message(
+                self._commands.key,
+                MessageError(
+                    "invalid",
+                    f"joint names {cmd.arm_joint_names} do not match this robot's {self.spec.arm_joint_names}",
+                ),
+            )
             return
         now_s = rec.t_recv_ns * 1e-9
         with self._lock:
@@ -213,8 +224,9 @@ class RobotService:
         g = self.filter.gripper(cmd.gripper_m)
         dq = cmd.arm_dq_radps if self.cfg.gains.velocity_feedforward and not self.filter.ramping else self._zeros
         self._q_target, self._g_target = q, g
-        self.backend.write_arms(ArmTargets(q_rad=q, dq_radps=np.asarray(dq), kp=self._kp, kd=self._kd,
-                                           tau_ff_nm=self._zeros, gripper_m=g))
+        self.backend.write_arms(
+            ArmTargets(q_rad=q, dq_radps=np.asarray(dq), kp=self._kp, kd=self._kd, tau_ff_nm=self._zeros, gripper_m=g)
+        )
         self._base_target = cmd.base_twist
         self._base_applied = self.filter.base(cmd.base_twist, now_s)
         self.backend.write_base(self._base_applied)
@@ -244,8 +256,11 @@ class RobotService:
         self._base_target = None
         self._base_applied = m.Twist2D()
         self.backend.safe_stop()
-        self.backend.write_arms(ArmTargets(q_rad=q, dq_radps=self._zeros, kp=self._kp, kd=self._kd,
-                                           tau_ff_nm=self._zeros, gripper_m=self._g_target))
+        self.backend.write_arms(
+            ArmTargets(
+                q_rad=q, dq_radps=self._zeros, kp=self._kp, kd=self._kd, tau_ff_nm=self._zeros, gripper_m=self._g_target
+            )
+        )
         self.backend.write_base(m.Twist2D())
         mode, _ = self.modes.snapshot()
         if mode == "TELEOP":
@@ -281,8 +296,12 @@ class RobotService:
                     self.watchdog_tripped = False
                 elif decision.mode in ("HOLD", "ESTOP"):
                     self._hold(req.reason or "request")
-            return m.ModeReply(header=self._mode_stamp(), ok=decision.ok, mode=decision.mode,  # type: ignore[arg-type]
-                               detail=decision.detail)
+            return m.ModeReply(
+                header=self._mode_stamp(),
+                ok=decision.ok,
+                mode=decision.mode,  # type: ignore[arg-type]
+                detail=decision.detail,
+            )
 
     def _on_carry_request(self, req: m.CarryRequest) -> m.CarryRequest:
         with self._lock:
@@ -307,8 +326,11 @@ class RobotService:
                         age = (now_ns - ref_ns) * 1e-6
                         self.watchdog_trip_age_ms = age
                         self._publish_now = True
-                        log.warning("watchdog: newest command is %.0f ms old (> %.0f ms): base stopped, arms holding",
-                                    age, self.cfg.watchdog.deadline_ms)
+                        log.warning(
+                            "watchdog: newest command is %.0f ms old (> %.0f ms): base stopped, arms holding",
+                            age,
+                            self.cfg.watchdog.deadline_ms,
+                        )
                         self._hold("watchdog")
                 elif self._base_target is not None:
                     self._base_applied = self.filter.base(self._base_target, now_s)
@@ -318,8 +340,9 @@ class RobotService:
     def state_tick(self, now_s: float) -> None:
         sample = self.backend.read()
         if self._last_pose is not None:
-            self.distance_m += float(np.hypot(sample.base_pose.x_m - self._last_pose.x_m,
-                                              sample.base_pose.y_m - self._last_pose.y_m))
+            self.distance_m += float(
+                np.hypot(sample.base_pose.x_m - self._last_pose.x_m, sample.base_pose.y_m - self._last_pose.y_m)
+            )
         self._last_pose = sample.base_pose
         if sample.faults != self._last_faults:
             log.warning("backend faults: %s", ", ".join(sample.faults) or "cleared")
@@ -354,8 +377,13 @@ class RobotService:
                 base_twist=sample.base_twist,
                 base_twist_applied=self._base_applied,
                 clamps=m.ClampCounters(
-                    joint_position=t.joint_position, joint_velocity=t.joint_velocity, gripper=t.gripper,
-                    base_velocity=t.base_velocity, base_acceleration=t.base_acceleration, start_ramp=t.start_ramp),
+                    joint_position=t.joint_position,
+                    joint_velocity=t.joint_velocity,
+                    gripper=t.gripper,
+                    base_velocity=t.base_velocity,
+                    base_acceleration=t.base_acceleration,
+                    start_ramp=t.start_ramp,
+                ),
                 clamped_now=self.filter.clamped_now,
                 faults=sample.faults,
                 bad_messages=self.node.bad_total,
@@ -377,17 +405,33 @@ class RobotService:
             return
         info = self.backend.lidar_info
         scan_header = self._scan_pub.header()
-        self._scan_pub.put(m.LidarScan(
-            header=scan_header, angles_rad=rev.angles_rad.astype(np.float32), ranges_m=rev.ranges_m.astype(np.float32),
-            quality=rev.quality.astype(np.uint8), mount=info.mount, range_min_m=info.range_min_m,
-            range_max_m=info.range_max_m))
+        self._scan_pub.put(
+            m.LidarScan(
+                header=scan_header,
+                angles_rad=rev.angles_rad.astype(np.float32),
+                ranges_m=rev.ranges_m.astype(np.float32),
+                quality=rev.quality.astype(np.uint8),
+                mount=info.mount,
+                range_min_m=info.range_min_m,
+                range_max_m=info.range_max_m,
+            )
+        )
         with self._lock:
             carry = self._carry
-        prof = clearance_profile(rev.angles_rad, rev.ranges_m, info.mount, self.spec.footprint, carry, self.cfg.clearance)
-        self._clear_pub.put(m.ClearanceProfile(
-            header=self._clear_pub.header(), scan_seq=scan_header.seq, scan_t_mono_ns=rev.t_mono_ns,
-            clearance_m=np.asarray(prof, dtype=np.float32), max_range_m=self.cfg.clearance.max_range_m,
-            footprint=self.spec.footprint, carried_box=carry))
+        prof = clearance_profile(
+            rev.angles_rad, rev.ranges_m, info.mount, self.spec.footprint, carry, self.cfg.clearance
+        )
+        self._clear_pub.put(
+            m.ClearanceProfile(
+                header=self._clear_pub.header(),
+                scan_seq=scan_header.seq,
+                scan_t_mono_ns=rev.t_mono_ns,
+                clearance_m=np.asarray(prof, dtype=np.float32),
+                max_range_m=self.cfg.clearance.max_range_m,
+                footprint=self.spec.footprint,
+                carried_box=carry,
+            )
+        )
         self._scan_count += 1
 
     def camera_tick(self, now_s: float) -> None:
@@ -401,6 +445,12 @@ class RobotService:
             pub.put(encode_image(pub.header(), img, self.cfg.rates.jpeg_quality))
 
 
+def _box(box: tuple[float, float, float, float] | None) -> m.Box2D | None:
+    if box is None:
+        return None
+    return m.Box2D(x_min_m=box[0], x_max_m=box[1], y_min_m=box[2], y_max_m=box[3])
+
+
 def encode_image(header: m.Header, img: Any, jpeg_quality: int) -> m.CameraFrame:
     """Colour to JPEG, depth to zlib-compressed uint16 millimetres (lossless)."""
     from PIL import Image
@@ -412,11 +462,22 @@ def encode_image(header: m.Header, img: Any, jpeg_quality: int) -> m.CameraFrame
     else:
         data = zlib.compress(np.ascontiguousarray(img.pixels, dtype="<u2").tobytes(), 1)
         encoding = "zlib-u16-mm"
+    enc: m.ImageEncoding = "jpeg" if encoding == "jpeg" else "zlib-u16-mm"
     h, w = img.pixels.shape[:2]
     return m.CameraFrame(
-        header=header, camera=img.camera, stream=img.stream, encoding=encoding, width=w, height=h,  # type: ignore[arg-type]
-        fx_px=img.fx_px, fy_px=img.fy_px, cx_px=img.cx_px, cy_px=img.cy_px,
-        T_base_camera=np.asarray(img.T_base_camera, dtype=np.float64), data=data)
+        header=header,
+        camera=img.camera,
+        stream=img.stream,
+        encoding=enc,
+        width=w,
+        height=h,
+        fx_px=img.fx_px,
+        fy_px=img.fy_px,
+        cx_px=img.cx_px,
+        cy_px=img.cy_px,
+        T_base_camera=np.asarray(img.T_base_camera, dtype=np.float64),
+        data=data,
+    )
 
 
 def decode_image(frame: m.CameraFrame) -> np.ndarray:
@@ -443,28 +504,33 @@ def run(cfg: RobotServiceConfig, stop: threading.Event) -> int:
             svc.modes.request("TELEOP", "start_mode")
             svc.filter.begin_ramp(backend.read().arm_q_rad, time.monotonic())
         control = RateLoop("robot.control", cfg.rates.control_hz)
-        state_every = max(1, round(cfg.rates.control_hz / cfg.rates.state_hz))
         node.loops.append(control)
-        counter = [0]
+        state_due = Every(cfg.rates.state_hz)
+        lidar_due = Every(50.0)  # poll often; scans complete at the lidar's own 10 Hz
 
         def body(now: float) -> None:
             svc.control_tick(now)
-            counter[0] += 1
-            if counter[0] % state_every == 0 or svc._publish_now:
+            if state_due.due(now) or svc._publish_now:
                 svc._publish_now = False
                 svc.state_tick(now)
-            if counter[0] % 10 == 5:
+            if lidar_due.due(now):
                 svc.lidar_tick()
 
         cam_thread = None
         if isinstance(backend, CameraSource) and backend.camera_names:
             cam_loop = RateLoop("robot.cameras", cfg.rates.camera_hz, warn_overruns=False)
             node.loops.append(cam_loop)
-            cam_thread = threading.Thread(target=cam_loop.run, args=(svc.camera_tick, stop), name="cameras",
-                                          daemon=True)
+            cam_thread = threading.Thread(
+                target=cam_loop.run, args=(svc.camera_tick, stop), name="cameras", daemon=True
+            )
             cam_thread.start()
-        log.info("robot: running (%s backend, control %.0f Hz, state %.0f Hz, watchdog %.0f ms)", backend.name,
-                 cfg.rates.control_hz, cfg.rates.state_hz, cfg.watchdog.deadline_ms)
+        log.info(
+            "robot: running (%s backend, control %.0f Hz, state %.0f Hz, watchdog %.0f ms)",
+            backend.name,
+            cfg.rates.control_hz,
+            cfg.rates.state_hz,
+            cfg.watchdog.deadline_ms,
+        )
         try:
             control.run(body, stop)
         except DeviceError as exc:
@@ -475,8 +541,13 @@ def run(cfg: RobotServiceConfig, stop: threading.Event) -> int:
             if cam_thread is not None:
                 cam_thread.join(timeout=2.0)
             backend.safe_stop()
-            log.info("robot: %d commands received, %d applied, %.2f m driven, %d watchdog events",
-                     svc.commands_received, svc.commands_applied, svc.distance_m, svc.watchdog_events)
+            log.info(
+                "robot: %d commands received, %d applied, %.2f m driven, %d watchdog events",
+                svc.commands_received,
+                svc.commands_applied,
+                svc.distance_m,
+                svc.watchdog_events,
+            )
     finally:
         backend.close()
         if node is not None:

@@ -1,103 +1,23 @@
-"""The seam between the station service and the operator's devices.
+"""The station's device seam lives in :mod:`tripilot.shared.devices` (drivers implement it there)."""
 
-The foot pedal (three DM-J4310 motors, axes x, y, yaw) and the two PiPER leader
-arms. Both are MIT-controlled: the device closes tau = kp(q* - q) + kd(dq* - dq)
-+ tau_ff itself at its own rate, and the station only moves the targets (the
-pedal's spring centre, the leader's feed-forward). Simulated devices
-(:mod:`.sim_devices`) and hardware drivers implement the same protocols.
+from tripilot.shared.devices import (
+    PEDAL_AXES,
+    LeaderArms,
+    LeaderCommand,
+    LeaderSample,
+    OperatorDriven,
+    PedalCommand,
+    PedalDevice,
+    PedalSample,
+)
 
-Threading contract: ``write`` never blocks; ``read`` returns the latest sample.
-"""
-
-from __future__ import annotations
-
-from dataclasses import dataclass
-from typing import Protocol, runtime_checkable
-
-import numpy as np
-
-PEDAL_AXES = ("x", "y", "yaw")
-
-
-@dataclass(frozen=True)
-class PedalSample:
-    t_mono_ns: int
-    q_rad: np.ndarray
-    dq_radps: np.ndarray
-    tau_nm: np.ndarray
-    faults: tuple[str, ...] = ()
-
-
-@dataclass(frozen=True)
-class PedalCommand:
-    """MIT fields per axis: the spring centre is ``centre_rad`` with stiffness ``kp``."""
-
-    centre_rad: np.ndarray
-    kp: np.ndarray
-    kd: np.ndarray
-    tau_ff_nm: np.ndarray
-
-
-@dataclass(frozen=True)
-class LeaderSample:
-    """Both leader arms (left joints 1-6, then right) and their gripper handles."""
-
-    t_mono_ns: int
-    q_rad: np.ndarray
-    dq_radps: np.ndarray
-    tau_nm: np.ndarray
-    gripper_m: np.ndarray
-    faults: tuple[str, ...] = ()
-
-
-@dataclass(frozen=True)
-class LeaderCommand:
-    """MIT fields for the 12 leader joints (low gains plus the reflected feed-forward)."""
-
-    q_rad: np.ndarray
-    dq_radps: np.ndarray
-    kp: np.ndarray
-    kd: np.ndarray
-    tau_ff_nm: np.ndarray
-
-
-@runtime_checkable
-class PedalDevice(Protocol):
-    name: str
-
-    def connect(self) -> None:
-        """Enable the motors with a neutral spring."""
-
-    def close(self) -> None:
-        """Go limp (zero torque): the safe state for a foot."""
-
-    def read(self) -> PedalSample: ...
-
-    def write(self, cmd: PedalCommand) -> None: ...
-
-    def limp(self) -> None:
-        """Zero stiffness, zero torque, at once."""
-
-
-@runtime_checkable
-class LeaderArms(Protocol):
-    name: str
-
-    def connect(self) -> None:
-        """Enable MIT mode with gravity compensation only."""
-
-    def close(self) -> None:
-        """Relax safely (damping only) and disable."""
-
-    def read(self) -> LeaderSample: ...
-
-    def write(self, cmd: LeaderCommand) -> None: ...
-
-
-@runtime_checkable
-class OperatorDriven(Protocol):
-    """Simulated devices that an operator model (script, dashboard) pushes around."""
-
-    def set_operator_target(
-        self, pedal_rad: np.ndarray | None, arm_q_rad: np.ndarray | None, gripper_m: np.ndarray | None
-    ) -> None: ...
+__all__ = [
+    "PEDAL_AXES",
+    "LeaderArms",
+    "LeaderCommand",
+    "LeaderSample",
+    "OperatorDriven",
+    "PedalCommand",
+    "PedalDevice",
+    "PedalSample",
+]

@@ -91,7 +91,9 @@ def parse_script(name: str, raw: dict[str, Any]) -> Script:
         where = f"script {name} step {i + 1}"
         unknown = set(s) - allowed
         if unknown:
-            raise ConfigError(f"{where}: unknown field(s) {', '.join(sorted(unknown))}; allowed: {', '.join(sorted(allowed))}")
+            raise ConfigError(
+                f"{where}: unknown field(s) {', '.join(sorted(unknown))}; allowed: {', '.join(sorted(allowed))}"
+            )
         try:
             duration = float(s["duration_s"])
         except (KeyError, TypeError, ValueError):
@@ -106,9 +108,15 @@ def parse_script(name: str, raw: dict[str, Any]) -> Script:
             gripper = tuple(float(v) for v in gripper)
             if len(gripper) != 2:
                 raise ConfigError(f"{where}: gripper needs 2 values [left, right] in m")
-        steps.append(Step(label=str(s.get("label", f"step {i + 1}")), duration_s=duration,
-                          twist=twist, arms=_pose(s["arms"], where) if "arms" in s else None,
-                          gripper=gripper))  # type: ignore[arg-type]
+        steps.append(
+            Step(
+                label=str(s.get("label", f"step {i + 1}")),
+                duration_s=duration,
+                twist=twist,
+                arms=_pose(s["arms"], where) if "arms" in s else None,
+                gripper=gripper,
+            )
+        )
     return Script(name, tuple(steps))
 
 
@@ -173,8 +181,9 @@ class OperatorConfig:
     haptic_reaction: bool = setting(True, "The operator yields when the pedal pushes back (a person would)")
     yield_threshold_nm: float = setting(0.5, "Extra pedal push-back the operator notices", min=0.0, unit="N m")
     reaction_time_s: float = setting(0.25, "Operator reaction time to a felt cue", min=0.0, unit="s")
-    foot_stiffness_nm_per_rad: float = setting(20.0, "The foot stiffness the operator's plan assumes", min=0.1,
-                                               unit="N m/rad")
+    foot_stiffness_nm_per_rad: float = setting(
+        20.0, "The foot stiffness the operator's plan assumes", min=0.1, unit="N m/rad"
+    )
 
 
 def _min_jerk(s: float) -> float:
@@ -195,8 +204,9 @@ class OperatorOutput:
 class ScriptedOperator:
     """Plays a :class:`Script`; call :meth:`step` at the station's command rate."""
 
-    def __init__(self, script: Script, cfg: OperatorConfig, pedal_cfg: PedalCueConfig,
-                 q_start: Sequence[float] | None = None) -> None:
+    def __init__(
+        self, script: Script, cfg: OperatorConfig, pedal_cfg: PedalCueConfig, q_start: Sequence[float] | None = None
+    ) -> None:
         self.script = script
         self.cfg = cfg
         self.pedal_cfg = pedal_cfg
@@ -252,8 +262,14 @@ class ScriptedOperator:
         if pedal_q_rad is not None and self.cfg.haptic_reaction and not self.done:
             self._react(now_s, target, np.asarray(pedal_q_rad))
         target = np.where(self._yielded, 0.0, target)
-        return OperatorOutput(pedal_target_rad=target, arm_q_rad=self._arm_now.copy(), gripper_m=self._gripper.copy(),
-                              step=step.label, done=self.done, yielded=self._yielded.copy())
+        return OperatorOutput(
+            pedal_target_rad=target,
+            arm_q_rad=self._arm_now.copy(),
+            gripper_m=self._gripper.copy(),
+            step=step.label,
+            done=self.done,
+            yielded=self._yielded.copy(),
+        )
 
     def _react(self, now_s: float, target: np.ndarray, q: np.ndarray) -> None:
         """Yield an axis once its push-back exceeds the neutral spring's by the threshold for the reaction time."""
@@ -271,7 +287,8 @@ class ScriptedOperator:
                     self._felt_since[axis] = now_s
                 elif now_s - since >= self.cfg.reaction_time_s:
                     self._yielded[axis] = True
-                    log.info("operator: felt the pedal push back on axis %d (%.2f N m extra): easing off", axis,
-                             extra[axis])
+                    log.info(
+                        "operator: felt the pedal push back on axis %d (%.2f N m extra): easing off", axis, extra[axis]
+                    )
             else:
                 self._felt_since[axis] = None

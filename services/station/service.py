@@ -59,8 +59,9 @@ class ChannelsConfig:
 
 @dataclass(frozen=True)
 class StationRatesConfig:
-    command_hz: float = setting(100.0, "Pedal sensing, pedal cue and the whole-body command", min=20.0, max=500.0,
-                                unit="Hz")
+    command_hz: float = setting(
+        100.0, "Pedal sensing, pedal cue and the whole-body command", min=20.0, max=500.0, unit="Hz"
+    )
     haptics_hz: float = setting(250.0, "Leader force-reflection loop", min=50.0, max=1000.0, unit="Hz")
     cue_publish_hz: float = setting(50.0, "Pedal, arm and guidance cue messages", min=1.0, max=250.0, unit="Hz")
     status_hz: float = setting(10.0, "Cue staleness status", min=0.5, max=100.0, unit="Hz")
@@ -69,10 +70,12 @@ class StationRatesConfig:
 @dataclass(frozen=True)
 class StationServiceConfig(ServiceBase):
     devices: Literal["sim", "sim-can", "hardware"] = setting(
-        "sim", "sim: simulated pedal and leaders; sim-can: real drivers on simulated buses; hardware: the rig")
+        "sim", "sim: simulated pedal and leaders; sim-can: real drivers on simulated buses; hardware: the rig"
+    )
     rig_file: str = setting("", "Rig config (TOML) for devices sim-can or hardware; empty = built-in example rig")
     operator_source: Literal["script", "dashboard", "none"] = setting(
-        "script", "Who moves the simulated devices: the task script, the dashboard's virtual operator, or nobody")
+        "script", "Who moves the simulated devices: the task script, the dashboard's virtual operator, or nobody"
+    )
     operator: OperatorConfig = section(OperatorConfig, "Scripted operator")
     sim_pedal: SimPedalConfig = section(SimPedalConfig, "Simulated pedal")
     sim_leader: SimLeaderConfig = section(SimLeaderConfig, "Simulated leader arms")
@@ -86,8 +89,11 @@ class StationServiceConfig(ServiceBase):
 
 
 def add_arguments(p: Any) -> None:
-    p.add_argument("--hardware", choices=("sim", "sim-can", "hardware"),
-                   help="devices: sim (default), sim-can (real drivers, simulated firmware), hardware (the rig)")
+    p.add_argument(
+        "--hardware",
+        choices=("sim", "sim-can", "hardware"),
+        help="devices: sim (default), sim-can (real drivers, simulated firmware), hardware (the rig)",
+    )
     p.add_argument("--script", help="operator script name or .toml path")
     p.add_argument("--no-pedal-feedback", action="store_true", help="ablation: w/o pedal feedback")
     p.add_argument("--no-force-feedback", action="store_true", help="ablation: w/o force feedback")
@@ -127,8 +133,9 @@ class _SimOperatorBridge:
     def __init__(self, pedal: SimPedal, leaders: SimLeaderArms) -> None:
         self.pedal, self.leaders = pedal, leaders
 
-    def set_operator_target(self, pedal_rad: np.ndarray | None, arm_q_rad: np.ndarray | None,
-                            gripper_m: np.ndarray | None) -> None:
+    def set_operator_target(
+        self, pedal_rad: np.ndarray | None, arm_q_rad: np.ndarray | None, gripper_m: np.ndarray | None
+    ) -> None:
         if pedal_rad is not None:
             self.pedal.set_foot_target(pedal_rad)
         if arm_q_rad is not None or gripper_m is not None:
@@ -178,8 +185,9 @@ class StationService:
         self.guidance = Guidance(ArmModel(), cfg=cfg.guidance)
         self.script_operator: ScriptedOperator | None = None
         if cfg.operator_source == "script":
-            self.script_operator = ScriptedOperator(load_script(cfg.operator.script), cfg.operator, cfg.pedal,
-                                                    q_start=POSES["home"])
+            self.script_operator = ScriptedOperator(
+                load_script(cfg.operator.script), cfg.operator, cfg.pedal, q_start=POSES["home"]
+            )
         self._leader: LeaderSample | None = None
         self._guide_out: Any = None
         self._pedal_out: Any = None
@@ -225,8 +233,10 @@ class StationService:
                 guidance=c.guidance if req.guidance is None else req.guidance,
             )
             c = self.channels
-        log.info("feedback channels: pedal %s, force %s, guidance %s", *("on" if x else "off" for x in
-                                                                         (c.pedal, c.force, c.guidance)))
+        log.info(
+            "feedback channels: pedal %s, force %s, guidance %s",
+            *("on" if x else "off" for x in (c.pedal, c.force, c.guidance)),
+        )
         return m.ChannelsReply(header=self._channels_stamp(), pedal=c.pedal, force=c.force, guidance=c.guidance)
 
     def _fresh_state(self) -> Received[m.RobotState] | None:
@@ -250,21 +260,31 @@ class StationService:
             out = self.reflection[i].step(sample.q_rad[sl], tau_fol, q_fol, now_s, sample_id=seq, enabled=force_on)
             self._arm_outs[i] = out
             cmds.append(out)
-        self.dev.leaders.write(LeaderCommand(
-            q_rad=np.concatenate([c.q_target_rad for c in cmds]), dq_radps=np.zeros(12),
-            kp=np.concatenate([c.kp for c in cmds]), kd=np.concatenate([c.kd for c in cmds]),
-            tau_ff_nm=np.concatenate([c.tau_ff_nm for c in cmds])))
+        self.dev.leaders.write(
+            LeaderCommand(
+                q_rad=np.concatenate([c.q_target_rad for c in cmds]),
+                dq_radps=np.zeros(12),
+                kp=np.concatenate([c.kp for c in cmds]),
+                kd=np.concatenate([c.kd for c in cmds]),
+                tau_ff_nm=np.concatenate([c.tau_ff_nm for c in cmds]),
+            )
+        )
         if rec is not None and not cmds[0].stale:
             self._reflect_latency.add((time.monotonic_ns() - rec.msg.header.t_mono_ns) * 1e-6)
         self._haptic_ticks += 1
         if self._haptic_ticks % self._arm_cue_every == 0:
-            self._arm_pub.put(m.ArmCue(
-                header=self._arm_pub.header(), enabled=force_on, stale=cmds[0].stale,
-                arm_joint_names=desc.ARM_JOINT_NAMES,
-                tau_ff_nm=m.f64(np.concatenate([c.tau_ff_nm for c in cmds])),
-                tau_residual_nm=m.f64(np.concatenate([c.tau_residual_nm for c in cmds])),
-                gravity_leader_nm=m.f64(np.concatenate([c.gravity_leader_nm for c in cmds])),
-                clamped=np.concatenate([c.limited for c in cmds]).astype(bool)))
+            self._arm_pub.put(
+                m.ArmCue(
+                    header=self._arm_pub.header(),
+                    enabled=force_on,
+                    stale=cmds[0].stale,
+                    arm_joint_names=desc.ARM_JOINT_NAMES,
+                    tau_ff_nm=m.f64(np.concatenate([c.tau_ff_nm for c in cmds])),
+                    tau_residual_nm=m.f64(np.concatenate([c.tau_residual_nm for c in cmds])),
+                    gravity_leader_nm=m.f64(np.concatenate([c.gravity_leader_nm for c in cmds])),
+                    clamped=np.concatenate([c.limited for c in cmds]).astype(bool),
+                )
+            )
 
     # -- command: pedal -> base, leaders -> arm targets, clearance -> pedal ------------
 
@@ -282,8 +302,9 @@ class StationService:
                 return
             op = rec.msg
             if op.arm_joint_names == desc.ARM_JOINT_NAMES:
-                bridge.set_operator_target(np.asarray(op.pedal_target_rad), np.asarray(op.arm_q_target_rad),
-                                           np.asarray(op.gripper_m))
+                bridge.set_operator_target(
+                    np.asarray(op.pedal_target_rad), np.asarray(op.arm_q_target_rad), np.asarray(op.gripper_m)
+                )
 
     def command_tick(self, now_s: float) -> None:
         pedal = self.dev.pedal.read()
@@ -294,7 +315,7 @@ class StationService:
         if leader is None:
             leader = self.dev.leaders.read()
         now_ns = int(now_s * 1e9)
-        state = self._fresh_state()
+        self._fresh_state()
         # Guidance runs on the leader's joints (local, no round trip), but only while the follower's joint
         # state is fresh: the robot must be following for a reachability cue to mean anything.
         joint_fresh = self.freshness.is_fresh(fresh_mod.JOINT_STATE, now_ns)
@@ -303,17 +324,26 @@ class StationService:
         self._guide_out = guide
         clear_rec = self._clearance.fresh(self._budgets_s[fresh_mod.CLEARANCE])
         clearance = np.asarray(clear_rec.msg.clearance_m) if clear_rec is not None and ch.pedal else None
-        cue = self.pedal_cue.step(pedal.q_rad, clearance, now_s, guidance_nm=guide.pedal_guidance_nm,
-                                  enabled=ch.pedal)
+        cue = self.pedal_cue.step(pedal.q_rad, clearance, now_s, guidance_nm=guide.pedal_guidance_nm, enabled=ch.pedal)
         self._pedal_out = cue
-        self.dev.pedal.write(PedalCommand(centre_rad=cue.spring_centre_rad, kp=cue.kp, kd=cue.kd,
-                                          tau_ff_nm=cue.tau_ff_nm))
+        self.dev.pedal.write(
+            PedalCommand(centre_rad=cue.spring_centre_rad, kp=cue.kp, kd=cue.kd, tau_ff_nm=cue.tau_ff_nm)
+        )
         u_b = fuse_base_intent(cue.twist, guide.base_twist_intent)
-        self._cmd_pub.put(m.WholeBodyCommand(
-            header=self._cmd_pub.header(), base_twist=u_b, base_twist_pedal=cue.twist,
-            base_twist_intent=guide.base_twist_intent, arm_joint_names=desc.ARM_JOINT_NAMES,
-            arm_q_rad=m.f64(leader.q_rad), arm_dq_radps=m.f64(leader.dq_radps), gripper_names=desc.GRIPPER_NAMES,
-            gripper_m=m.f64(leader.gripper_m), teleop=True))
+        self._cmd_pub.put(
+            m.WholeBodyCommand(
+                header=self._cmd_pub.header(),
+                base_twist=u_b,
+                base_twist_pedal=cue.twist,
+                base_twist_intent=guide.base_twist_intent,
+                arm_joint_names=desc.ARM_JOINT_NAMES,
+                arm_q_rad=m.f64(leader.q_rad),
+                arm_dq_radps=m.f64(leader.dq_radps),
+                gripper_names=desc.GRIPPER_NAMES,
+                gripper_m=m.f64(leader.gripper_m),
+                teleop=True,
+            )
+        )
         self._commands_sent += 1
         self._ticks += 1
         if self._ticks % self._cue_every == 0:
@@ -324,29 +354,55 @@ class StationService:
             self._maybe_engage(now_s)
 
     def _publish_cues(self, cue: Any, guide: Any, ch: ChannelsConfig) -> None:
-        self._pedal_pub.put(m.PedalCue(
-            header=self._pedal_pub.header(), enabled=ch.pedal, stale=cue.stale, form=cue.form,
-            direction_rad=cue.direction_rad if cue.direction_rad is not None else 0.0,
-            clearance_m=cue.clearance_m if cue.clearance_m is not None else -1.0,
-            weight_raw=cue.weight_raw, weight_filtered=cue.weight_filtered,
-            spring_centre_rad=m.f64(cue.spring_centre_rad), resistance_nm=m.f64(cue.resistance_nm),
-            guidance_nm=m.f64(cue.guidance_nm), pedal_q_rad=m.f64(cue.pedal_q_rad)))
-        self._guide_pub.put(m.GuidanceCue(
-            header=self._guide_pub.header(), enabled=ch.guidance, stale=bool(np.any(guide.stale)), arms=desc.SIDES,
-            manipulability=m.f64(guide.manipulability), m_hat=m.f64(guide.m_hat), ee_pos_m=m.f64(guide.ee_pos_m),
-            stretched=np.asarray(guide.stretched, dtype=bool), active=np.asarray(guide.active, dtype=bool),
-            v_guide=m.f64(guide.v_guide), base_twist_intent=guide.base_twist_intent))
+        self._pedal_pub.put(
+            m.PedalCue(
+                header=self._pedal_pub.header(),
+                enabled=ch.pedal,
+                stale=cue.stale,
+                form=cue.form,
+                direction_rad=cue.direction_rad if cue.direction_rad is not None else 0.0,
+                clearance_m=cue.clearance_m if cue.clearance_m is not None else -1.0,
+                weight_raw=cue.weight_raw,
+                weight_filtered=cue.weight_filtered,
+                spring_centre_rad=m.f64(cue.spring_centre_rad),
+                resistance_nm=m.f64(cue.resistance_nm),
+                guidance_nm=m.f64(cue.guidance_nm),
+                pedal_q_rad=m.f64(cue.pedal_q_rad),
+            )
+        )
+        self._guide_pub.put(
+            m.GuidanceCue(
+                header=self._guide_pub.header(),
+                enabled=ch.guidance,
+                stale=bool(np.any(guide.stale)),
+                arms=desc.SIDES,
+                manipulability=m.f64(guide.manipulability),
+                m_hat=m.f64(guide.m_hat),
+                ee_pos_m=m.f64(guide.ee_pos_m),
+                stretched=np.asarray(guide.stretched, dtype=bool),
+                active=np.asarray(guide.active, dtype=bool),
+                v_guide=m.f64(guide.v_guide),
+                base_twist_intent=guide.base_twist_intent,
+            )
+        )
 
     def _publish_status(self, now_ns: int, ch: ChannelsConfig) -> None:
         snap = self.freshness.snapshot(now_ns)
-        on = tuple(name for name, flag in (("pedal", ch.pedal), ("force", ch.force), ("guidance", ch.guidance))
-                   if flag)
-        self._status_pub.put(m.CueStatus(
-            header=self._status_pub.header(), inputs=snap.inputs, stale=snap.stale, age_ms=snap.age_ms,
-            budget_ms=snap.budget_ms, stale_events=snap.stale_events, channels_enabled=on))
+        on = tuple(name for name, flag in (("pedal", ch.pedal), ("force", ch.force), ("guidance", ch.guidance)) if flag)
+        self._status_pub.put(
+            m.CueStatus(
+                header=self._status_pub.header(),
+                inputs=snap.inputs,
+                stale=snap.stale,
+                age_ms=snap.age_ms,
+                budget_ms=snap.budget_ms,
+                stale_events=snap.stale_events,
+                channels_enabled=on,
+            )
+        )
         c = self.node.counters
         c["commands_sent"] = self._commands_sent
-        for name, events in zip(snap.inputs, snap.stale_events):
+        for name, events in zip(snap.inputs, snap.stale_events, strict=False):
             c[f"stale_events_{name}"] = float(events)
 
     def _maybe_engage(self, now_s: float) -> None:
@@ -367,9 +423,12 @@ class StationService:
 
     def _request_teleop(self, source: str) -> None:
         try:
-            reply = self.node.request(keys.MODE.key(self.node.robot_id),
-                                      m.ModeRequest(header=self._mode_stamp(), mode="TELEOP", reason="station engage"),
-                                      m.ModeReply, timeout_s=2.0)
+            reply = self.node.request(
+                keys.MODE.key(self.node.robot_id),
+                m.ModeRequest(header=self._mode_stamp(), mode="TELEOP", reason="station engage"),
+                m.ModeReply,
+                timeout_s=2.0,
+            )
         except TransportError as exc:
             log.warning("station: TELEOP request failed: %s", exc)
             return
@@ -396,8 +455,14 @@ def run(cfg: StationServiceConfig, stop: threading.Event) -> int:
         t.start()
         threads.append(t)
         c = cfg.channels
-        log.info("station: running (%s devices, operator %s, channels pedal %s force %s guidance %s)", cfg.devices,
-                 cfg.operator_source, c.pedal, c.force, c.guidance)
+        log.info(
+            "station: running (%s devices, operator %s, channels pedal %s force %s guidance %s)",
+            cfg.devices,
+            cfg.operator_source,
+            c.pedal,
+            c.force,
+            c.guidance,
+        )
         command.run(svc.command_tick, stop)
     finally:
         stop.set()

@@ -41,14 +41,17 @@ _MAX_CATCHUP_S = 0.2
 
 @dataclass(frozen=True)
 class SimPedalConfig:
-    rotor_inertia_kgm2: float = setting(0.004, "Inertia of one pedal axis (rotor, linkage and plate)", min=1e-5,
-                                        unit="kg m^2")
+    rotor_inertia_kgm2: float = setting(
+        0.004, "Inertia of one pedal axis (rotor, linkage and plate)", min=1e-5, unit="kg m^2"
+    )
     friction_nms: float = setting(0.05, "Viscous friction of one axis", min=0.0, unit="N m s/rad")
-    travel_rad: tuple[float, float, float] = setting((0.40, 0.40, 0.60), "Mechanical stops per axis (x, y, yaw)",
-                                                     unit="rad")
+    travel_rad: tuple[float, float, float] = setting(
+        (0.40, 0.40, 0.60), "Mechanical stops per axis (x, y, yaw)", unit="rad"
+    )
     tau_max_nm: float = setting(10.0, "Motor torque limit (DM-J4310 T_MAX)", min=0.1, unit="N m")
-    foot_stiffness_nm_per_rad: float = setting(20.0, "Operator's foot: stiffness toward the intended displacement",
-                                               min=0.1, unit="N m/rad")
+    foot_stiffness_nm_per_rad: float = setting(
+        20.0, "Operator's foot: stiffness toward the intended displacement", min=0.1, unit="N m/rad"
+    )
     foot_damping_nms: float = setting(0.6, "Operator's foot: damping", min=0.0, unit="N m s/rad")
 
 
@@ -89,8 +92,9 @@ class SimPedal:
     def read(self) -> PedalSample:
         with self._lock:
             self._advance()
-            return PedalSample(t_mono_ns=time.monotonic_ns(), q_rad=self._q.copy(), dq_radps=self._dq.copy(),
-                               tau_nm=self._tau.copy())
+            return PedalSample(
+                t_mono_ns=time.monotonic_ns(), q_rad=self._q.copy(), dq_radps=self._dq.copy(), tau_nm=self._tau.copy()
+            )
 
     def set_foot_target(self, target_rad: np.ndarray | None) -> None:
         """Where the operator's foot pushes the pedal; None lifts the foot off."""
@@ -139,14 +143,15 @@ class SimPedal:
 @dataclass(frozen=True)
 class SimLeaderConfig:
     hand_stiffness_nm_per_rad: tuple[float, float, float, float, float, float] = setting(
-        (25.0, 25.0, 20.0, 6.0, 6.0, 3.0), "Operator's hand: joint stiffness toward the intended pose",
-        unit="N m/rad")
+        (25.0, 25.0, 20.0, 6.0, 6.0, 3.0), "Operator's hand: joint stiffness toward the intended pose", unit="N m/rad"
+    )
     hand_damping_nms: tuple[float, float, float, float, float, float] = setting(
-        (2.0, 2.0, 1.5, 0.4, 0.4, 0.2), "Operator's hand: joint damping", unit="N m s/rad")
-    kp_scale: tuple[float, float, float, float, float, float] = setting(
-        (100.0, 100.0, 100.0, 40.0, 40.0, 20.0), "Joint stiffness per unit of MIT wire Kp (as on the followers)")
-    kd_scale: tuple[float, float, float, float, float, float] = setting(
-        (10.0, 10.0, 10.0, 2.0, 2.0, 1.0), "Joint damping per unit of MIT wire Kd (as on the followers)")
+        (2.0, 2.0, 1.5, 0.4, 0.4, 0.2), "Operator's hand: joint damping", unit="N m s/rad"
+    )
+    kp_scale: tuple[float, ...] = setting(
+        desc.PIPER.mit_kp_scale, "Joint stiffness per unit of MIT wire Kp (the followers' mapping)"
+    )
+    kd_scale: tuple[float, ...] = setting(desc.PIPER.mit_kd_scale, "Joint damping per unit of MIT wire Kd")
 
 
 class SimLeaderArms:
@@ -164,13 +169,14 @@ class SimLeaderArms:
         self._vadr = np.array([self._model.joint(n).dofadr[0] for n in desc.ARM_JOINTS])
         q_init = np.zeros(12) if q0 is None else np.asarray(q0, dtype=np.float64)
         for i, d in enumerate(self._data):
-            d.qpos[self._qadr] = q_init[6 * i: 6 * i + 6]
+            d.qpos[self._qadr] = q_init[6 * i : 6 * i + 6]
             mujoco.mj_forward(self._model, d)
         self._hand_q = q_init.copy()
         self._hand_on = True
         self._gripper = np.full(2, desc.PIPER.gripper_max_m)
-        self._cmd = LeaderCommand(q_rad=q_init.copy(), dq_radps=np.zeros(12), kp=np.zeros(12), kd=np.zeros(12),
-                                  tau_ff_nm=np.zeros(12))
+        self._cmd = LeaderCommand(
+            q_rad=q_init.copy(), dq_radps=np.zeros(12), kp=np.zeros(12), kd=np.zeros(12), tau_ff_nm=np.zeros(12)
+        )
         self._motor = np.zeros(12)
         self._kp_scale = np.tile(np.asarray(self.cfg.kp_scale), 2)
         self._kd_scale = np.tile(np.asarray(self.cfg.kd_scale), 2)
@@ -185,8 +191,9 @@ class SimLeaderArms:
 
     def close(self) -> None:
         with self._lock:
-            self._cmd = LeaderCommand(q_rad=self._q(), dq_radps=np.zeros(12), kp=np.zeros(12), kd=np.zeros(12),
-                                      tau_ff_nm=np.zeros(12))
+            self._cmd = LeaderCommand(
+                q_rad=self._q(), dq_radps=np.zeros(12), kp=np.zeros(12), kd=np.zeros(12), tau_ff_nm=np.zeros(12)
+            )
 
     def write(self, cmd: LeaderCommand) -> None:
         with self._lock:
@@ -196,8 +203,13 @@ class SimLeaderArms:
     def read(self) -> LeaderSample:
         with self._lock:
             self._advance()
-            return LeaderSample(t_mono_ns=time.monotonic_ns(), q_rad=self._q(), dq_radps=self._dq(),
-                                tau_nm=self._motor.copy(), gripper_m=self._gripper.copy())
+            return LeaderSample(
+                t_mono_ns=time.monotonic_ns(),
+                q_rad=self._q(),
+                dq_radps=self._dq(),
+                tau_nm=self._motor.copy(),
+                gripper_m=self._gripper.copy(),
+            )
 
     def set_hand_target(self, q_rad: np.ndarray | None, gripper_m: np.ndarray | None = None) -> None:
         """Where the operator's hands pull the leader joints; None lets go."""
@@ -231,13 +243,14 @@ class SimLeaderArms:
         kd = cmd.kd * self._kd_scale
         for _ in range(n):
             q, dq = self._q(), self._dq()
-            motor = np.clip(kp * (cmd.q_rad - q) + kd * (cmd.dq_radps - dq) + cmd.tau_ff_nm, -self._tau_max,
-                            self._tau_max)
+            motor = np.clip(
+                kp * (cmd.q_rad - q) + kd * (cmd.dq_radps - dq) + cmd.tau_ff_nm, -self._tau_max, self._tau_max
+            )
             hand = self._k_hand * (self._hand_q - q) - self._d_hand * dq if self._hand_on else np.zeros(12)
             total = motor + hand
             for i, d in enumerate(self._data):
                 d.qfrc_applied[:] = 0.0
-                d.qfrc_applied[self._vadr] = total[6 * i: 6 * i + 6]
+                d.qfrc_applied[self._vadr] = total[6 * i : 6 * i + 6]
                 mujoco.mj_step(self._model, d)
             self._motor = motor
         self._t += n * _DT_S

@@ -357,6 +357,11 @@ class PiperSpec:
     dq_max_radps: np.ndarray = field(default_factory=lambda: _deg((180.0, 195.0, 180.0, 225.0, 225.0, 225.0)))
     tau_max_nm: np.ndarray = field(default_factory=lambda: _ro([32.0, 32.0, 32.0, 8.0, 8.0, 8.0]))
     armature_kgm2: np.ndarray = field(default_factory=lambda: _ro([0.03, 0.03, 0.03, 0.01, 0.01, 0.01]))
+    #: The one wire-to-joint MIT gain mapping of every simulated PiPER (MuJoCo followers, simulated leaders,
+    #: simulated firmware): joint kp [N·m/rad] = wire kp x mit_kp_scale, joint kd = wire kd x mit_kd_scale.
+    #: Why and how it was chosen: services/robot/mujoco_backend.py (design-notes "A trap in the appendix gains").
+    mit_kp_scale: tuple[float, ...] = (100.0, 200.0, 100.0, 15.0, 15.0, 15.0)
+    mit_kd_scale: tuple[float, ...] = (45.0, 60.0, 25.0, 2.5, 2.5, 2.5)
     damping_nms: np.ndarray = field(default_factory=lambda: _ro([0.1, 0.1, 0.1, 0.02, 0.02, 0.02]))
     #: The folded rest pose the arm powers up in (J2 and J3 sit on their limits).
     q_rest_rad: np.ndarray = field(default_factory=lambda: _ro(np.zeros(6)))

@@ -1,0 +1,182 @@
+"""Stale-input budgets for the cues: "stale inputs render zero cue" (tab:app_timing).
+
+Each cue input has a freshness budget derived from its nominal rate: a few
+periods of slack (one lost sample, scheduling jitter) but never less than a
+floor, because at 100 Hz three periods is only 30 ms and a garbage-collection
+pause or a busy core must not flicker the force channel off:
+
+=====================  =======  =========  ==========  ===========
+input                  rate     slack      floor       budget
+=====================  =======  =========  ==========  ===========
+clearance (lidar)      10 Hz    3 periods  50 ms       300 ms
+follower_effort        100 Hz   3 periods  50 ms       50 ms
+joint_state            100 Hz   3 periods  50 ms       50 ms
+=====================  =======  =========  ==========  ===========
+
+Ages are judged only on the receiver's own monotonic clock: :meth:`Freshness.update`
+takes the *arrival* time stamped locally (``time.monotonic_ns()`` in the
+subscriber callback), never the sender's header time, so no two hosts' clocks
+are ever compared. An input that was never received is stale (its age counts
+from when the tracker started), but that initial state is not a stale *event*;
+events are fresh-to-stale edges, and each transition is logged once.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+
+from ..config import setting
+
+log = logging.getLogger(__name__)
+
+CLEARANCE = "clearance"
+FOLLOWER_EFFORT = "follower_effort"
+JOINT_STATE = "joint_state"
+
+
+@dataclass(frozen=True)
+class FreshnessConfig:
+    """Rates (tab:app_timing), slack in periods and minimum budgets per cue input."""
+
+    clearance_rate_hz: float = setting(10.0, "Lidar clearance profile rate", min=0.1, unit="Hz")
+    clearance_slack_periods: float = setting(3.0, "Clearance is stale after this many periods", min=1.0)
+    clearance_min_budget_ms: float = setting(50.0, "Never judge clearance stale sooner than this", min=1.0, unit="ms")
+    follower_effort_rate_hz: float = setting(100.0, "Follower effort (robot state) rate", min=0.1, unit="Hz")
+    follower_effort_slack_periods: float = setting(3.0, "Follower effort is stale after this many periods", min=1.0)
+    follower_effort_min_budget_ms: float = setting(
+        50.0, "Never judge follower effort stale sooner than this", min=1.0, unit="ms"
+    )
+    joint_state_rate_hz: float = setting(100.0, "Joint state rate (manipulability input)", min=0.1, unit="Hz")
+    joint_state_slack_periods: float = setting(3.0, "Joint state is stale after this many periods", min=1.0)
+    joint_state_min_budget_ms: float = setting(
+        50.0, "Never judge joint state stale sooner than this", min=1.0, unit="ms"
+    )
+
+    def budgets_ms(self) -> dict[str, float]:
+        """Budget per input: max(slack x period, floor)."""
+        out: dict[str, float] = {}
+        for name in (CLEARANCE, FOLLOWER_EFFORT, JOINT_STATE):
+            rate = float(getattr(self, f"{name}_rate_hz"))
+            slack = float(getattr(self, f"{name}_slack_periods"))
+            floor = float(getattr(self, f"{name}_min_budget_ms"))
+            out[name] = max(slack * 1e3 / rate, floor)
+        return out
+
+
+class InputState(NamedTuple):
+    """One input's freshness: stale or not, and its age on the receiver's clock."""
+
+    stale: bool
+    age_ms: float
+
+
+@dataclass(frozen=True)
+class FreshnessSnapshot:
+    """Every input at once, in a fixed order, as the CueStatus message carries it."""
+
+    inputs: tuple[str, ...]
+    stale: np.ndarray
+    age_ms: np.ndarray
+    budget_ms: np.ndarray
+    stale_events: np.ndarray
+
+
+class Freshness:
+    """Tracks when each input last arrived and judges staleness against its budget. Thread-safe.
+
+    ``update`` may be called from subscriber callbacks, ``check`` from a loop.
+    """
+
+    def __init__(self, budgets_ms: Mapping[str, float], *, start_ns: int | None = None) -> None:
+        if not budgets_ms:
+            raise ValueError("Freshness needs at least one input")
+        for name, budget in budgets_ms.items():
+            if not budget > 0.0:
+                raise ValueError(f"input {name!r}: budget must be > 0 ms, got {budget}")
+        self._names = tuple(budgets_ms)
+        self._budget_ns = {name: round(float(b) * 1e6) for name, b in budgets_ms.items()}
+        t0 = time.monotonic_ns() if start_ns is None else int(start_ns)
+        self._last_ns: dict[str, int | None] = dict.fromkeys(self._names)
+        self._start_ns = t0
+        self._stale = dict.fromkeys(self._names, True)
+        self._events = dict.fromkeys(self._names, 0)
+        self._lock = threading.Lock()
+
+    @classmethod
+    def from_config(cls, cfg: FreshnessConfig, *, start_ns: int | None = None) -> Freshness:
+        return cls(cfg.budgets_ms(), start_ns=start_ns)
+
+    @property
+    def inputs(self) -> tuple[str, ...]:
+        return self._names
+
+    def budget_ms(self, name: str) -> float:
+        return self._budget_ns[self._known(name)] / 1e6
+
+    def _known(self, name: str) -> str:
+        if name not in self._budget_ns:
+            raise KeyError(f"unknown cue input {name!r}; known: {', '.join(self._names)}")
+        return name
+
+    def update(self, name: str, t_recv_ns: int) -> None:
+        """Record an arrival, stamped on this host's monotonic clock. Older stamps never move time back."""
+        self._known(name)
+        with self._lock:
+            last = self._last_ns[name]
+            if last is None or t_recv_ns > last:
+                self._last_ns[name] = int(t_recv_ns)
+
+    def check(self, now_ns: int) -> dict[str, InputState]:
+        """(stale, age_ms) per input at ``now_ns``; counts and logs transitions."""
+        out: dict[str, InputState] = {}
+        with self._lock:
+            for name in self._names:
+                last = self._last_ns[name]
+                ref = self._start_ns if last is None else last
+                age_ns = max(0, now_ns - ref)
+                stale = last is None or age_ns > self._budget_ns[name]
+                if stale != self._stale[name]:
+                    self._stale[name] = stale
+                    budget_ms = self._budget_ns[name] / 1e6
+                    if stale:
+                        self._events[name] += 1
+                        log.warning(
+                            "cue input %s stale: no sample for %.1f ms (budget %.1f ms), cue zeroed; %d stale events",
+                            name,
+                            age_ns / 1e6,
+                            budget_ms,
+                            self._events[name],
+                        )
+                    else:
+                        log.info("cue input %s fresh (budget %.1f ms)", name, budget_ms)
+                out[name] = InputState(stale, age_ns / 1e6)
+        return out
+
+    def is_fresh(self, name: str, now_ns: int) -> bool:
+        """Shorthand for ``not check(now_ns)[name].stale``."""
+        return not self.check(now_ns)[self._known(name)].stale
+
+    @property
+    def stale_events(self) -> dict[str, int]:
+        """Fresh-to-stale transitions per input so far."""
+        with self._lock:
+            return dict(self._events)
+
+    def snapshot(self, now_ns: int) -> FreshnessSnapshot:
+        """All inputs in order, for the CueStatus message (ages are finite: never-received counts from start)."""
+        states = self.check(now_ns)
+        events = self.stale_events
+        return FreshnessSnapshot(
+            inputs=self._names,
+            stale=np.array([states[n].stale for n in self._names], dtype=bool),
+            age_ms=np.array([states[n].age_ms for n in self._names], dtype=np.float64),
+            budget_ms=np.array([self._budget_ns[n] / 1e6 for n in self._names], dtype=np.float64),
+            stale_events=np.array([events[n] for n in self._names], dtype=np.int64),
+        )

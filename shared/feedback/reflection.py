@@ -1,0 +1,221 @@
+"""Station side: leader-follower force reflection, eq. (1) of the paper, for one arm.
+
+    tau_ff_lead = -(tau_fol_filtered - g(q_fol)) * s + g(q_lead)
+
+The follower's measured effort includes gravity; subtracting the model gravity
+at the follower's configuration leaves the interaction (contact) torque, which
+is scaled per joint by s and rendered on the leader, on top of the leader's own
+gravity compensation. The follower effort is filtered with alpha_tau (once per
+new effort sample, not per leader tick: the effort arrives at 100 Hz, the leader
+loop runs at 200 Hz or more), the sum is clipped at tau_max_lead = 18 N·m, and
+then clamped and quantised to what the leader's PiPER MIT torque field can
+really carry on its firmware (:func:`~tripilot.shared.hardware.piper.firmware.quantize_mit_torque`),
+so the value rendered is exactly what reaches the joint, nothing overflows and
+nothing exceeds the 18 N·m clip (the field truncates towards -inf, so a clipped
+negative torque takes the next code towards zero); each clamp is flagged per joint.
+
+Everything here is in true joint N·m. The appendix's "gravity scaling in g-hat:
+joints 1 to 3 use 1/4, joints 4 to 6 use 1" is not a physical gravity factor:
+on PiPER firmware S-V1.8-2 and older the drivers of J1-3 execute 4x the torque
+sent in the MIT field (and report a quarter of their effort), and the authors'
+code worked in those raw wire units, so its gravity feed-forward had to be sent
+as g/4 on J1-3. Here that conversion belongs to the firmware profile
+(:mod:`tripilot.shared.hardware.piper.firmware`, ``mit_torque_scale``), applied by
+the PiPER driver and by :func:`quantize_mit_torque`, so eq. (1) is written
+without it and stays right on every firmware.
+
+When the follower effort is stale (None) or the channel is off, the leader
+gets gravity compensation only, ``tau_ff = g(q_lead)``: "stale inputs render
+zero cue". The filter restarts from the first fresh sample afterwards.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from ..config import setting
+from ..hardware.piper.firmware import FirmwareProfile, joint_tau_limits_nm, profile_for, quantize_mit_torque
+
+log = logging.getLogger(__name__)
+
+_J = 6
+
+
+class GravityModel(Protocol):
+    """What reflection needs of :class:`tripilot.shared.dynamics.ArmModel`."""
+
+    def gravity(self, q: np.ndarray) -> np.ndarray: ...
+
+
+@dataclass(frozen=True)
+class ReflectionConfig:
+    """tab:app_control's arm-reflection parameters (defaults are the paper's values)."""
+
+    follower_kp: float = setting(7.0, "Follower MIT kp, the value sent in the wire field", min=0.0, max=500.0)
+    follower_kd: float = setting(0.8, "Follower MIT kd, the value sent in the wire field", min=-5.0, max=5.0)
+    leader_kp: tuple[float, float, float, float, float, float] = setting(
+        (0.05, 0.1, 0.1, 0.05, 0.1, 0.1), "Leader MIT kp per joint (low: easy to move)", min=0.0, max=500.0
+    )
+    leader_kd: tuple[float, float, float, float, float, float] = setting(
+        (0.1, 0.1, 0.01, 0.1, 0.1, 0.1), "Leader MIT kd per joint", min=-5.0, max=5.0
+    )
+    alpha_tau: float = setting(
+        0.5, "Follower effort filter: tau_r += alpha_tau (tau - tau_r) per sample", min=0.0, max=1.0
+    )
+    scale: tuple[float, float, float, float, float, float] = setting(
+        (0.5, 0.15, 0.6, 0.5, 0.15, 0.6), "Reflection strength s_i per joint", min=0.0, max=1.0
+    )
+    tau_max_nm: float = setting(18.0, "Leader torque limit: clip the final feed-forward", min=0.0, unit="N·m")
+    firmware: str = setting("S-V1.8-7", "Leader arms' firmware version (decides the MIT torque field's range)")
+
+    def validate(self) -> None:
+        profile_for(self.firmware)
+
+
+@dataclass(frozen=True)
+class ReflectionOutput:
+    """One leader tick for one arm. Torques in joint N·m, per joint 1-6.
+
+    ``tau_ff_nm`` is what to send (representable on the firmware);
+    ``tau_requested_nm`` eq. (1) after the 18 N·m clip, before the field's
+    limits. ``clipped``: the 18 N·m clip acted; ``clamped``: the MIT field's
+    range acted (either means the operator feels less than eq. (1) asks).
+    """
+
+    tau_ff_nm: np.ndarray
+    tau_requested_nm: np.ndarray
+    tau_residual_nm: np.ndarray
+    tau_filtered_nm: np.ndarray
+    gravity_leader_nm: np.ndarray
+    gravity_follower_nm: np.ndarray
+    clipped: np.ndarray
+    clamped: np.ndarray
+    stale: bool
+    enabled: bool
+    q_target_rad: np.ndarray
+    kp: np.ndarray
+    kd: np.ndarray
+
+    @property
+    def limited(self) -> np.ndarray:
+        """Any limit acted on the joint (the ArmCue's ``clamped``)."""
+        out: np.ndarray = self.clipped | self.clamped
+        return out
+
+
+class ForceReflection:
+    """Eq. (1) for one leader arm, with the effort filter's state. One instance per arm, one thread."""
+
+    def __init__(self, model: GravityModel, cfg: ReflectionConfig | None = None) -> None:
+        self.cfg = cfg or ReflectionConfig()
+        self.profile: FirmwareProfile = profile_for(self.cfg.firmware)
+        self.model = model
+        self._s = np.asarray(self.cfg.scale, dtype=np.float64)
+        self._kp = np.asarray(self.cfg.leader_kp, dtype=np.float64)
+        self._kd = np.asarray(self.cfg.leader_kd, dtype=np.float64)
+        self._field_limit = joint_tau_limits_nm(self.profile)
+        # One code of the MIT torque field, in joint N·m.
+        self._code_nm = self._field_limit * 2.0 / float((1 << self.profile.mit_t_bits) - 1)
+        self._zeros = np.zeros(_J)
+        self._tau_r: np.ndarray | None = None
+        self._last_sample: np.ndarray | None = None
+        self._last_id: int | None = None
+        self._was_stale: bool | None = None
+        log.info(
+            "force reflection on firmware %s (%s): MIT field up to %s N·m per joint",
+            self.cfg.firmware,
+            self.profile.name,
+            np.array2string(self._field_limit, precision=1),
+        )
+
+    @property
+    def field_limit_nm(self) -> np.ndarray:
+        """(6,) the largest joint torque the leader's MIT field can express on this firmware."""
+        return self._field_limit.copy()
+
+    def reset(self) -> None:
+        """Forget the filtered effort (the next fresh sample starts it again)."""
+        self._tau_r = None
+        self._last_sample = None
+        self._last_id = None
+
+    def _filter(self, tau_fol: np.ndarray, sample_id: int | None) -> np.ndarray:
+        is_new = (
+            (sample_id != self._last_id)
+            if sample_id is not None
+            else (self._last_sample is None or not np.array_equal(tau_fol, self._last_sample))
+        )
+        if self._tau_r is None:
+            self._tau_r = tau_fol.copy()
+        elif is_new:
+            a = self.cfg.alpha_tau
+            self._tau_r = a * tau_fol + (1.0 - a) * self._tau_r
+        self._last_sample = tau_fol.copy()
+        self._last_id = sample_id
+        return self._tau_r
+
+    def step(
+        self,
+        q_lead: np.ndarray,
+        tau_fol: np.ndarray | None,
+        q_fol: np.ndarray | None,
+        now_s: float,
+        *,
+        sample_id: int | None = None,
+        enabled: bool = True,
+    ) -> ReflectionOutput:
+        """Leader feed-forward for this tick.
+
+        ``tau_fol``/``q_fol`` are the follower's latest measured effort and joint
+        positions (one RobotState), or None when stale. ``sample_id`` (e.g. the
+        state's header seq) marks a new effort sample for the filter; without it
+        a change of value does. ``now_s`` is the caller's monotonic time (the
+        filter is per sample, so it is only kept for symmetry with the other cues).
+        """
+        q_lead = np.asarray(q_lead, dtype=np.float64)
+        g_lead = self.model.gravity(q_lead)
+        stale = tau_fol is None or q_fol is None
+        if stale or not enabled:
+            self.reset()
+            requested = g_lead
+            tau_r = self._zeros
+            residual = self._zeros
+            g_fol = self._zeros
+        else:
+            assert tau_fol is not None and q_fol is not None
+            tau_r = self._filter(np.asarray(tau_fol, dtype=np.float64), sample_id)
+            g_fol = self.model.gravity(np.asarray(q_fol, dtype=np.float64))
+            residual = tau_r - g_fol
+            requested = g_lead - residual * self._s
+        if enabled and stale != self._was_stale and self._was_stale is not None:
+            log.info("force reflection %s", "gravity only: follower effort stale" if stale else "reflecting again")
+        self._was_stale = stale if enabled else None
+        lim = self.cfg.tau_max_nm
+        clipped = np.abs(requested) > lim
+        requested = np.clip(requested, -lim, lim)
+        tau_ff, clamped = quantize_mit_torque(requested, self.profile)
+        over = np.abs(tau_ff) > lim
+        if over.any():
+            # The field truncates towards -inf, so a clipped negative torque can land one code past the
+            # limit: take the next code towards zero instead.
+            back, _ = quantize_mit_torque(requested - np.sign(requested) * self._code_nm, self.profile)
+            tau_ff = np.where(over, back, tau_ff)
+        return ReflectionOutput(
+            tau_ff_nm=tau_ff,
+            tau_requested_nm=requested,
+            tau_residual_nm=residual.copy(),
+            tau_filtered_nm=tau_r.copy(),
+            gravity_leader_nm=g_lead,
+            gravity_follower_nm=g_fol.copy(),
+            clipped=clipped,
+            clamped=np.asarray(clamped, dtype=bool),
+            stale=bool(stale and enabled),
+            enabled=enabled,
+            q_target_rad=q_lead.copy(),
+            kp=self._kp.copy(),
+            kd=self._kd.copy(),
+        )
