@@ -501,7 +501,11 @@ class ArmCue(Message, frozen=True):
 
 @register
 class GuidanceCue(Message, frozen=True):
-    """Reachability guidance of eq. (2) for both arms (rows: left, right)."""
+    """Reachability guidance of eq. (2) for both arms (rows: left, right).
+
+    ``manipulability`` is w(q) of the current leader pose on the field's scale (normalised as the artifact
+    says), so it compares directly with ``m_hat`` (the field at the end-effector) and m_min.
+    """
 
     TYPE: ClassVar[str] = "GuidanceCue"
 

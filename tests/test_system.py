@@ -260,3 +260,24 @@ def test_two_hosts_talk_only_through_the_router(procs, two_hosts):
         wait_for(lambda: _state(sub).base_pose.x_m > x0 + 0.3, 30, "commands from the station host drive the base")
     finally:
         node.close()
+
+
+def test_both_services_run_end_to_end_on_the_simulated_buses(system):
+    """`--hardware sim-can`: the real drivers on python-can's virtual bus and a pty, against simulated firmware."""
+    system.start_router()
+    system.procs.append(Proc("robot", ["robot", *system.net, "--hardware", "sim-can"]))
+    system.procs.append(Proc("station", ["station", *system.net, "--hardware", "sim-can",
+                                         "--set", "operator.script=cruise"]))
+    node = system.monitor()
+    try:
+        sub = node.latest(keys.ROBOT_STATE, m.RobotState)
+        scans = node.latest(keys.LIDAR_SCAN, m.LidarScan)
+        wait_for(lambda: sub.get() is not None, 60, "robot state")
+        assert _state(sub).backend == "sim-can"
+        wait_for(lambda: _state(sub).mode == "TELEOP", 60, "TELEOP over simulated buses")
+        x0 = _state(sub).base_pose.x_m
+        wait_for(lambda: _state(sub).base_pose.x_m > x0 + 0.2, 40, "the simulated Ranger drives")
+        wait_for(lambda: abs(_state(sub).arm_q_rad[1] - 1.0) < 0.1, 40, "the simulated followers reach 'ready'")
+        wait_for(lambda: scans.get() is not None and len(scans.get().msg.ranges_m) > 300, 10, "C1 scans")
+    finally:
+        node.close()

@@ -376,7 +376,7 @@ class StationService:
                 enabled=ch.guidance,
                 stale=bool(np.any(guide.stale)),
                 arms=desc.SIDES,
-                manipulability=m.f64(guide.manipulability),
+                manipulability=m.f64(guide.manipulability_normalised),
                 m_hat=m.f64(guide.m_hat),
                 ee_pos_m=m.f64(guide.ee_pos_m),
                 stretched=np.asarray(guide.stretched, dtype=bool),

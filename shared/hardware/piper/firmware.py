@@ -154,11 +154,18 @@ def joint_tau_limits_nm(profile: FirmwareProfile) -> np.ndarray:
     return out
 
 
+_CODE_EPS = 1e-9
+
+
 def _quantize_wire(x: np.ndarray, lo: float, hi: float, bits: int) -> np.ndarray:
-    """Clamp, then quantise the way piper_sdk's FloatToUint does (truncation), returning the unsigned codes."""
+    """Clamp, then quantise the way piper_sdk's FloatToUint does (truncation), returning the unsigned codes.
+
+    ``_CODE_EPS`` keeps a value that is already a code's exact value on that code despite float rounding, so
+    quantising twice (reflection, then the driver) never loses a step.
+    """
     span = hi - lo
     levels = float((1 << bits) - 1)
-    u: np.ndarray = np.floor((np.clip(x, lo, hi) - lo) * levels / span).astype(np.int64)
+    u: np.ndarray = np.floor((np.clip(x, lo, hi) - lo) * levels / span + _CODE_EPS).astype(np.int64)
     out: np.ndarray = np.clip(u, 0, (1 << bits) - 1)
     return out
 

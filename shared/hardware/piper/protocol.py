@@ -712,7 +712,7 @@ def _quant1(x: float, lo: float, hi: float, bits: int) -> tuple[int, bool]:
         raise FrameError("MIT field is not finite")
     clamped = x < lo or x > hi
     xc = min(max(x, lo), hi)
-    u = int((xc - lo) * float((1 << bits) - 1) / (hi - lo))
+    u = int((xc - lo) * float((1 << bits) - 1) / (hi - lo) + 1e-9)  # as firmware._quantize_wire: idempotent
     return min(max(u, 0), (1 << bits) - 1), clamped
 
 
