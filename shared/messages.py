@@ -212,6 +212,19 @@ def source_name(service: str) -> str:
     return f"{service}@{socket.gethostname()}:{os.getpid()}"
 
 
+_HOST = socket.gethostname()
+
+
+def same_host(source: str) -> bool:
+    """Whether a header's source runs on this host, so its monotonic stamps share our clock.
+
+    Latency figures subtract a sender's ``t_mono_ns`` from our own clock; that is only meaningful on one
+    host (CLOCK_MONOTONIC is system-wide). Across hosts we never compare clocks.
+    """
+    host = source.split("@", 1)[1].rsplit(":", 1)[0] if "@" in source else ""
+    return host == _HOST
+
+
 # --------------------------------------------------------------------------- small value types
 
 

@@ -75,3 +75,16 @@ def test_a_bad_config_value_fails_cleanly_without_a_traceback():
     assert "watchdog.deadline_ms: 0.0 is below the minimum 5.0" in out.stderr
     assert "backend: 'warp' is not one of 'mujoco', 'sim-can', 'hardware'" in out.stderr
     assert "Traceback" not in out.stderr
+
+
+def test_the_example_service_configs_in_deploy_are_valid():
+    import importlib
+
+    from tripilot.services.cli import COMMANDS
+    from tripilot.shared import config
+
+    for name in ("router", "robot", "station", "ui"):
+        cmd = COMMANDS[name]
+        cls = getattr(importlib.import_module(cmd.module), cmd.config_class)
+        cfg = config.load(cls, REPO / "deploy" / f"{name}.toml")
+        assert cfg.robot_id == "lab1"

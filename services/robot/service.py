@@ -217,7 +217,8 @@ class RobotService:
                 self._hold("operator released")
                 return
             self._apply(cmd, now_s)
-        self._cmd_latency.add((time.monotonic_ns() - cmd.header.t_mono_ns) * 1e-6)
+        if m.same_host(cmd.header.source):
+            self._cmd_latency.add((time.monotonic_ns() - cmd.header.t_mono_ns) * 1e-6)
 
     def _apply(self, cmd: m.WholeBodyCommand, now_s: float) -> None:
         q = self.filter.arm(cmd.arm_q_rad, now_s)

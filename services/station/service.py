@@ -175,6 +175,7 @@ class StationService:
         self.dev = devices
         self.node = node
         self._lock = threading.Lock()
+        self._reflect_lock = threading.Lock()
         self.channels = cfg.channels
         self.freshness = Freshness.from_config(cfg.freshness)
         self._budgets_s = {k: v * 1e-3 for k, v in cfg.freshness.budgets_ms().items()}
@@ -203,10 +204,6 @@ class StationService:
         self._arm_pub = node.publisher(keys.ARM_CUE)
         self._guide_pub = node.publisher(keys.GUIDANCE_CUE)
         self._status_pub = node.publisher(keys.CUE_STATUS)
-        self._state = node.latest(keys.ROBOT_STATE, m.RobotState, on_message=self._on_state)
-        self._clearance = node.latest(keys.CLEARANCE, m.ClearanceProfile, on_message=self._on_clearance)
-        self._operator_input = node.latest(keys.OPERATOR_INPUT, m.OperatorInput)
-        node.queryable(keys.CHANNELS.key(node.robot_id), m.ChannelsRequest, self._on_channels)
         self._channels_stamp = node.header_stamper(m.ChannelsReply)
         self._mode_stamp = node.header_stamper(m.ModeRequest)
         self._reflect_latency = node.latency("effort_to_leader_ms")
@@ -214,12 +211,18 @@ class StationService:
         self._cue_every = max(1, round(cfg.rates.command_hz / cfg.rates.cue_publish_hz))
         self._status_every = max(1, round(cfg.rates.command_hz / cfg.rates.status_hz))
         self._arm_cue_every = max(1, round(cfg.rates.haptics_hz / cfg.rates.cue_publish_hz))
+        # Subscriptions last: their callbacks may fire at once and use everything above.
+        self._state = node.latest(keys.ROBOT_STATE, m.RobotState, on_message=self._on_state)
+        self._clearance = node.latest(keys.CLEARANCE, m.ClearanceProfile, on_message=self._on_clearance)
+        self._operator_input = node.latest(keys.OPERATOR_INPUT, m.OperatorInput)
+        node.queryable(keys.CHANNELS.key(node.robot_id), m.ChannelsRequest, self._on_channels)
 
     # -- inputs --------------------------------------------------------------------
 
     def _on_state(self, rec: Received[m.RobotState]) -> None:
         self.freshness.update(fresh_mod.FOLLOWER_EFFORT, rec.t_recv_ns)
         self.freshness.update(fresh_mod.JOINT_STATE, rec.t_recv_ns)
+        self._on_state_reflect(rec)
 
     def _on_clearance(self, rec: Received[m.ClearanceProfile]) -> None:
         self.freshness.update(fresh_mod.CLEARANCE, rec.t_recv_ns)
@@ -245,46 +248,61 @@ class StationService:
     # -- haptics: follower effort -> leader torque -----------------------------------
 
     def haptics_tick(self, now_s: float) -> None:
+        """The periodic leader loop: follows the leader's own motion (ĝ(q_lead) changes as it moves)."""
         sample = self.dev.leaders.read()
         with self._lock:
             self._leader = sample
+        self._reflect(sample, self._fresh_state(), now_s, periodic=True)
+
+    def _on_state_reflect(self, rec: Received[m.RobotState]) -> None:
+        """A new follower effort sample is reflected at once, not on the next loop tick."""
+        with self._lock:
+            sample = self._leader
+        if sample is not None:
+            self._reflect(sample, rec, rec.t_recv_ns * 1e-9, periodic=False)
+
+    def _reflect(self, sample: LeaderSample, rec: Received[m.RobotState] | None, now_s: float, periodic: bool) -> None:
+        """Eq. (1) for both arms and the leader MIT write; serialised (Zenoh thread and loop share it)."""
+        with self._reflect_lock:
             force_on = self.channels.force
-        rec = self._fresh_state()
-        cmds = []
-        for i in range(len(desc.SIDES)):
-            sl = slice(6 * i, 6 * i + 6)
-            tau_fol = q_fol = None
-            seq = None
-            if rec is not None:
-                tau_fol, q_fol, seq = rec.msg.arm_tau_nm[sl], rec.msg.arm_q_rad[sl], rec.msg.header.seq
-            out = self.reflection[i].step(sample.q_rad[sl], tau_fol, q_fol, now_s, sample_id=seq, enabled=force_on)
-            self._arm_outs[i] = out
-            cmds.append(out)
-        self.dev.leaders.write(
-            LeaderCommand(
-                q_rad=np.concatenate([c.q_target_rad for c in cmds]),
-                dq_radps=np.zeros(12),
-                kp=np.concatenate([c.kp for c in cmds]),
-                kd=np.concatenate([c.kd for c in cmds]),
-                tau_ff_nm=np.concatenate([c.tau_ff_nm for c in cmds]),
-            )
-        )
-        if rec is not None and not cmds[0].stale:
-            self._reflect_latency.add((time.monotonic_ns() - rec.msg.header.t_mono_ns) * 1e-6)
-        self._haptic_ticks += 1
-        if self._haptic_ticks % self._arm_cue_every == 0:
-            self._arm_pub.put(
-                m.ArmCue(
-                    header=self._arm_pub.header(),
-                    enabled=force_on,
-                    stale=cmds[0].stale,
-                    arm_joint_names=desc.ARM_JOINT_NAMES,
-                    tau_ff_nm=m.f64(np.concatenate([c.tau_ff_nm for c in cmds])),
-                    tau_residual_nm=m.f64(np.concatenate([c.tau_residual_nm for c in cmds])),
-                    gravity_leader_nm=m.f64(np.concatenate([c.gravity_leader_nm for c in cmds])),
-                    clamped=np.concatenate([c.limited for c in cmds]).astype(bool),
+            cmds = []
+            for i in range(len(desc.SIDES)):
+                sl = slice(6 * i, 6 * i + 6)
+                tau_fol = q_fol = None
+                seq = None
+                if rec is not None:
+                    tau_fol, q_fol, seq = rec.msg.arm_tau_nm[sl], rec.msg.arm_q_rad[sl], rec.msg.header.seq
+                out = self.reflection[i].step(sample.q_rad[sl], tau_fol, q_fol, now_s, sample_id=seq, enabled=force_on)
+                self._arm_outs[i] = out
+                cmds.append(out)
+            self.dev.leaders.write(
+                LeaderCommand(
+                    q_rad=np.concatenate([c.q_target_rad for c in cmds]),
+                    dq_radps=np.zeros(12),
+                    kp=np.concatenate([c.kp for c in cmds]),
+                    kd=np.concatenate([c.kd for c in cmds]),
+                    tau_ff_nm=np.concatenate([c.tau_ff_nm for c in cmds]),
                 )
             )
+            if not periodic and rec is not None and not cmds[0].stale and m.same_host(rec.msg.header.source):
+                self._reflect_latency.add((time.monotonic_ns() - rec.msg.header.t_mono_ns) * 1e-6)
+            if not periodic:
+                return
+            self._haptic_ticks += 1
+            if self._haptic_ticks % self._arm_cue_every != 0:
+                return
+        self._arm_pub.put(
+            m.ArmCue(
+                header=self._arm_pub.header(),
+                enabled=force_on,
+                stale=cmds[0].stale,
+                arm_joint_names=desc.ARM_JOINT_NAMES,
+                tau_ff_nm=m.f64(np.concatenate([c.tau_ff_nm for c in cmds])),
+                tau_residual_nm=m.f64(np.concatenate([c.tau_residual_nm for c in cmds])),
+                gravity_leader_nm=m.f64(np.concatenate([c.gravity_leader_nm for c in cmds])),
+                clamped=np.concatenate([c.limited for c in cmds]).astype(bool),
+            )
+        )
 
     # -- command: pedal -> base, leaders -> arm targets, clearance -> pedal ------------
 
