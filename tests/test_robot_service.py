@@ -49,7 +49,7 @@ def robot(procs):
 
 
 def test_camera_frames_arrive_as_jpeg_and_lossless_depth(robot):
-    rid, node, _ = robot
+    _, node, _ = robot
     color = node.latest(keys.CAMERA, m.CameraFrame, camera="head", stream="color")
     depth = node.latest(keys.CAMERA, m.CameraFrame, camera="head", stream="depth")
     wrist = node.latest(keys.CAMERA, m.CameraFrame, camera="left_wrist", stream="depth")
