@@ -22,7 +22,7 @@ import logging
 import threading
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 
@@ -32,65 +32,11 @@ from tripilot.shared.hardware.canbus import CanEndpoint
 from tripilot.shared.hardware.damiao import DamiaoPedal, SimDamiaoBus, SimDamiaoMotor, SimDamiaoParams
 from tripilot.shared.hardware.damiao.protocol import MotorLimits
 from tripilot.shared.hardware.piper import MitSent, PiperArm, SimPiperFirmware, SimPiperParams
+from tripilot.shared.hardware.rig import CanBusConfig, DamiaoMotorConfig, PiperArmConfig, StationRigConfig
 
 from .devices import LeaderArms, LeaderCommand, LeaderSample, OperatorDriven, PedalDevice
 
 log = logging.getLogger(__name__)
-
-
-# --------------------------------------------------------------------------- the rig fields used here
-
-
-class CanBusLike(Protocol):
-    @property
-    def interface(self) -> str: ...
-    @property
-    def channel(self) -> str: ...
-    @property
-    def bitrate(self) -> int: ...
-
-
-class PiperArmConfigLike(Protocol):
-    @property
-    def bus(self) -> CanBusLike: ...
-    @property
-    def firmware_override(self) -> str: ...
-    @property
-    def joint_signs(self) -> Sequence[float]: ...
-    @property
-    def joint_offsets_rad(self) -> Sequence[float]: ...
-    @property
-    def id_offset(self) -> int: ...
-
-
-class DamiaoMotorConfigLike(Protocol):
-    @property
-    def motor_id(self) -> int: ...
-    @property
-    def feedback_id(self) -> int: ...
-    @property
-    def sign(self) -> float: ...
-    @property
-    def offset_rad(self) -> float: ...
-    @property
-    def p_max(self) -> float: ...
-    @property
-    def v_max(self) -> float: ...
-    @property
-    def t_max(self) -> float: ...
-
-
-class StationRigLike(Protocol):
-    """The fields of ``tripilot.shared.hardware.rig.StationRigConfig`` this module reads."""
-
-    @property
-    def pedal_bus(self) -> CanBusLike: ...
-    @property
-    def pedal_motors(self) -> Sequence[DamiaoMotorConfigLike]: ...
-    @property
-    def left_leader(self) -> PiperArmConfigLike: ...
-    @property
-    def right_leader(self) -> PiperArmConfigLike: ...
 
 
 # --------------------------------------------------------------------------- leaders
@@ -158,9 +104,9 @@ class SimulatedOperator:
     def __init__(
         self,
         pedal_motors: Sequence[SimDamiaoMotor],
-        pedal_configs: Sequence[DamiaoMotorConfigLike],
+        pedal_configs: Sequence[DamiaoMotorConfig],
         arms: Sequence[SimPiperFirmware],
-        arm_configs: Sequence[PiperArmConfigLike],
+        arm_configs: Sequence[PiperArmConfig],
         *,
         foot_stiffness_nm_per_rad: float = 20.0,
         foot_damping_nms: float = 0.6,
@@ -277,7 +223,7 @@ def _wire_gravity(signs: np.ndarray, offsets: np.ndarray) -> Callable[[np.ndarra
 SIM_FEEDBACK_TIMEOUT_S = 0.3
 
 
-def _leader(cfg: PiperArmConfigLike, ep: CanEndpoint, name: str, simulated: bool = False) -> PiperArm:
+def _leader(cfg: PiperArmConfig, ep: CanEndpoint, name: str, simulated: bool = False) -> PiperArm:
     timeout = float(getattr(cfg, "feedback_timeout_s", 0.1))
     if simulated:
         timeout = max(timeout, SIM_FEEDBACK_TIMEOUT_S)
@@ -294,7 +240,7 @@ def _leader(cfg: PiperArmConfigLike, ep: CanEndpoint, name: str, simulated: bool
 
 
 def build_station_devices(
-    rig: StationRigLike, *, simulated: bool, sim: SimStationOptions | None = None, pedal_rate_hz: float = 500.0
+    rig: StationRigConfig, *, simulated: bool, sim: SimStationOptions | None = None, pedal_rate_hz: float = 500.0
 ) -> StationDevices:
     """Open the station's buses (or virtual ones with simulated firmware) and build the pedal and leaders.
 
@@ -356,7 +302,7 @@ def build_station_devices(
         else:
             opened: dict[tuple[str, str], CanEndpoint] = {}
 
-            def endpoint(bus: CanBusLike, name: str) -> CanEndpoint:
+            def endpoint(bus: CanBusConfig, name: str) -> CanEndpoint:
                 key = (bus.interface, bus.channel)
                 if key not in opened:
                     opened[key] = CanEndpoint.open(bus.interface, bus.channel, bus.bitrate, name=name)

@@ -28,7 +28,6 @@ import threading
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Protocol
 
 import can
 import numpy as np
@@ -38,6 +37,7 @@ from ...devices import PedalCommand, PedalSample
 from ...errors import DeviceError, DeviceTimeoutError
 from ...loop import RateLoop
 from ..canbus import CanEndpoint, Watch
+from ..rig import DamiaoMotorConfig
 from . import protocol as dp
 
 log = logging.getLogger(__name__)
@@ -270,25 +270,6 @@ class DamiaoMotor:
         return not self.feedback_lost and fb is not None and fb.enabled
 
 
-class MotorConfigLike(Protocol):
-    """The fields of the rig's ``DamiaoMotorConfig`` that the pedal needs."""
-
-    @property
-    def motor_id(self) -> int: ...
-    @property
-    def feedback_id(self) -> int: ...
-    @property
-    def sign(self) -> float: ...
-    @property
-    def offset_rad(self) -> float: ...
-    @property
-    def p_max(self) -> float: ...
-    @property
-    def v_max(self) -> float: ...
-    @property
-    def t_max(self) -> float: ...
-
-
 _RECOVERABLE = frozenset({dp.ERR_DISABLED, dp.ERR_COMM_LOST})
 
 
@@ -298,7 +279,7 @@ class DamiaoPedal:
     def __init__(
         self,
         endpoint_or_bus: CanEndpoint | can.BusABC,
-        motors: Sequence[MotorConfigLike],
+        motors: Sequence[DamiaoMotorConfig],
         *,
         name: str = "pedal",
         rate_hz: float = 500.0,
