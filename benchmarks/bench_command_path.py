@@ -37,7 +37,7 @@ from tripilot.shared import messages as m
 from tripilot.shared.transport import Node, ZenohConfig
 
 
-def measure(seconds: float, rate_hz: float, robot_id: str, endpoint: str) -> tuple[list[float], list[float], dict]:
+def measure(seconds: float, rate_hz: float, robot_id: str, endpoint: str) -> tuple[list[float], m.ServiceStats]:
     node = Node("bench-station", robot_id, ZenohConfig(connect=(endpoint,), connect_timeout_s=30))
     raw_ms: list[float] = []
     lock = threading.Lock()
@@ -78,7 +78,6 @@ def measure(seconds: float, rate_hz: float, robot_id: str, endpoint: str) -> tup
     )
     if reply.mode != "TELEOP":
         raise SystemExit(f"benchmark: robot refused TELEOP: {reply.detail}")
-    # Warm-up, then reset the robot's histogram by reading it once and subtracting counts below.
     period = 1.0 / rate_hz
     t_next = time.monotonic()
     n = int(seconds * rate_hz)
@@ -95,13 +94,20 @@ def measure(seconds: float, rate_hz: float, robot_id: str, endpoint: str) -> tup
     node.close()
     with lock:
         raw = list(raw_ms)
-    return raw, [], {"robot_stats": stats}
+    return raw, stats
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seconds", type=float, default=30.0)
     ap.add_argument("--rate", type=float, default=100.0)
+    ap.add_argument(
+        "--robot-set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="extra robot config override, e.g. rates.control_hz=250 (repeatable)",
+    )
     args = ap.parse_args()
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
@@ -119,14 +125,14 @@ def main() -> int:
             "empty",
             "--set",
             "mujoco.cameras_enabled=false",
+            *(x for kv in args.robot_set for x in ("--set", kv)),
         ],
     )
     try:
-        raw, _, extra = measure(args.seconds, args.rate, rid, endpoint)
+        raw, st = measure(args.seconds, args.rate, rid, endpoint)
     finally:
         robot.stop()
         router.stop()
-    st: m.ServiceStats = extra["robot_stats"]
     p50_c, p99_c, _max_c, n_c = st.latencies_ms["command_apply_ms"]
     _p50_r, p99_r = pct(raw, 50, 99)
     ratio = p99_c / p99_r if p99_r > 0 else float("inf")
@@ -136,6 +142,8 @@ def main() -> int:
         f"  {'WholeBodyCommand publish -> applied':<44s} p50 {p50_c:8.3f} ms   p99 {p99_c:8.3f} ms   (n={n_c}, "
         f"robot-side window of the last 4096)"
     )
+    h50, h99, _, _ = st.latencies_ms["command_handling_ms"]
+    print(f"  {'  of which decode, validate, clamp, apply':<44s} p50 {h50:8.3f} ms   p99 {h99:8.3f} ms")
     print(f"  p99 ratio command / raw = {ratio:.2f}  (goal <= 1.5)  {verdict(ratio <= 1.5)}")
     print("  the paper reports 21.8 ms pedal-to-base on its ROS stack")
     return 0

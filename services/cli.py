@@ -159,6 +159,9 @@ def load_service_config(cmd: Command, args: argparse.Namespace, extra: dict[str,
 def _run_service(cmd: Command, args: argparse.Namespace) -> int:
     cfg = load_service_config(cmd, args)
     setup_logging(cfg.log_level)
+    # Zenoh callbacks (commands, efforts) must not wait out CPython's default 5 ms GIL switch interval
+    # behind a busy control loop: hand the GIL over every 0.5 ms instead.
+    sys.setswitchinterval(0.0005)
     stop = threading.Event()
     install_stop_signals(stop)
     module = importlib.import_module(cmd.module)

@@ -12,6 +12,7 @@ on the ``stats`` queryable).
 from __future__ import annotations
 
 import logging
+import os
 import threading
 import time
 from collections import deque
@@ -68,7 +69,7 @@ class RateLoop:
     (the service decides what is safe); the loop itself never swallows errors.
     """
 
-    def __init__(self, name: str, rate_hz: float, *, warn_overruns: bool = True) -> None:
+    def __init__(self, name: str, rate_hz: float, *, warn_overruns: bool = True, nice: int | None = None) -> None:
         if rate_hz <= 0:
             raise ValueError(f"loop {name}: rate_hz must be > 0, got {rate_hz}")
         self.name = name
@@ -83,8 +84,24 @@ class RateLoop:
         self._t_last: float | None = None
         self._warn = warn_overruns
         self._last_warn = 0.0
+        self.nice = nice
+
+    def _raise_priority(self) -> None:
+        """Give this loop's thread a higher scheduling weight (a lower nice value), if we may.
+
+        A safety loop (watchdog, haptics) that a busy host starves is late exactly when it matters; on
+        Linux a thread's nice value is set through its thread id. Without the privilege (CAP_SYS_NICE) the
+        loop runs at normal priority and says so once.
+        """
+        if self.nice is None or not hasattr(os, "setpriority"):
+            return
+        try:
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), self.nice)
+        except OSError as exc:
+            log.info("loop %s: runs at normal priority (nice %d not permitted: %s)", self.name, self.nice, exc)
 
     def run(self, body: Callable[[float], None], stop: threading.Event) -> None:
+        self._raise_priority()
         period = self.period_s
         next_t = time.monotonic()
         prev_start: float | None = None

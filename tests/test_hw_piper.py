@@ -644,8 +644,8 @@ def test_silent_arm_is_detected_reported_safe_and_recovered(
     lat = _latency(sim.go_silent, lambda: not arm.healthy, sim.resume_feedback, lambda: arm.healthy)
     assert lat < 0.1
     sim.go_silent()
-    wait_for(lambda: not arm.healthy)
-    assert any(f.startswith("silent") for f in arm.faults)
+    wait_for(lambda: any(f.startswith("silent") for f in arm.faults))
+    assert not arm.healthy
     _mit_frames_stop_while(sim, arm)
     sim.resume_feedback()
     wait_for(lambda: arm.healthy)

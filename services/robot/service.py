@@ -60,6 +60,12 @@ class RatesConfig:
         30.0, "Camera publish rate (the backend captures at its own rate)", min=0.5, max=60.0, unit="Hz"
     )
     jpeg_quality: int = setting(80, "JPEG quality of colour frames", min=10, max=95)
+    control_nice: int = setting(
+        -10,
+        "Nice value of the control (watchdog) thread: lower runs first on a busy host (needs CAP_SYS_NICE)",
+        min=-20,
+        max=19,
+    )
 
 
 @dataclass(frozen=True)
@@ -180,7 +186,8 @@ class RobotService:
         self._clear_pub = node.publisher(keys.CLEARANCE)
         self._cam_pubs: dict[tuple[str, str], Any] = {}
         self._scan_count = 0
-        self._cmd_latency = node.latency("command_apply_ms")
+        self._cmd_latency = node.latency("command_apply_ms")  # sender stamp -> applied (same host only)
+        self._cmd_handling = node.latency("command_handling_ms")  # received -> applied, this process
         self._commands = node.latest(keys.COMMAND, m.WholeBodyCommand, on_message=self._on_command)
         node.latest(keys.ESTOP, m.EStop, on_message=self._on_estop)
         node.queryable(keys.MODE.key(node.robot_id), m.ModeRequest, self._on_mode_request)
@@ -217,8 +224,10 @@ class RobotService:
                 self._hold("operator released")
                 return
             self._apply(cmd, now_s)
+        t_applied = time.monotonic_ns()
+        self._cmd_handling.add((t_applied - rec.t_recv_ns) * 1e-6)
         if m.same_host(cmd.header.source):
-            self._cmd_latency.add((time.monotonic_ns() - cmd.header.t_mono_ns) * 1e-6)
+            self._cmd_latency.add((t_applied - cmd.header.t_mono_ns) * 1e-6)
 
     def _apply(self, cmd: m.WholeBodyCommand, now_s: float) -> None:
         q = self.filter.arm(cmd.arm_q_rad, now_s)
@@ -504,7 +513,7 @@ def run(cfg: RobotServiceConfig, stop: threading.Event) -> int:
         if cfg.start_mode == "TELEOP":
             svc.modes.request("TELEOP", "start_mode")
             svc.filter.begin_ramp(backend.read().arm_q_rad, time.monotonic())
-        control = RateLoop("robot.control", cfg.rates.control_hz)
+        control = RateLoop("robot.control", cfg.rates.control_hz, nice=cfg.rates.control_nice)
         node.loops.append(control)
         state_due = Every(cfg.rates.state_hz)
         lidar_due = Every(50.0)  # poll often; scans complete at the lidar's own 10 Hz

@@ -65,6 +65,12 @@ class StationRatesConfig:
     haptics_hz: float = setting(250.0, "Leader force-reflection loop", min=50.0, max=1000.0, unit="Hz")
     cue_publish_hz: float = setting(50.0, "Pedal, arm and guidance cue messages", min=1.0, max=250.0, unit="Hz")
     status_hz: float = setting(10.0, "Cue staleness status", min=0.5, max=100.0, unit="Hz")
+    loop_nice: int = setting(
+        -10,
+        "Nice value of the haptics and command threads: lower runs first on a busy host (needs CAP_SYS_NICE)",
+        min=-20,
+        max=19,
+    )
 
 
 @dataclass(frozen=True)
@@ -466,8 +472,8 @@ def run(cfg: StationServiceConfig, stop: threading.Event) -> int:
     try:
         node = Node("station", cfg.robot_id, cfg.zenoh, stop=stop)
         svc = StationService(cfg, devices, node)
-        haptics = RateLoop("station.haptics", cfg.rates.haptics_hz)
-        command = RateLoop("station.command", cfg.rates.command_hz)
+        haptics = RateLoop("station.haptics", cfg.rates.haptics_hz, nice=cfg.rates.loop_nice)
+        command = RateLoop("station.command", cfg.rates.command_hz, nice=cfg.rates.loop_nice)
         node.loops += [haptics, command]
         t = threading.Thread(target=haptics.run, args=(svc.haptics_tick, stop), name="haptics", daemon=True)
         t.start()
