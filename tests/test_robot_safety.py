@@ -43,6 +43,11 @@ def test_modes_follow_the_documented_transitions():
     assert mm.watchdog_trip() and mm.snapshot() == ("HOLD", "watchdog")
     assert mm.fresh_command(teleop_requested=False) is False, "operator no longer asks to move"
     assert mm.fresh_command(teleop_requested=True) and mm.mode == "TELEOP"
+    mm.watchdog_trip()
+    assert mm.resume_pending()
+    assert mm.defer_resume("start deviation") and mm.snapshot() == ("HOLD", "start deviation")
+    assert mm.resume_pending(), "still resumes once the leader is back within the deviation"
+    assert mm.fresh_command(True) and mm.mode == "TELEOP"
     mm.request("HOLD")
     mm.watchdog_trip()
     assert mm.fresh_command(True) is False, "an explicit HOLD is not undone by fresh commands"

@@ -285,3 +285,27 @@ def test_both_services_run_end_to_end_on_the_simulated_buses(system):
         wait_for(lambda: scans.get() is not None and len(scans.get().msg.ranges_m) > 300, 10, "C1 scans")
     finally:
         node.close()
+
+
+def test_a_router_restart_holds_the_robot_then_control_resumes(system):
+    router = system.start_router()
+    system.start_robot()
+    system.start_station()
+    node = system.monitor()
+    try:
+        sub = node.latest(keys.ROBOT_STATE, m.RobotState)
+        wait_for(lambda: sub.get() is not None and _state(sub).mode == "TELEOP", 60, "TELEOP")
+        wait_for(lambda: _state(sub).base_twist.vx_mps > 0.1, 30, "cruising, arms at 'ready'")
+        events = _state(sub).watchdog_events
+        router.kill()
+        time.sleep(1.0)
+        system.procs.append(Proc("router", ["router", "--listen", system.endpoint, "--robot-id", system.robot_id]))
+        # Everyone reconnects on their own; the robot held meanwhile (no commands could arrive).
+        wait_for(
+            lambda: _state(sub).watchdog_events > events and _state(sub).mode == "TELEOP",
+            60,
+            "watchdog held the robot, and fresh commands resumed TELEOP",
+        )
+        assert _state(sub).command_age_ms < 100
+    finally:
+        node.close()

@@ -97,10 +97,22 @@ class ModeMachine:
             self.resume_teleop = self.mode == "TELEOP"
             return self._go("HOLD", "watchdog")
 
+    def resume_pending(self) -> bool:
+        """A watchdog hold that fresh commands may end (the operator never asked to stop)."""
+        with self._lock:
+            return self.mode == "HOLD" and self.resume_teleop
+
+    def defer_resume(self, reason: str) -> bool:
+        """Stay in HOLD, still ready to resume, and say why (e.g. leader too far from follower)."""
+        with self._lock:
+            if self.mode != "HOLD" or not self.resume_teleop or self.hold_reason == reason:
+                return False
+            return self._go("HOLD", reason)
+
     def fresh_command(self, teleop_requested: bool) -> bool:
         """Fresh commands after a watchdog hold resume TELEOP if the operator still asks for it."""
         with self._lock:
-            if self.mode == "HOLD" and self.hold_reason == "watchdog" and self.resume_teleop and teleop_requested:
+            if self.mode == "HOLD" and self.resume_teleop and teleop_requested:
                 self.resume_teleop = False
                 return self._go("TELEOP", "fresh commands")
             return False

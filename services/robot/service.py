@@ -215,7 +215,7 @@ class RobotService:
             self.commands_received += 1
             self._last_cmd_t_ns = rec.t_recv_ns
             self._last_cmd_seq = cmd.header.seq
-            if self.modes.fresh_command(cmd.teleop) and not self._engage(cmd, now_s):
+            if cmd.teleop and self.modes.resume_pending() and not self._resume(cmd, now_s):
                 return
             mode, _ = self.modes.snapshot()
             if mode != "TELEOP":
@@ -242,14 +242,16 @@ class RobotService:
         self.backend.write_base(self._base_applied)
         self.commands_applied += 1
 
-    def _engage(self, cmd: m.WholeBodyCommand, now_s: float) -> bool:
-        """Entering TELEOP: check the deviation, then ramp from the measured pose."""
+    def _resume(self, cmd: m.WholeBodyCommand, now_s: float) -> bool:
+        """After a watchdog hold: resume only once the leader is within the start deviation, then ramp."""
         sample = self.backend.read()
         try:
             self.filter.check_engage(cmd.arm_q_rad, sample.arm_q_rad)
         except SafetyError as exc:
-            log.warning("refusing to resume: %s", exc)
-            self.modes.request("HOLD", "start deviation")
+            if self.modes.defer_resume("start deviation"):
+                log.warning("not resuming yet: %s", exc)
+            return False
+        if not self.modes.fresh_command(True):
             return False
         self.filter.begin_ramp(sample.arm_q_rad, now_s)
         self._mode_t_s = now_s
