@@ -24,6 +24,7 @@ Field names carry units: ``_rad``, ``_radps``, ``_nm`` (N·m), ``_m``, ``_mps``,
 
 from __future__ import annotations
 
+import itertools
 import math
 import os
 import socket
@@ -189,19 +190,21 @@ def decode(payload: bytes | bytearray | memoryview, expect: type[M] | None = Non
 
 
 class Stamper:
-    """Makes headers for one publisher: one sequence counter, this process's source name."""
+    """Makes headers for one publisher: one sequence counter, this process's source name.
+
+    Safe to call from several threads (the counter is an ``itertools.count``, atomic in CPython).
+    """
 
     def __init__(self, source: str, version: int = 1) -> None:
         self.source = source
         self.version = version
-        self._seq = 0
+        self._counter = itertools.count(1)
 
     def __call__(self) -> Header:
-        self._seq += 1
         return Header(
             schema=self.version,
             source=self.source,
-            seq=self._seq,
+            seq=next(self._counter),
             t_mono_ns=time.monotonic_ns(),
             t_wall_ns=time.time_ns(),
         )

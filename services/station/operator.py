@@ -33,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from tripilot.shared import description as desc
 from tripilot.shared.config import setting
 from tripilot.shared.errors import ConfigError
 from tripilot.shared.feedback.pedal import PedalCueConfig, twist_to_pedal
@@ -40,13 +41,17 @@ from tripilot.shared.messages import Twist2D
 
 log = logging.getLogger(__name__)
 
-# Named leader poses (left joints 1-6, right joints 1-6), checked against FK in tests/test_station.py.
+# Named leader poses (left joints 1-6, right joints 1-6). "ready" is the description's ready pose (TCPs 0.32 m
+# ahead of the arm bases, 0.15 m over a 0.75 m table); "reach" puts both TCPs 0.42 m ahead and 0.05 m above
+# the arm bases, over the cube and the can of scene "room" when the base stands 0.45 m from its start
+# (ArmModel.ik; tests/test_station.py checks them with forward kinematics).
 _HOME = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+_READY = tuple(float(v) for v in desc.PIPER.q_ready_rad)
+_REACH = (0.0, 1.827, -0.957, 0.0, 0.196, 0.0)
 POSES: dict[str, tuple[float, ...]] = {
     "home": _HOME + _HOME,
-    "ready": (0.0, 1.0, -1.0, 0.0, 0.6, 0.0) * 2,
-    "reach": (0.15, 1.6, -1.0, 0.0, 0.0, 0.0, -0.15, 1.6, -1.0, 0.0, 0.0, 0.0),
-    "reach_low": (0.0, 1.9, -0.8, 0.0, -0.3, 0.0) * 2,
+    "ready": _READY + _READY,
+    "reach": _REACH + _REACH,
     "wide": (0.6, 1.2, -0.9, 0.0, 0.4, 0.0, -0.6, 1.2, -0.9, 0.0, 0.4, 0.0),
 }
 
@@ -126,19 +131,23 @@ def _script(name: str, *steps: Step) -> Script:
 
 S = Step
 SCRIPTS: dict[str, Script] = {
-    # The demo: drive through the small cluttered room of scene "room" and reach with both arms.
+    # The demo, in scene "room": turn in the open, drive a loop past the table (clear of it, the boxes and the
+    # walls), come back, approach the table and reach the cube and the can with both arms.
     "demo": _script(
         "demo",
         S("settle", 1.0, arms=POSES["home"], gripper=(0.07, 0.07)),
         S("arms to ready", 2.5, arms=POSES["ready"]),
-        S("drive forward", 3.0, twist=(0.35, 0.0, 0.0)),
-        S("slide left", 2.0, twist=(0.0, 0.25, 0.0)),
-        S("turn toward the table", 2.5, twist=(0.0, 0.0, 0.5)),
-        S("approach the table", 2.5, twist=(0.3, 0.0, 0.0)),
-        S("reach with both arms", 3.0, arms=POSES["reach"]),
-        S("close grippers", 1.5, gripper=(0.01, 0.01)),
+        S("turn left in place", 3.2, twist=(0.0, 0.0, 0.5)),
+        S("turn back", 3.2, twist=(0.0, 0.0, -0.5)),
+        S("slide left", 3.0, twist=(0.0, 0.3, 0.0)),
+        S("drive past the table", 3.5, twist=(0.3, 0.0, 0.0)),
+        S("drive back", 3.5, twist=(-0.3, 0.0, 0.0)),
+        S("slide right", 3.0, twist=(0.0, -0.3, 0.0)),
+        S("approach the table", 2.0, twist=(0.25, 0.0, 0.0)),
+        S("reach over the cube and the can", 3.0, arms=POSES["reach"]),
+        S("close the grippers", 1.5, gripper=(0.01, 0.01)),
         S("back to ready", 2.5, arms=POSES["ready"], gripper=(0.07, 0.07)),
-        S("back away", 2.0, twist=(-0.3, 0.0, 0.0)),
+        S("back away", 2.0, twist=(-0.25, 0.0, 0.0)),
         S("home", 2.5, arms=POSES["home"]),
     ),
     # The feedback experiment: drive straight down scene "corridor" at its end wall (4.1 m ahead) and keep

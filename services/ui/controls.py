@@ -1,0 +1,328 @@
+"""What the dashboard can make happen: e-stop, mode, feedback channels, recording, the virtual operator.
+
+Every control request passes :func:`authorize` first, with the id of the browser
+that asked. Today it allows everything (the dashboard binds to loopback by
+default); access control plugs in there and nowhere else.
+
+:class:`Commander` talks to the robot and station queryables and is free of
+viser, so tests drive it directly. :class:`VirtualOperator` turns end-effector
+targets (IK on the shared arm model) and a base twist (the inverse pedal map)
+into :class:`~tripilot.shared.messages.OperatorInput` for a simulated station.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from tripilot.shared import keys
+from tripilot.shared import messages as m
+from tripilot.shared.description import ARM_JOINT_NAMES, GRIPPER_NAMES, SIDES, T_base_armbase
+from tripilot.shared.dynamics import ArmModel
+from tripilot.shared.errors import TransportError
+from tripilot.shared.feedback.pedal import PedalCueConfig, twist_to_pedal
+from tripilot.shared.transport import Node, Publisher
+
+from .overlay import invert_transform
+
+log = logging.getLogger(__name__)
+
+
+# --------------------------------------------------------------------------- access control
+
+
+def authorize(client_id: int | None, action: str) -> bool:
+    """The one place a control request is allowed or refused.
+
+    ``client_id`` is viser's id of the browser connection (None: the service
+    itself). Everything is allowed for now; a login/role check goes here.
+    E-stop never asks: whoever can see the dashboard may stop the robot.
+    """
+    log.debug("authorize client %s: %s (allowed)", client_id, action)
+    return True
+
+
+class NotAuthorizedError(Exception):
+    """A control request was refused by :func:`authorize`."""
+
+
+# --------------------------------------------------------------------------- registries
+
+
+@dataclass(frozen=True)
+class ModeChoice:
+    """A mode the dashboard offers: the label of its button and the request it sends."""
+
+    label: str
+    request: str
+    hint: str
+
+
+#: The modes the dashboard offers, in button order. POLICY joins when the policy issue lands.
+MODE_CHOICES: dict[str, ModeChoice] = {
+    "HOLD": ModeChoice("Hold", "HOLD", "Arms hold their pose, base stopped"),
+    "TELEOP": ModeChoice("Teleop", "TELEOP", "Follow the station's commands"),
+}
+
+
+@dataclass(frozen=True)
+class RecordingAction:
+    """A recording control (start, stop, discard), registered by the recorder when it exists."""
+
+    label: str
+    run: Callable[[int | None], str]
+    hint: str = ""
+
+
+#: Recording controls; empty until the recording issue registers its actions, so the UI shows no dead buttons.
+RECORDING_ACTIONS: dict[str, RecordingAction] = {}
+
+
+def register_recording_action(name: str, action: RecordingAction) -> None:
+    """The hook for the recorder: each registered action becomes a button in the Recording folder."""
+    if name in RECORDING_ACTIONS:
+        raise ValueError(f"recording action {name!r} already registered")
+    RECORDING_ACTIONS[name] = action
+
+
+CHANNELS: tuple[str, ...] = ("pedal", "force", "guidance")
+
+
+# --------------------------------------------------------------------------- requests
+
+
+@dataclass(frozen=True)
+class ControlResult:
+    """What a control request achieved, for the browser's notification."""
+
+    ok: bool
+    text: str
+
+
+class Commander:
+    """Sends the dashboard's requests; every method checks :func:`authorize` first."""
+
+    def __init__(self, node: Node, timeout_s: float) -> None:
+        self._node = node
+        self._timeout_s = timeout_s
+        self._estop_pub: Publisher[m.EStop] = node.publisher(keys.ESTOP)
+        self._mode_key = keys.MODE.key(node.robot_id)
+        self._channels_key = keys.CHANNELS.key(node.robot_id)
+        self._mode_stamp = node.header_stamper(m.ModeRequest)
+        self._channels_stamp = node.header_stamper(m.ChannelsRequest)
+        self.last_mode_reply: m.ModeReply | None = None
+        self.last_channels: m.ChannelsReply | None = None
+
+    def _check(self, client_id: int | None, action: str) -> None:
+        if not authorize(client_id, action):
+            log.warning("refused %s for client %s", action, client_id)
+            raise NotAuthorizedError(f"{action} not allowed for this browser")
+
+    def send_estop(self, client_id: int | None, reason: str = "dashboard e-stop") -> None:
+        """The fire-and-forget EStop (event QoS: real-time, never dropped). Never refused."""
+        self._estop_pub.put(m.EStop(header=self._estop_pub.header(), reason=f"{reason} (client {client_id})"))
+        log.warning("e-stop sent by client %s", client_id)
+
+    def estop(self, client_id: int | None, reason: str = "dashboard e-stop") -> ControlResult:
+        """EStop first (the fastest path), then the mode request that reports the state the robot applied."""
+        self.send_estop(client_id, reason)
+        return self._mode(client_id, "ESTOP", reason)
+
+    def set_mode_after_estop(self, client_id: int | None, reason: str = "dashboard e-stop") -> ControlResult:
+        """The ESTOP mode request that follows :meth:`send_estop` (never refused either)."""
+        return self._mode(client_id, "ESTOP", reason)
+
+    def set_mode(self, client_id: int | None, mode: str, reason: str = "") -> ControlResult:
+        self._check(client_id, f"mode {mode}")
+        return self._mode(client_id, mode, reason)
+
+    def _mode(self, client_id: int | None, mode: str, reason: str) -> ControlResult:
+        req = m.ModeRequest(
+            header=self._mode_stamp(),
+            mode=mode,  # type: ignore[arg-type]
+            reason=reason or f"dashboard client {client_id}",
+        )
+        try:
+            reply = self._node.request(self._mode_key, req, m.ModeReply, timeout_s=self._timeout_s)
+        except TransportError as exc:
+            log.warning("mode %s: %s", mode, exc)
+            return ControlResult(False, f"Mode {mode}: no answer from the robot ({exc})")
+        self.last_mode_reply = reply
+        log.info(
+            "mode %s requested by client %s: applied %s (%s)",
+            mode,
+            client_id,
+            reply.mode,
+            "ok" if reply.ok else reply.detail,
+        )
+        text = f"Mode now {reply.mode}" + ("" if reply.ok else f" (refused: {reply.detail})")
+        return ControlResult(reply.ok, text)
+
+    def set_channels(
+        self,
+        client_id: int | None,
+        *,
+        pedal: bool | None = None,
+        force: bool | None = None,
+        guidance: bool | None = None,
+    ) -> ControlResult:
+        self._check(client_id, f"channels pedal={pedal} force={force} guidance={guidance}")
+        req = m.ChannelsRequest(header=self._channels_stamp(), pedal=pedal, force=force, guidance=guidance)
+        try:
+            reply = self._node.request(self._channels_key, req, m.ChannelsReply, timeout_s=self._timeout_s)
+        except TransportError as exc:
+            log.warning("channels: %s", exc)
+            return ControlResult(False, f"Channels: no answer from the station ({exc})")
+        self.last_channels = reply
+        log.info(
+            "channels set by client %s: pedal %s, force %s, guidance %s",
+            client_id,
+            reply.pedal,
+            reply.force,
+            reply.guidance,
+        )
+        return ControlResult(
+            True,
+            f"Feedback: pedal {_onoff(reply.pedal)}, force {_onoff(reply.force)}, guidance {_onoff(reply.guidance)}",
+        )
+
+    def query_channels(self) -> m.ChannelsReply | None:
+        """The station's channels as they are (an empty request changes nothing)."""
+        req = m.ChannelsRequest(header=self._channels_stamp())
+        try:
+            self.last_channels = self._node.request(self._channels_key, req, m.ChannelsReply, timeout_s=self._timeout_s)
+        except TransportError:
+            return None
+        return self.last_channels
+
+    def close(self) -> None:
+        self._estop_pub.undeclare()
+
+
+def _onoff(on: bool) -> str:
+    return "on" if on else "off"
+
+
+# --------------------------------------------------------------------------- virtual operator
+
+
+@dataclass(frozen=True)
+class ArmTarget:
+    """An end-effector target in the robot base frame and the joints IK found for it."""
+
+    pos_m: np.ndarray
+    R: np.ndarray
+    q_rad: np.ndarray
+    reachable: bool
+
+
+class VirtualOperator:
+    """A simulated operator driven from the browser: hands by IK, foot by the inverse pedal map.
+
+    Thread-safety: setters run in viser's callback threads, :meth:`input` in the
+    publishing loop; one lock guards the state, and each arm has its own
+    :class:`ArmModel` (not thread-safe) used only under that lock.
+    """
+
+    def __init__(self, pedal_cfg: PedalCueConfig | None = None, ik_iters: int = 60) -> None:
+        self._lock = threading.Lock()
+        self._pedal_cfg = pedal_cfg or PedalCueConfig()
+        self._ik_iters = ik_iters
+        self._models = {side: ArmModel() for side in SIDES}
+        self._T_base_arm = {side: np.asarray(T_base_armbase(side), dtype=np.float64) for side in SIDES}
+        self._T_arm_base = {side: invert_transform(T) for side, T in self._T_base_arm.items()}
+        self._targets: dict[str, ArmTarget] = {}
+        self._twist = m.Twist2D()
+        self._gripper_m = np.zeros(len(GRIPPER_NAMES))
+        self.enabled = False
+
+    # -- hands --------------------------------------------------------------------
+
+    def seed_from_joints(self, arm_q_rad: np.ndarray, gripper_m: np.ndarray | None = None) -> dict[str, ArmTarget]:
+        """Start from where the robot is: targets = FK of its joints (nothing jumps when driving starts)."""
+        q_all = np.asarray(arm_q_rad, dtype=np.float64).reshape(len(SIDES), -1)
+        with self._lock:
+            for i, side in enumerate(SIDES):
+                pos_a, R_a = self._models[side].fk(q_all[i])
+                T = self._T_base_arm[side]
+                self._targets[side] = ArmTarget(
+                    pos_m=T[:3, :3] @ pos_a + T[:3, 3], R=T[:3, :3] @ R_a, q_rad=q_all[i].copy(), reachable=True
+                )
+            if gripper_m is not None:
+                self._gripper_m = np.asarray(gripper_m, dtype=np.float64).copy()
+            return dict(self._targets)
+
+    def set_ee_target(self, side: str, pos_m: np.ndarray, R: np.ndarray) -> ArmTarget:
+        """Move one hand's target (base frame); IK from the previous solution keeps the arm's branch."""
+        if side not in self._T_base_arm:
+            raise ValueError(f"unknown arm {side!r}; arms are {', '.join(SIDES)}")
+        with self._lock:
+            prev = self._targets.get(side)
+            q0 = prev.q_rad if prev is not None else np.zeros(6)
+            T = self._T_arm_base[side]
+            pos_a = T[:3, :3] @ np.asarray(pos_m, dtype=np.float64) + T[:3, 3]
+            R_a = T[:3, :3] @ np.asarray(R, dtype=np.float64)
+            q, ok = self._models[side].ik(pos_a, R_a, q0, iters=self._ik_iters)
+            target = ArmTarget(
+                pos_m=np.asarray(pos_m, dtype=np.float64),
+                R=np.asarray(R, dtype=np.float64),
+                q_rad=np.asarray(q, dtype=np.float64),
+                reachable=bool(ok),
+            )
+            self._targets[side] = target
+            return target
+
+    def ee_of(self, side: str, q_rad: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Forward kinematics of one arm, in the base frame."""
+        with self._lock:
+            pos_a, R_a = self._models[side].fk(np.asarray(q_rad, dtype=np.float64))
+        T = self._T_base_arm[side]
+        return T[:3, :3] @ pos_a + T[:3, 3], T[:3, :3] @ R_a
+
+    def target(self, side: str) -> ArmTarget | None:
+        with self._lock:
+            return self._targets.get(side)
+
+    def set_gripper(self, index: int, opening_m: float) -> None:
+        with self._lock:
+            self._gripper_m[index] = float(opening_m)
+
+    # -- foot ---------------------------------------------------------------------
+
+    def set_twist(self, twist: m.Twist2D) -> None:
+        with self._lock:
+            self._twist = twist
+
+    @property
+    def twist(self) -> m.Twist2D:
+        with self._lock:
+            return self._twist
+
+    def pedal_target(self) -> np.ndarray:
+        with self._lock:
+            twist = self._twist
+        return np.asarray(twist_to_pedal(twist, self._pedal_cfg), dtype=np.float64)
+
+    # -- output -------------------------------------------------------------------
+
+    def ready(self) -> bool:
+        with self._lock:
+            return all(side in self._targets for side in SIDES)
+
+    def input(self, header: m.Header) -> m.OperatorInput:
+        """The OperatorInput for now; needs targets for both arms (see :meth:`seed_from_joints`)."""
+        pedal = self.pedal_target()
+        with self._lock:
+            q = np.concatenate([self._targets[side].q_rad for side in SIDES])
+            grip = self._gripper_m.copy()
+        return m.OperatorInput(
+            header=header,
+            pedal_target_rad=m.f64(pedal),
+            arm_joint_names=tuple(ARM_JOINT_NAMES),
+            arm_q_target_rad=m.f64(q),
+            gripper_m=m.f64(grip),
+        )

@@ -1,0 +1,209 @@
+"""Everything the dashboard reads from Zenoh: latest-value streams, presence, service stats.
+
+The ui never works in a Zenoh callback. Streams are :class:`~tripilot.shared.transport.Latest`
+subscribers (the callback only swaps a reference); the liveliness callback
+records one key in a dict; service stats are polled by a thread of their own.
+The dashboard's fixed-rate loops read all of it when they tick, so however
+many browsers watch, the control traffic sees one more subscriber and nothing else.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass
+from typing import Any
+
+import zenoh
+
+from tripilot.shared import keys
+from tripilot.shared import messages as m
+from tripilot.shared.errors import TransportError
+from tripilot.shared.transport import Latest, Node
+
+from .config import UiConfig
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class StreamStatus:
+    """One stream as the status panel shows it (ages on the ui's own clock)."""
+
+    name: str
+    rate_hz: float
+    age_ms: float | None
+    stale: bool
+    received: int
+    gaps: int
+    limit_ms: float
+    optional: bool = False
+
+
+class RateMeter:
+    """Message rate over a sliding window of (time, count) readings."""
+
+    def __init__(self, window_s: float = 2.0) -> None:
+        self.window_s = window_s
+        self._samples: deque[tuple[float, int]] = deque()
+
+    def update(self, now_s: float, count: int) -> float:
+        self._samples.append((now_s, count))
+        while len(self._samples) > 2 and now_s - self._samples[0][0] > self.window_s:
+            self._samples.popleft()
+        t0, c0 = self._samples[0]
+        return (count - c0) / (now_s - t0) if now_s > t0 else 0.0
+
+
+@dataclass(frozen=True)
+class PresenceEntry:
+    service: str
+    instances: tuple[str, ...]
+    up: bool
+    since_s: float
+
+
+class Presence:
+    """Which services are up, from their liveliness tokens (``alive/<service>/<instance>``).
+
+    The Zenoh callback only records the change; readers get snapshots.
+    """
+
+    def __init__(self, node: Node, expected: tuple[str, ...]) -> None:
+        self._prefix = keys.alive_prefix(node.robot_id)
+        self._lock = threading.Lock()
+        self._instances: dict[str, set[str]] = {s: set() for s in expected}
+        self._since: dict[str, float] = {s: time.monotonic() for s in expected}
+        self._sub = node.session.liveliness().declare_subscriber(self._prefix + "/**", self._on_token, history=True)
+
+    def _on_token(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        rest = key[len(self._prefix) + 1 :].split("/")
+        if len(rest) < 2:
+            return
+        service, instance = rest[0], "/".join(rest[1:])
+        up = sample.kind == zenoh.SampleKind.PUT
+        with self._lock:
+            inst = self._instances.setdefault(service, set())
+            was_up = bool(inst)
+            if up:
+                inst.add(instance)
+            else:
+                inst.discard(instance)
+            if was_up != bool(inst):
+                self._since[service] = time.monotonic()
+        log.info("presence: %s %s %s", service, instance, "up" if up else "gone")
+
+    def snapshot(self) -> list[PresenceEntry]:
+        with self._lock:
+            return [
+                PresenceEntry(s, tuple(sorted(i)), bool(i), self._since.get(s, 0.0))
+                for s, i in sorted(self._instances.items())
+            ]
+
+    def live_services(self) -> list[str]:
+        with self._lock:
+            return sorted(s for s, i in self._instances.items() if i)
+
+    def close(self) -> None:
+        self._sub.undeclare()  # type: ignore[no-untyped-call]
+
+
+class StatsPoller:
+    """Asks every live service for its :class:`ServiceStats`, in a thread of its own."""
+
+    def __init__(self, node: Node, presence: Presence, period_s: float, timeout_s: float) -> None:
+        self._node = node
+        self._presence = presence
+        self._period_s = period_s
+        self._timeout_s = timeout_s
+        self._lock = threading.Lock()
+        self._stats: dict[str, tuple[float, m.ServiceStats]] = {}
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="ui-stats", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.wait(self._period_s):
+            for service in self._presence.live_services():
+                if self._stop.is_set():
+                    return
+                key = keys.STATS.key(self._node.robot_id, service=service)
+                try:
+                    stats = self._node.request(key, None, m.ServiceStats, timeout_s=self._timeout_s)
+                except TransportError as exc:
+                    log.debug("stats of %s: %s", service, exc)
+                    continue
+                with self._lock:
+                    self._stats[service] = (time.monotonic(), stats)
+
+    def snapshot(self) -> dict[str, tuple[float, m.ServiceStats]]:
+        with self._lock:
+            return dict(self._stats)
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(timeout=self._timeout_s + 1.0)
+
+
+class Feeds:
+    """Every stream the dashboard shows, as latest-value subscribers with rate/age accounting."""
+
+    def __init__(self, node: Node, cfg: UiConfig) -> None:
+        st = cfg.stale
+        self.robot_state: Latest[m.RobotState] = node.latest(keys.ROBOT_STATE, m.RobotState)
+        self.command: Latest[m.WholeBodyCommand] = node.latest(keys.COMMAND, m.WholeBodyCommand)
+        self.lidar: Latest[m.LidarScan] = node.latest(keys.LIDAR_SCAN, m.LidarScan)
+        self.clearance: Latest[m.ClearanceProfile] = node.latest(keys.CLEARANCE, m.ClearanceProfile)
+        self.pedal_cue: Latest[m.PedalCue] = node.latest(keys.PEDAL_CUE, m.PedalCue)
+        self.arm_cue: Latest[m.ArmCue] = node.latest(keys.ARM_CUE, m.ArmCue)
+        self.guidance_cue: Latest[m.GuidanceCue] = node.latest(keys.GUIDANCE_CUE, m.GuidanceCue)
+        self.cue_status: Latest[m.CueStatus] = node.latest(keys.CUE_STATUS, m.CueStatus)
+        self.operator: Latest[m.OperatorInput] = node.latest(keys.OPERATOR_INPUT, m.OperatorInput)
+        self.cameras: dict[tuple[str, str], Latest[m.CameraFrame]] = {
+            (cam, stream): node.latest(keys.CAMERA, m.CameraFrame, camera=cam, stream=stream)
+            for cam in cfg.cameras.names
+            for stream in ("color", "depth")
+        }
+        self._streams: list[tuple[str, Latest[Any], float]] = [
+            ("robot state", self.robot_state, st.robot_state_ms),
+            ("command", self.command, st.command_ms),
+            ("lidar scan", self.lidar, st.lidar_ms),
+            ("clearance", self.clearance, st.clearance_ms),
+            ("pedal cue", self.pedal_cue, st.cue_ms),
+            ("arm cue", self.arm_cue, st.cue_ms),
+            ("guidance cue", self.guidance_cue, st.cue_ms),
+            ("cue status", self.cue_status, st.cue_status_ms),
+            ("operator input", self.operator, st.operator_ms),
+        ]
+        #: Streams that only exist in some setups (the virtual operator): never seen is "unused", not an alarm.
+        self.optional = {"operator input"}
+        self._streams += [(f"{cam} {stream}", sub, st.camera_ms) for (cam, stream), sub in self.cameras.items()]
+        self._meters = {name: RateMeter() for name, _, _ in self._streams}
+
+    def status(self, now_ns: int | None = None) -> list[StreamStatus]:
+        """Rate, age and staleness of every stream; a stream never seen is stale, unless it is optional."""
+        now_ns = now_ns if now_ns is not None else time.monotonic_ns()
+        out = []
+        for name, sub, limit_ms in self._streams:
+            rec = sub.get()
+            age_ms = (now_ns - rec.t_recv_ns) * 1e-6 if rec is not None else None
+            rate = self._meters[name].update(now_ns * 1e-9, sub.received)
+            out.append(
+                StreamStatus(
+                    name=name,
+                    rate_hz=rate,
+                    age_ms=age_ms,
+                    stale=(age_ms is None and name not in self.optional) or (age_ms is not None and age_ms > limit_ms),
+                    received=sub.received,
+                    gaps=sub.gaps,
+                    limit_ms=limit_ms,
+                    optional=name in self.optional,
+                )
+            )
+        return out

@@ -1,0 +1,285 @@
+"""GUI panels: the status table (presence, streams, safety, counters) and the camera views.
+
+:func:`status_html` is a pure function of a :class:`StatusSnapshot`, so tests
+check what the operator would read without a browser. :class:`CameraPanels`
+decodes the newest frames, blends the reachability overlay and pushes the
+images, in the camera loop's thread.
+"""
+
+from __future__ import annotations
+
+import html
+import logging
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+import viser
+
+from tripilot.shared import messages as m
+from tripilot.shared.loop import Samples
+from tripilot.shared.transport import Received
+
+from .config import CameraPanelConfig
+from .feeds import Feeds, PresenceEntry, StreamStatus
+from .overlay import ArmField, Intrinsics, ReachColours, decode_color, decode_depth_mm, reach_overlay
+
+log = logging.getLogger(__name__)
+
+_RED = "#c62828"
+_GREEN = "#2e7d32"
+_AMBER = "#ef6c00"
+_GREY = "#757575"
+
+
+@dataclass(frozen=True)
+class StatusSnapshot:
+    """Everything the status panel shows, read at one instant."""
+
+    robot: Received[m.RobotState] | None
+    robot_stale: bool
+    streams: Sequence[StreamStatus]
+    presence: Sequence[PresenceEntry]
+    stats: dict[str, tuple[float, m.ServiceStats]]
+    cue_status: m.CueStatus | None
+    cue_status_stale: bool
+    ui_bad_messages: dict[str, int]
+    expected: tuple[str, ...]
+    now_s: float
+    notes: tuple[str, ...] = field(default=())
+
+
+def _span(text: str, colour: str, bold: bool = False) -> str:
+    w = "font-weight:600;" if bold else ""
+    return f'<span style="color:{colour};{w}">{html.escape(text)}</span>'
+
+
+def _table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
+    th = "".join(f'<th style="text-align:left;padding:1px 6px 1px 0">{html.escape(h)}</th>' for h in header)
+    body = "".join(
+        "<tr>" + "".join(f'<td style="padding:1px 6px 1px 0">{c}</td>' for c in row) + "</tr>" for row in rows
+    )
+    return f'<table style="font-size:0.78em;border-collapse:collapse;width:100%"><tr>{th}</tr>{body}</table>'
+
+
+def _section(title: str) -> str:
+    return f'<div style="font-weight:600;margin:6px 0 2px 0;font-size:0.85em">{html.escape(title)}</div>'
+
+
+def status_html(s: StatusSnapshot) -> str:
+    """The status panel's HTML: stale streams and missing services in red."""
+    parts: list[str] = ['<div style="font-family:sans-serif">']
+    # -- robot -----------------------------------------------------------------------
+    parts.append(_section("Robot"))
+    if s.robot is None:
+        parts.append(_span("no robot state received", _RED, True))
+    else:
+        st = s.robot.msg
+        mode_col = {"TELEOP": _GREEN, "POLICY": _GREEN, "HOLD": _AMBER, "ESTOP": _RED, "DISABLED": _GREY}
+        rows = [
+            [
+                "mode",
+                _span(st.mode, mode_col.get(st.mode, _GREY), True)
+                + (f" ({html.escape(st.hold_reason)})" if st.hold_reason else ""),
+            ],
+            [
+                "watchdog",
+                (_span("TRIPPED", _RED, True) if st.watchdog_tripped else _span("ok", _GREEN))
+                + f" ({st.watchdog_events} events"
+                + (
+                    f", last at a {st.watchdog_trip_age_ms:.0f} ms old command)"
+                    if st.watchdog_trip_age_ms >= 0
+                    else ")"
+                ),
+            ],
+            [
+                "command age",
+                _span(f"{st.command_age_ms:.1f} ms", _RED if st.watchdog_tripped else _GREEN)
+                + f" (seq {st.last_command_seq})",
+            ],
+            ["backend", html.escape(st.backend)],
+        ]
+        if st.faults:
+            rows.append(["faults", _span(", ".join(st.faults), _RED, True)])
+        if s.robot_stale:
+            rows.append(["state", _span("STALE", _RED, True)])
+        parts.append(_table(("", ""), rows))
+    # -- feedback channels ----------------------------------------------------------
+    parts.append(_section("Feedback channels"))
+    if s.cue_status is None:
+        parts.append(_span("no cue status (is the station up?)", _RED))
+    else:
+        cs = s.cue_status
+        on = set(cs.channels_enabled)
+        chans = " · ".join(
+            _span(f"{c} {'on' if c in on else 'off'}", _GREEN if c in on else _GREY, True)
+            for c in ("pedal", "force", "guidance")
+        )
+        parts.append(
+            f'<div style="font-size:0.8em">{chans}'
+            + (" " + _span("(stale)", _RED) if s.cue_status_stale else "")
+            + "</div>"
+        )
+        rows = []
+        for i, name in enumerate(cs.inputs):
+            stale = bool(cs.stale[i]) if i < cs.stale.size else False
+            age = float(cs.age_ms[i]) if i < cs.age_ms.size else float("nan")
+            budget = float(cs.budget_ms[i]) if i < cs.budget_ms.size else float("nan")
+            events = int(cs.stale_events[i]) if i < cs.stale_events.size else 0
+            rows.append(
+                [
+                    html.escape(name),
+                    _span("STALE" if stale else "fresh", _RED if stale else _GREEN),
+                    f"{age:.0f} / {budget:.0f} ms",
+                    str(events),
+                ]
+            )
+        if rows:
+            parts.append(_table(("cue input", "", "age / budget", "stale events"), rows))
+    # -- services ---------------------------------------------------------------------
+    parts.append(_section("Services"))
+    rows = []
+    seen = {p.service: p for p in s.presence}
+    for name in sorted(set(s.expected) | set(seen)):
+        p = seen.get(name)
+        up = p is not None and p.up
+        state = _span("up", _GREEN, True) if up else _span("DOWN" if name in s.expected else "gone", _RED, True)
+        st_info = s.stats.get(name)
+        loops = lat = bad = ""
+        if st_info is not None and up:
+            stats = st_info[1]
+            texts = []
+            for lp in stats.loops:
+                t = f"{lp.name} {lp.achieved_hz:.0f}/{lp.rate_hz:.0f} Hz"
+                texts.append(_span(f"{t} ({lp.overruns} overruns)", _AMBER) if lp.overruns else html.escape(t))
+            loops = ", ".join(texts)
+            lat = ", ".join(f"{html.escape(k)} {v[0]:.2f}/{v[1]:.2f}" for k, v in sorted(stats.latencies_ms.items()))
+            nbad = sum(stats.bad_messages.values())
+            bad = _span(str(nbad), _RED, True) if nbad else "0"
+        rows.append([html.escape(name), state, loops, lat, bad])
+    parts.append(_table(("service", "", "loops (achieved/target)", "latency p50/p99 ms", "bad msgs"), rows))
+    # -- streams ----------------------------------------------------------------------
+    parts.append(_section("Streams"))
+    rows = []
+    for x in s.streams:
+        if x.age_ms is None:
+            age_txt = "unused" if x.optional else "never"
+        elif x.age_ms < 10_000:
+            age_txt = f"{x.age_ms:.0f} ms"
+        else:
+            age_txt = f"{x.age_ms / 1e3:.0f} s"
+        col = _RED if x.stale else (_GREY if x.age_ms is None else _GREEN)
+        rows.append([_span(x.name, col, x.stale), f"{x.rate_hz:.1f} Hz", _span(age_txt, col), str(x.gaps)])
+    parts.append(_table(("stream", "rate", "age", "lost"), rows))
+    # -- counters ---------------------------------------------------------------------
+    parts.append(_section("Counters"))
+    rows = []
+    if s.robot is not None:
+        st = s.robot.msg
+        clamps = ", ".join(f"{k} {v}" for k, v in m.iter_fields(st.clamps))
+        rows.append(["robot clamps", html.escape(clamps)])
+        if st.clamped_now:
+            rows.append(["clamping now", _span(", ".join(st.clamped_now), _AMBER, True)])
+        rows.append(["robot bad messages", _span(str(st.bad_messages), _RED, True) if st.bad_messages else "0"])
+    nbad_ui = sum(s.ui_bad_messages.values())
+    rows.append(["ui bad messages", _span(str(nbad_ui), _RED, True) if nbad_ui else "0"])
+    parts.append(_table(("", ""), rows))
+    for note in s.notes:
+        parts.append(f'<div style="font-size:0.78em;color:{_AMBER}">{html.escape(note)}</div>')
+    parts.append("</div>")
+    return "".join(parts)
+
+
+# --------------------------------------------------------------------------- cameras
+
+
+@dataclass
+class _CameraView:
+    name: str
+    image: viser.GuiImageHandle
+    caption: viser.GuiMarkdownHandle
+    last_seq: int = -1
+    last_caption: str = ""
+
+
+class CameraPanels:
+    """Head and wrist images with the per-pixel reachability overlay."""
+
+    def __init__(
+        self,
+        gui: viser.GuiApi,
+        cfg: CameraPanelConfig,
+        feeds: Feeds,
+        arms: Sequence[ArmField],
+        colours: ReachColours,
+        timing: Samples,
+    ) -> None:
+        self.cfg = cfg
+        self.feeds = feeds
+        self.arms = tuple(arms)
+        self.colours = colours
+        self.timing = timing
+        self.overlay_on = cfg.overlay
+        self.alpha = cfg.overlay_alpha
+        self.frames_shown = 0
+        self.overlays_done = 0
+        blank = np.full((120, 160, 3), 40, dtype=np.uint8)
+        self.views: dict[str, _CameraView] = {}
+        for name in cfg.names:
+            img = gui.add_image(blank, label=name, format="jpeg", jpeg_quality=cfg.jpeg_quality)
+            cap = gui.add_markdown(f"*{name}: no frames yet*")
+            self.views[name] = _CameraView(name, img, cap)
+
+    def tick(self, now_ns: int) -> None:
+        for name, view in self.views.items():
+            rec = self.feeds.cameras[(name, "color")].get()
+            if rec is None:
+                continue
+            frame = rec.msg
+            if frame.header.seq == view.last_seq:
+                continue
+            view.last_seq = frame.header.seq
+            try:
+                self._show(view, frame, now_ns, rec.t_recv_ns)
+            except ValueError as exc:  # a frame that decodes badly is skipped, never fatal
+                log.warning("camera %s: frame %d not shown: %s", name, frame.header.seq, exc)
+
+    def _show(self, view: _CameraView, frame: m.CameraFrame, now_ns: int, t_recv_ns: int) -> None:
+        rgb = decode_color(frame)
+        note = ""
+        depth_rec = self.feeds.cameras[(view.name, "depth")].get()
+        if self.overlay_on and self.arms:
+            if depth_rec is None:
+                note = "no depth"
+            elif abs(depth_rec.msg.header.t_mono_ns - frame.header.t_mono_ns) > self.cfg.pair_window_ms * 1e6:
+                note = "depth too old for this frame"
+            else:
+                t0 = time.perf_counter()
+                d = depth_rec.msg
+                depth_m = decode_depth_mm(d).astype(np.float32) * np.float32(1e-3)
+                res = reach_overlay(
+                    rgb,
+                    Intrinsics.of(frame),
+                    np.asarray(frame.T_base_camera),
+                    depth_m,
+                    Intrinsics.of(d),
+                    np.asarray(d.T_base_camera),
+                    self.arms,
+                    alpha=self.alpha,
+                    stride=self.cfg.overlay_stride,
+                    colours=self.colours,
+                )
+                rgb = res.image
+                self.timing.add((time.perf_counter() - t0) * 1e3)
+                self.overlays_done += 1
+                reach = res.arm >= 0
+                note = f"m̂ max {float(res.m_hat[reach].max()):.2f}" if reach.any() else "nothing in reach"
+        view.image.image = rgb
+        self.frames_shown += 1
+        age_ms = (now_ns - t_recv_ns) * 1e-6
+        caption = f"**{view.name}** {frame.width}x{frame.height}" + (f" · {note}" if note else "")
+        if caption != view.last_caption:
+            view.caption.content = caption
+            view.last_caption = caption
+        log.debug("camera %s frame %d shown (%.0f ms old)", view.name, frame.header.seq, age_ms)

@@ -1,0 +1,787 @@
+"""The ui service against a synthetic robot and station: what the dashboard shows and what its controls send.
+
+:class:`Harness` stands in for the robot and station services: it publishes
+every stream the dashboard reads, with the right types and rates, serves the
+mode and channel queryables the way those services do (ESTOP latches until
+RESET; a channel request answers the state applied), and records what the ui
+sends. The browser tests and the ui benchmark reuse it.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+import urllib.request
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import pytest
+
+from tests.conftest import free_port, wait_for
+from tripilot.shared import keys
+from tripilot.shared import messages as m
+from tripilot.shared.transport import Node, ZenohConfig
+
+
+def peer_cfg(listen_port: int | None = None, connect_port: int | None = None) -> ZenohConfig:
+    return ZenohConfig(
+        mode="peer",
+        connect=(f"tcp/127.0.0.1:{connect_port}",) if connect_port else (),
+        listen=(f"tcp/127.0.0.1:{listen_port}",) if listen_port else (),
+        connect_timeout_s=10.0,
+    )
+
+
+@dataclass
+class HarnessLog:
+    estops: list[m.EStop] = field(default_factory=list)
+    mode_requests: list[str] = field(default_factory=list)
+    channel_requests: list[m.ChannelsRequest] = field(default_factory=list)
+    operator: list[m.OperatorInput] = field(default_factory=list)
+    estop_t_ns: list[int] = field(default_factory=list)
+
+
+class Harness:
+    """A synthetic robot and station on the network (two Nodes: 'robot' and 'station').
+
+    The base drives a slow circle unless the mode is ESTOP or HOLD; ESTOP sets
+    the base twist to zero at once (as the robot's safe stop does).
+    """
+
+    def __init__(
+        self,
+        zenoh_cfg: ZenohConfig,
+        robot_id: str = "robot",
+        *,
+        cameras: bool = True,
+        camera_size: tuple[int, int] = (160, 120),
+        camera_hz: float = 15.0,
+        rates_scale: float = 1.0,
+    ) -> None:
+        from tripilot.shared import description as desc
+
+        self.desc = desc
+        self.robot = Node("robot", robot_id, zenoh_cfg)
+        self.station = Node("station", robot_id, zenoh_cfg)
+        self.log = HarnessLog()
+        self.mode = "TELEOP"
+        self.channels = {"pedal": True, "force": True, "guidance": True}
+        self.lock = threading.Lock()
+        self.stop_ev = threading.Event()
+        self.cameras = cameras
+        self.camera_size = camera_size
+        self.camera_hz = camera_hz
+        self._encoded: dict[tuple[str, int], tuple[bytes, bytes]] = {}
+        self.scale = rates_scale
+        self.lidar_on = True
+        self.t0 = time.monotonic()
+        self.rng = np.random.default_rng(0)
+        r, s = self.robot, self.station
+        self.pub_state = r.publisher(keys.ROBOT_STATE)
+        self.pub_lidar = r.publisher(keys.LIDAR_SCAN)
+        self.pub_clear = r.publisher(keys.CLEARANCE)
+        self.pub_cam = {
+            (c, st): r.publisher(keys.CAMERA, camera=c, stream=st)
+            for c in desc.CAMERA_NAMES
+            for st in ("color", "depth")
+        }
+        self.pub_cmd = s.publisher(keys.COMMAND)
+        self.pub_pedal = s.publisher(keys.PEDAL_CUE)
+        self.pub_arm = s.publisher(keys.ARM_CUE)
+        self.pub_guide = s.publisher(keys.GUIDANCE_CUE)
+        self.pub_status = s.publisher(keys.CUE_STATUS)
+        r.latest(keys.ESTOP, m.EStop, on_message=self._on_estop)
+        s.latest(keys.OPERATOR_INPUT, m.OperatorInput, on_message=lambda rec: self.log.operator.append(rec.msg))
+        r.queryable(keys.MODE.key(robot_id), m.ModeRequest, self._on_mode)
+        s.queryable(keys.CHANNELS.key(robot_id), m.ChannelsRequest, self._on_channels)
+        self.q = np.zeros(12)
+        self.q[[1, 7]] = 0.6
+        self.q[[2, 8]] = -0.9
+        self.pose = [0.0, 0.0, 0.0]
+        self.twist = m.Twist2D()
+        self.published = {"state": 0, "lidar": 0, "camera": 0}
+        self._threads: list[threading.Thread] = []
+
+    # -- queryables and subscribers (the way the robot and station answer) --------------
+
+    def _on_estop(self, rec: Any) -> None:
+        with self.lock:
+            self.mode = "ESTOP"
+            self.twist = m.Twist2D()
+            self.log.estops.append(rec.msg)
+            self.log.estop_t_ns.append(time.monotonic_ns())
+
+    def _on_mode(self, req: m.ModeRequest) -> m.ModeReply:
+        with self.lock:
+            self.log.mode_requests.append(req.mode)
+            ok, detail = True, ""
+            if req.mode == "ESTOP":
+                self.mode = "ESTOP"
+                self.twist = m.Twist2D()
+            elif req.mode == "RESET":
+                if self.mode == "ESTOP":
+                    self.mode = "HOLD"
+            elif req.mode == "QUERY":
+                pass
+            elif self.mode == "ESTOP":
+                ok, detail = False, "latched in ESTOP: send RESET first"
+            else:
+                self.mode = req.mode
+            mode = self.mode
+        return m.ModeReply(header=self.robot.header_stamper(m.ModeReply)(), ok=ok, mode=mode, detail=detail)  # type: ignore[arg-type]
+
+    def _on_channels(self, req: m.ChannelsRequest) -> m.ChannelsReply:
+        with self.lock:
+            self.log.channel_requests.append(req)
+            for name in ("pedal", "force", "guidance"):
+                v = getattr(req, name)
+                if v is not None:
+                    self.channels[name] = v
+            c = dict(self.channels)
+        return m.ChannelsReply(header=self.station.header_stamper(m.ChannelsReply)(), **c)
+
+    # -- publishers ---------------------------------------------------------------------
+
+    def state_msg(self, t: float) -> m.RobotState:
+        d = self.desc
+        with self.lock:
+            mode = self.mode
+            moving = mode == "TELEOP"
+            self.twist = m.Twist2D(vx_mps=0.2, wz_radps=0.2) if moving else m.Twist2D()
+            tw = self.twist
+        q = self.q.copy()
+        q[0] = 0.3 * math.sin(0.5 * t)
+        q[6] = -0.3 * math.sin(0.5 * t)
+        tau = np.sin(np.arange(12) + t)
+        return m.RobotState(
+            header=self.pub_state.header(),
+            backend="synthetic",
+            mode=mode,  # type: ignore[arg-type]
+            hold_reason="" if moving else "operator",
+            watchdog_tripped=False,
+            watchdog_events=0,
+            watchdog_trip_age_ms=-1.0,
+            command_age_ms=4.0,
+            last_command_seq=int(t * 100),
+            arm_joint_names=d.ARM_JOINT_NAMES,
+            arm_q_rad=m.f64(q),
+            arm_dq_radps=m.f64(np.zeros(12)),
+            arm_tau_nm=m.f64(tau),
+            arm_q_target_rad=m.f64(q),
+            gripper_names=d.GRIPPER_NAMES,
+            gripper_m=m.f64([0.03, 0.05]),
+            gripper_effort_nm=m.f64([0.0, 0.0]),
+            base_pose=m.Pose2D(x_m=self.pose[0], y_m=self.pose[1], yaw_rad=self.pose[2]),
+            base_twist=tw,
+            base_twist_applied=tw,
+            clamps=m.ClampCounters(joint_velocity=3),
+            bad_messages=0,
+        )
+
+    def lidar_msg(self) -> m.LidarScan:
+        """A square room, 2 m from the lidar each way, and a dead sector (range 0) behind."""
+        a = np.linspace(-math.pi, math.pi, 500, endpoint=False)
+        r = 2.0 / np.maximum(np.abs(np.cos(a)), np.abs(np.sin(a)))
+        r = np.round(r + self.rng.normal(0.0, 0.001, r.shape), 4)  # range noise: no two scans alike
+        r[(a > 2.8) | (a < -2.8)] = 0.0
+        mount = self.desc.ROBOT.lidar.mount
+        return m.LidarScan(
+            header=self.pub_lidar.header(),
+            angles_rad=m.f64(a),
+            ranges_m=m.f64(r),
+            quality=np.where(r > 0, 47, 0).astype(np.uint8),
+            mount=mount,
+            range_min_m=0.05,
+            range_max_m=12.0,
+        )
+
+    def clearance_msg(self, seq: int) -> m.ClearanceProfile:
+        ang = (np.arange(360) + 0.5) * 2 * math.pi / 360 - math.pi
+        clear = 0.3 + 0.5 * (1 + np.cos(ang)) / 2 + np.round(self.rng.normal(0.0, 0.002, ang.shape), 3)
+        return m.ClearanceProfile(
+            header=self.pub_clear.header(),
+            scan_seq=seq,
+            scan_t_mono_ns=time.monotonic_ns(),
+            clearance_m=m.f64(clear),
+            max_range_m=12.0,
+            footprint=self.desc.ROBOT.base.footprint,
+        )
+
+    def camera_msgs(self, name: str) -> list[tuple[tuple[str, str], m.CameraFrame]]:
+        from tripilot.services.ui.overlay import encode_color, encode_depth_mm
+
+        w, h = self.camera_size
+        fy = 0.5 * h / math.tan(math.radians(42.0) / 2)
+        T = self.desc.T_base_camera(
+            name, self.q[:6] if name == "left_wrist" else self.q[6:] if name == "right_wrist" else None
+        )
+        # A moving bar, so every frame differs as a real one does; 24 frames encoded once and cycled, so the
+        # harness does not spend a camera's encoding CPU next to the processes it measures.
+        k = self.published["camera"] % 24
+        if (name, k) not in self._encoded:
+            rgb = np.zeros((h, w, 3), np.uint8)
+            rgb[..., 0] = np.linspace(0, 255, w, dtype=np.uint8)[None, :]
+            rgb[..., 2] = 120
+            bar = k * w // 24
+            rgb[:, bar : bar + 4] = 255
+            depth = np.full((h, w), 700, np.uint16)  # a wall 0.7 m in front
+            depth[:, bar : bar + 4] = 650
+            self._encoded[(name, k)] = (encode_color(rgb), encode_depth_mm(depth))
+        color_data, depth_data = self._encoded[(name, k)]
+        out = []
+        t_ns = time.monotonic_ns()
+        for stream, data, enc in (
+            ("color", color_data, "jpeg"),
+            ("depth", depth_data, "zlib-u16-mm"),
+        ):
+            pub = self.pub_cam[(name, stream)]
+            hdr = pub.header()
+            hdr = m.Header(schema=hdr.schema, source=hdr.source, seq=hdr.seq, t_mono_ns=t_ns, t_wall_ns=hdr.t_wall_ns)
+            out.append(
+                (
+                    (name, stream),
+                    m.CameraFrame(
+                        header=hdr,
+                        camera=name,
+                        stream=stream,
+                        encoding=enc,
+                        width=w,
+                        height=h,  # type: ignore[arg-type]
+                        fx_px=fy,
+                        fy_px=fy,
+                        cx_px=(w - 1) / 2,
+                        cy_px=(h - 1) / 2,
+                        T_base_camera=m.f64(T),
+                        data=data,
+                    ),
+                )
+            )
+        return out
+
+    def cue_msgs(self, t: float) -> list[tuple[Any, m.Message]]:
+        with self.lock:
+            ch = dict(self.channels)
+        pq = np.array([0.1 * math.sin(t), 0.05, 0.0])
+        centre = np.array([-0.1 if ch["pedal"] else 0.0, 0.0, 0.0])
+        pedal = m.PedalCue(
+            header=self.pub_pedal.header(),
+            enabled=ch["pedal"],
+            stale=False,
+            form="threshold",
+            direction_rad=0.0,
+            clearance_m=0.45,
+            weight_raw=0.5,
+            weight_filtered=0.4,
+            spring_centre_rad=m.f64(centre),
+            resistance_nm=m.f64([-(1.5 + 0.5 * math.sin(3 * t)) if ch["pedal"] else 0.0, 0, 0]),
+            guidance_nm=m.f64(np.zeros(3)),
+            pedal_q_rad=m.f64(pq),
+        )
+        arm = m.ArmCue(
+            header=self.pub_arm.header(),
+            enabled=ch["force"],
+            stale=False,
+            arm_joint_names=self.desc.ARM_JOINT_NAMES,
+            tau_ff_nm=m.f64(0.5 * np.cos(np.arange(12) + t)),
+            tau_residual_nm=m.f64(np.zeros(12)),
+            gravity_leader_nm=m.f64(np.zeros(12)),
+            clamped=np.zeros(12, dtype=bool),
+        )
+        guide = m.GuidanceCue(
+            header=self.pub_guide.header(),
+            enabled=ch["guidance"],
+            stale=False,
+            arms=("left", "right"),
+            manipulability=m.f64([0.02, 0.03]),
+            m_hat=m.f64([0.3, 0.12]),
+            ee_pos_m=m.f64([[0.4, 0.0, 0.2], [0.4, 0.0, 0.2]]),
+            stretched=np.array([False, True]),
+            active=np.array([False, True]),
+            v_guide=m.f64([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]]),
+            base_twist_intent=m.Twist2D(vx_mps=0.03),
+        )
+        tw = m.Twist2D(vx_mps=0.2, wz_radps=0.2)
+        cmd = m.WholeBodyCommand(
+            header=self.pub_cmd.header(),
+            base_twist=tw,
+            base_twist_pedal=tw,
+            base_twist_intent=m.Twist2D(),
+            arm_joint_names=self.desc.ARM_JOINT_NAMES,
+            arm_q_rad=m.f64(self.q),
+            arm_dq_radps=m.f64(np.zeros(12)),
+            gripper_names=self.desc.GRIPPER_NAMES,
+            gripper_m=m.f64([0.03, 0.05]),
+        )
+        return [(self.pub_pedal, pedal), (self.pub_arm, arm), (self.pub_guide, guide), (self.pub_cmd, cmd)]
+
+    def status_msg(self) -> m.CueStatus:
+        with self.lock:
+            on = tuple(n for n, v in self.channels.items() if v)
+        ins = ("robot_state", "clearance", "leader")
+        return m.CueStatus(
+            header=self.pub_status.header(),
+            inputs=ins,
+            stale=np.array([False, False, True]),
+            age_ms=m.f64([5.0, 40.0, 900.0]),
+            budget_ms=m.f64([50.0, 300.0, 50.0]),
+            stale_events=np.array([0, 0, 2], dtype=np.int64),
+            channels_enabled=on,
+        )
+
+    def _loop(self, hz: float, body: Any) -> None:
+        from tripilot.shared.loop import RateLoop
+
+        RateLoop(f"harness-{hz:g}Hz", hz * self.scale, warn_overruns=False).run(
+            lambda now: body(now - self.t0), self.stop_ev
+        )
+
+    def _state_body(self, t: float) -> None:
+        dt = 0.01 / self.scale
+        with self.lock:
+            tw = self.twist
+        c, s = math.cos(self.pose[2]), math.sin(self.pose[2])
+        self.pose[0] += (c * tw.vx_mps - s * tw.vy_mps) * dt
+        self.pose[1] += (s * tw.vx_mps + c * tw.vy_mps) * dt
+        self.pose[2] += tw.wz_radps * dt
+        self.pub_state.put(self.state_msg(t))
+        self.published["state"] += 1
+
+    def _lidar_body(self, _t: float) -> None:
+        if not self.lidar_on:
+            return
+        scan = self.lidar_msg()
+        self.pub_lidar.put(scan)
+        self.pub_clear.put(self.clearance_msg(scan.header.seq))
+        self.pub_status.put(self.status_msg())
+        self.published["lidar"] += 1
+
+    def _cue_body(self, t: float) -> None:
+        for pub, msg in self.cue_msgs(t):
+            pub.put(msg)
+
+    def _camera_body(self, _t: float) -> None:
+        for name in self.desc.CAMERA_NAMES:
+            for key, frame in self.camera_msgs(name):
+                self.pub_cam[key].put(frame)
+        self.published["camera"] += 1
+
+    def start(self) -> Harness:
+        bodies = [(100.0, self._state_body), (10.0, self._lidar_body), (50.0, self._cue_body)]
+        if self.cameras:
+            bodies.append((self.camera_hz, self._camera_body))
+        for hz, body in bodies:
+            t = threading.Thread(target=self._loop, args=(hz, body), daemon=True)
+            t.start()
+            self._threads.append(t)
+        return self
+
+    def close(self) -> None:
+        self.stop_ev.set()
+        for t in self._threads:
+            t.join(timeout=2.0)
+        self.station.close()
+        self.robot.close()
+
+
+# --------------------------------------------------------------------------- fixtures
+
+
+@dataclass
+class Ev:
+    """The parts of viser's GuiEvent the dashboard's callbacks read."""
+
+    client_id: int | None
+    target: Any = None
+    client: Any = None
+
+
+@dataclass
+class UiUnderTest:
+    dash: Any
+    server: Any
+    node: Node
+    harness: Harness
+    stop: threading.Event
+    thread: threading.Thread
+    port: int
+
+
+def start_ui(
+    zenoh_port: int, http_port: int, **ui_overrides: Any
+) -> tuple[Any, Any, Node, threading.Event, threading.Thread]:
+    import viser
+
+    from tripilot.services.ui.config import UiConfig
+    from tripilot.services.ui.dashboard import Dashboard
+    from tripilot.shared.config import load
+
+    cfg = load(UiConfig, None, {"port": http_port, **ui_overrides})
+    node = Node("ui", "robot", peer_cfg(listen_port=zenoh_port))
+    server = viser.ViserServer(host="127.0.0.1", port=http_port, verbose=False)
+    stop = threading.Event()
+    dash = Dashboard(server, node, cfg, stop)
+    thread = threading.Thread(target=dash.run, daemon=True)
+    thread.start()
+    return dash, server, node, stop, thread
+
+
+@pytest.fixture(scope="module")
+def ui() -> Any:
+    zport, hport = free_port(), free_port()
+    dash, server, node, stop, thread = start_ui(zport, hport, **{"cameras.overlay_stride": 4})
+    harness = Harness(peer_cfg(connect_port=zport)).start()
+    u = UiUnderTest(dash, server, node, harness, stop, thread, hport)
+    wait_for(lambda: dash.feeds.robot_state.get() is not None, 10.0, "robot state at the ui")
+    yield u
+    stop.set()
+    thread.join(timeout=5)
+    harness.close()
+    dash.close()
+    server.stop()
+    node.close()
+
+
+# --------------------------------------------------------------------------- tests
+
+
+def test_page_is_served(ui: UiUnderTest) -> None:
+    with urllib.request.urlopen(f"http://127.0.0.1:{ui.port}/", timeout=5) as resp:
+        assert resp.status == 200
+        assert b"<html" in resp.read(2000).lower()
+
+
+def test_scene_follows_robot_state(ui: UiUnderTest) -> None:
+    dash, h = ui.dash, ui.harness
+    wait_for(lambda: dash.scene.updates["robot"] > 5 and dash.scene.updates["base"] > 5, 5.0, "scene updates")
+    time.sleep(0.2)
+    rec = dash.feeds.robot_state.get()
+    assert rec is not None
+    p = rec.msg.base_pose
+    # The base frame is where odometry says (within the one tick of motion since).
+    assert np.allclose(dash.scene.base.position[:2], (p.x_m, p.y_m), atol=0.02)
+    # The robot geoms are posed by FK of the received joints: the left TCP site matches the shared arm model.
+    kin = dash.scene.kin
+    tcp = kin.site_pose("left_tcp")
+    assert tcp is not None
+    hand = dash._hands["left"].pos_m
+    assert np.linalg.norm(tcp[0] - hand) < 0.02
+    # Batched meshes were sent at the robot's pose: one instance per drawn primitive.
+    n = sum(len(g.geom_ids) for g in dash.scene.groups)
+    assert sum(len(hd.batched_positions) for hd in dash.scene.robot_handles) == n
+    assert h.published["state"] > 0
+
+
+def test_lidar_points_and_clearance_ring(ui: UiUnderTest) -> None:
+    dash = ui.dash
+    wait_for(lambda: dash.scene.updates["lidar"] > 0 and dash.scene.updates["clearance"] > 0, 5.0, "lidar drawn")
+    pts = np.asarray(dash.scene.lidar.points, dtype=np.float64)
+    scan = dash.feeds.lidar.get()
+    assert scan is not None
+    valid = int(np.count_nonzero(scan.msg.ranges_m > 0))
+    assert pts.shape == (valid, 3)
+    # The room is a square 2 m from the lidar each way: every point lies on it, in the base frame.
+    mount = scan.msg.mount
+    rel = pts[:, :2] - (mount.x_m, mount.y_m)
+    assert np.allclose(np.max(np.abs(rel), axis=1), 2.0, atol=6e-3)
+    ring = np.asarray(dash.scene.ring.points)
+    assert ring.shape == (360, 2, 3)
+    # Straight ahead the ring is the footprint's front plus the clearance there.
+    fp = ui.harness.desc.ROBOT.base.footprint
+    front = ring[180, 0]
+    assert front[0] == pytest.approx(fp.x_max_m + 0.3 + 0.5 * (1 + math.cos(math.pi / 360)) / 2, abs=0.015)
+
+
+def test_status_shows_mode_presence_channels_and_counters(ui: UiUnderTest) -> None:
+    dash = ui.dash
+    wait_for(lambda: "station" in dash.status_html.content and "robot" in dash.status_html.content, 5.0, "status")
+    wait_for(lambda: dash.stats.snapshot().get("robot") is not None, 8.0, "stats of the robot")
+    time.sleep(1.0)
+    html = dash.status_html.content
+    assert "TELEOP" in html
+    assert "joint_velocity 3" in html  # clamp counter from RobotState.clamps
+    assert "pedal on" in html and "guidance on" in html
+    assert "leader" in html and "STALE" in html  # CueStatus's stale input, highlighted
+    statuses = {s.name: s for s in dash.feeds.status()}
+    assert not statuses["robot state"].stale and statuses["robot state"].rate_hz > 50
+    # Nobody drives: the optional operator stream is "unused", not an alarm; a missing camera would be one.
+    assert not statuses["operator input"].stale and statuses["operator input"].age_ms is None
+    assert "unused" in html
+
+
+def test_stale_stream_is_highlighted(ui: UiUnderTest) -> None:
+    dash, h = ui.dash, ui.harness
+    h.lidar_on = False
+    try:
+        wait_for(lambda: {s.name: s for s in dash.feeds.status()}["lidar scan"].stale, 3.0, "lidar goes stale")
+        wait_for(
+            lambda: 'color:#c62828;font-weight:600;">lidar scan' in dash.status_html.content,
+            3.0,
+            "stale lidar shown red",
+        )
+    finally:
+        h.lidar_on = True
+    wait_for(lambda: not {s.name: s for s in dash.feeds.status()}["lidar scan"].stale, 3.0, "lidar fresh again")
+
+
+def test_plots_sample_the_streams(ui: UiUnderTest) -> None:
+    dash = ui.dash
+    wait_for(lambda: all(len(b) > 3 for b in dash.plots.buffers), 5.0, "plot samples")
+    rec = dash.feeds.robot_state.get()
+    assert rec is not None
+    got = dash.plots.buffers[0].last()
+    assert got is not None
+    t_s, last = got
+    assert last.shape == (6,)
+    # Left follower efforts are what the robot reported: the harness's efforts change at most 1 N·m/s, so the
+    # sample and the newest state differ by at most that times the time between them.
+    dt = abs(t_s - rec.t_recv_ns * 1e-9)
+    assert np.allclose(last, rec.msg.arm_tau_nm[:6], atol=0.02 + 1.1 * dt)
+    man = dash.plots.latest(6)
+    assert man is not None and man[0] == pytest.approx(0.3) and man[2] == pytest.approx(dash.colours.m_min)
+    handle = dash.plots.handles[0]
+    wait_for(lambda: len(handle.data[0]) > 3, 3.0, "plot redrawn")
+    assert handle.data[0].max() <= 0.0 and handle.data[0].min() >= -dash.cfg.plot_window_s
+
+
+def test_camera_panels_show_frames_with_overlay(ui: UiUnderTest) -> None:
+    dash = ui.dash
+    wait_for(lambda: dash.cameras.overlays_done >= 3, 10.0, "camera overlays")
+    view = dash.cameras.views["head"]
+    img = view.image.image
+    assert img.shape == (120, 160, 3)
+    assert "head" in view.caption.content
+
+
+def test_channel_toggle_reaches_the_station_and_shows(ui: UiUnderTest) -> None:
+    dash, h = ui.dash, ui.harness
+    box = dash.channel_boxes["pedal"]
+    # A browser unticks the box: viser sets the value, then runs the callback with that client's id.
+    box._impl.value = False
+    dash._channel_callback("pedal")(Ev(client_id=7, target=box))
+    assert h.log.channel_requests and h.log.channel_requests[-1].pedal is False
+    assert h.channels["pedal"] is False
+    wait_for(lambda: "pedal off" in dash.status_html.content, 5.0, "pedal off in the status")
+    wait_for(lambda: not dash.feeds.pedal_cue.get().msg.enabled, 3.0, "cue stream says pedal off")
+    dash.commander.set_channels(None, pedal=True)
+    wait_for(lambda: dash.channel_boxes["pedal"].value is True, 5.0, "box follows the station back on")
+
+
+def test_estop_sends_both_and_shows_reset(ui: UiUnderTest) -> None:
+    dash, h = ui.dash, ui.harness
+    n0 = len(h.log.estops)
+    dash._on_estop(Ev(client_id=3))
+    assert len(h.log.estops) > n0 and "client 3" in h.log.estops[-1].reason
+    assert h.log.mode_requests[-1] == "ESTOP"
+    assert dash.commander.last_mode_reply is not None and dash.commander.last_mode_reply.mode == "ESTOP"
+    wait_for(lambda: dash.reset_button.visible, 3.0, "reset button shown in ESTOP")
+    wait_for(lambda: "ESTOP" in dash.mode_text.content, 3.0, "mode ESTOP shown")
+    # TELEOP is refused while latched; RESET leaves ESTOP.
+    res = dash.commander.set_mode(1, "TELEOP")
+    assert not res.ok and "ESTOP" in res.text
+    assert dash.commander.set_mode(1, "RESET").ok
+    assert dash.commander.set_mode(1, "TELEOP").ok
+    wait_for(lambda: not dash.reset_button.visible, 3.0, "reset button hidden again")
+
+
+def test_mode_buttons_come_from_one_registry(ui: UiUnderTest) -> None:
+    from tripilot.services.ui.controls import MODE_CHOICES, RECORDING_ACTIONS
+
+    assert tuple(ui.dash.mode_buttons.options) == tuple(c.label for c in MODE_CHOICES.values())
+    assert "POLICY" not in MODE_CHOICES
+    assert not RECORDING_ACTIONS  # no recorder yet: no recording buttons
+
+
+def test_virtual_operator_publishes_ik_targets_and_pedal(ui: UiUnderTest) -> None:
+    from tripilot.shared.feedback.pedal import PedalCueConfig, twist_to_pedal
+
+    dash, h = ui.dash, ui.harness
+    dash.drive_box._impl.value = True
+    dash._on_drive(Ev(client_id=5, target=dash.drive_box))
+    try:
+        assert dash.operator.enabled
+        wait_for(lambda: len(h.log.operator) > 3, 3.0, "operator input")
+        first = h.log.operator[-1]
+        rec = dash.feeds.robot_state.get()
+        assert rec is not None
+        # Seeded from the robot's joints: the targets start where the arms are (IK of FK is the identity here).
+        assert np.allclose(first.arm_q_target_rad, h.log.operator[-1].arm_q_target_rad)
+        assert np.abs(first.arm_q_target_rad - rec.msg.arm_q_rad).max() < 0.35  # q[0] moves slowly meanwhile
+        # Drag the left hand 4 cm forward: IK puts the left arm's FK there; the right arm is unchanged.
+        giz = dash.gizmos["left"]
+        target = np.asarray(giz.position, dtype=np.float64) + np.array([0.04, 0.0, 0.0])
+        giz.position = target
+        dash._gizmo_callback("left")(Ev(client_id=5))
+        t = dash.operator.target("left")
+        assert t is not None and t.reachable
+        pos, _ = dash.operator.ee_of("left", t.q_rad)
+        assert np.linalg.norm(pos - target) < 2e-3
+        n = len(h.log.operator)
+        wait_for(lambda: len(h.log.operator) > n + 2, 3.0, "more operator input")
+        assert np.allclose(h.log.operator[-1].arm_q_target_rad[:6], t.q_rad)
+        # Base sliders become pedal targets through the inverse pedal map.
+        dash.vx.value = 0.5
+        dash.wz.value = -0.3
+        wait_for(lambda: abs(h.log.operator[-1].pedal_target_rad[0]) > 0, 3.0, "pedal target")
+        want = twist_to_pedal(m.Twist2D(vx_mps=0.5, wz_radps=-0.3), PedalCueConfig())
+        time.sleep(0.1)
+        assert np.allclose(h.log.operator[-1].pedal_target_rad, want)
+        # E-stop zeroes the sliders too.
+        dash._on_estop(Ev(client_id=5))
+        assert dash.vx.value == 0.0 and dash.wz.value == 0.0
+    finally:
+        dash.drive_box._impl.value = False
+        dash._on_drive(Ev(client_id=5, target=dash.drive_box))
+        dash.commander.set_mode(None, "RESET")
+        dash.commander.set_mode(None, "TELEOP")
+    n = len(h.log.operator)
+    time.sleep(0.3)
+    assert len(h.log.operator) <= n + 1  # stopped publishing
+
+
+def test_bad_payload_is_counted_and_shown(ui: UiUnderTest) -> None:
+    dash, h = ui.dash, ui.harness
+    raw = h.robot.session.declare_publisher(keys.ROBOT_STATE.key("robot"))
+    try:
+        raw.put(b"\x93not a message")
+        wait_for(lambda: dash.node.bad_total > 0, 3.0, "bad message counted")
+        wait_for(
+            lambda: "ui bad messages</td><td" in dash.status_html.content and ">1</span>" in dash.status_html.content,
+            3.0,
+            "bad message shown",
+        )
+    finally:
+        raw.undeclare()
+
+
+def test_run_serves_and_stops_cleanly() -> None:
+    """The service entry point the CLI calls: comes up, serves the page, returns 0 when stopped."""
+    from tripilot.services.ui.service import UiServiceConfig, run
+    from tripilot.shared.config import load
+
+    zport, hport = free_port(), free_port()
+    cfg = load(
+        UiServiceConfig,
+        None,
+        {"zenoh.mode": "peer", "zenoh.connect": [], "zenoh.listen": [f"tcp/127.0.0.1:{zport}"], "ui.port": hport},
+    )
+    stop = threading.Event()
+    result: list[int] = []
+    t = threading.Thread(target=lambda: result.append(run(cfg, stop)), daemon=True)
+    t.start()
+
+    def page() -> bool:
+        try:
+            with urllib.request.urlopen(f"http://127.0.0.1:{hport}/", timeout=1) as r:
+                return r.status == 200
+        except OSError:
+            return False
+
+    wait_for(page, 20.0, "dashboard page")
+    stop.set()
+    t.join(timeout=10)
+    assert result == [0]
+
+
+def test_config_defaults_bind_loopback_and_cli_flags() -> None:
+    import argparse
+
+    from tripilot.services.ui.service import UiServiceConfig, add_arguments, overrides_from_args
+
+    cfg = UiServiceConfig()
+    assert cfg.ui.host == "127.0.0.1"
+    p = argparse.ArgumentParser()
+    add_arguments(p)
+    args = p.parse_args(["--port", "9001", "--host", "0.0.0.0"])
+    assert overrides_from_args(args) == {"ui.port": 9001, "ui.host": "0.0.0.0"}
+    assert overrides_from_args(p.parse_args([])) == {}
+
+
+def test_every_fires_at_its_rate_inside_a_faster_loop() -> None:
+    from tripilot.services.ui.dashboard import Every
+
+    every = Every(0.1, 0.5 / 30.0)
+    ticks = [k / 30.0 for k in range(300)]  # 10 s of a 30 Hz loop
+    fired = sum(every(t) for t in ticks)
+    assert fired == 100  # 10 Hz, not every fourth tick (7.5 Hz)
+
+
+def test_page_is_up_while_the_router_is_not() -> None:
+    """No router yet: the page already says what it waits for, and a stop still ends the service cleanly."""
+    from tripilot.services.ui.service import UiServiceConfig, run
+    from tripilot.shared.config import load
+
+    hport = free_port()
+    cfg = load(UiServiceConfig, None, {"zenoh.connect": [f"tcp/127.0.0.1:{free_port()}"], "ui.port": hport})
+    stop = threading.Event()
+    result: list[int] = []
+    t = threading.Thread(target=lambda: result.append(run(cfg, stop)), daemon=True)
+    t.start()
+
+    def page() -> bool:
+        try:
+            with urllib.request.urlopen(f"http://127.0.0.1:{hport}/", timeout=1) as r:
+                return r.status == 200
+        except OSError:
+            return False
+
+    try:
+        wait_for(page, 20.0, "dashboard page without a router")
+    finally:
+        stop.set()
+        t.join(timeout=10)
+    assert result == [0]
+
+
+def test_geometry_turns_geoms_into_posed_primitive_instances() -> None:
+    """Box, cylinder, sphere, capsule (a cylinder and two end spheres) and mesh, posed from MuJoCo's kinematics."""
+    import mujoco
+
+    from tripilot.services.ui.geometry import RobotKinematics, build_groups, instance_poses
+
+    xml = """
+    <mujoco>
+      <asset><mesh name="tet" vertex="0 0 0  1 0 0  0 1 0  0 0 1"/></asset>
+      <worldbody>
+        <geom name="floor" type="plane" size="5 5 0.1"/>
+        <geom name="wall" type="box" pos="3 0 1" size="0.1 2 1"/>
+        <body name="base" pos="0 0 0">
+          <joint name="bx" type="slide" axis="1 0 0"/><joint name="by" type="slide" axis="0 1 0"/>
+          <joint name="byaw" type="hinge" axis="0 0 1"/>
+          <geom type="box" size="0.3 0.2 0.1" pos="0 0 0.1" rgba="1 0 0 1"/>
+          <body name="link" pos="0 0 0.2">
+            <joint name="j1" type="hinge" axis="0 0 1"/>
+            <geom type="capsule" fromto="0 0 0 0.4 0 0" size="0.05" rgba="0 1 0 0.5"/>
+            <geom type="cylinder" size="0.04 0.1" pos="0 0 0.1"/>
+            <geom type="sphere" size="0.06" pos="0.4 0 0"/>
+            <geom type="mesh" mesh="tet" pos="0.2 0 0"/>
+            <body name="finger" pos="0.4 0 0"><joint name="f1" type="slide" axis="0 1 0" range="0 0.035"/>
+              <geom type="box" size="0.01 0.01 0.02"/></body>
+          </body>
+        </body>
+      </worldbody>
+    </mujoco>"""
+    model = mujoco.MjModel.from_xml_string(xml)
+    kin = RobotKinematics(model, ["j1"], [["f1"]], ["bx", "by", "byaw"])
+    assert len(kin.env_geoms) == 1  # the wall; the floor plane is drawn as a grid instead
+    groups, meshes = build_groups(model, kin.robot_geoms)
+    kinds = {g.kind: g for g in groups}
+    assert len(kinds["box"].geom_ids) == 2 and len(kinds["cylinder"].geom_ids) == 2
+    assert len(kinds["sphere"].geom_ids) == 3  # the sphere and the capsule's two ends
+    assert len(meshes.geom_ids) == 1 and meshes.vertices[0].shape == (4, 3)
+    kin.set_joints(np.array([math.pi / 2]), np.array([0.07]))
+    # The capsule (from 0 to 0.4 m along the link's x) now points along base +y: its ends are at y = 0 and 0.4.
+    pos, wxyz = instance_poses(kinds["sphere"], kin.xpos, kin.xmat)
+    ends = sorted(pos[:, 1].round(3).tolist())
+    assert ends[0] == pytest.approx(0.0, abs=1e-3) and ends[-1] == pytest.approx(0.4, abs=1e-3)
+    assert np.allclose(np.linalg.norm(wxyz, axis=1), 1.0, atol=1e-6)
+    # Unit primitives scale to the geoms: capsule shaft radius 0.05 and length 0.4, cylinder 0.04 and 0.2.
+    scales = sorted(kinds["cylinder"].scales.astype(np.float64).round(4).tolist())
+    assert scales == [[0.04, 0.04, 0.2], [0.05, 0.05, 0.4]]
+    cap = int(np.argmin(np.abs(kinds["cylinder"].opacities - 0.5)))
+    assert kinds["cylinder"].opacities[cap] == pytest.approx(0.5)
+    # A 0.07 m stroke opens the finger by half of it (one finger per side), within its range.
+    assert kin.data.qpos[kin.fingers[0][0].qpos_adr] == pytest.approx(0.035)
+    # The base joints stay at zero: the robot is drawn in its base frame.
+    assert np.allclose(kin.data.qpos[kin.base_qadr], 0.0)
