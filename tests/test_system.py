@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 from tests.conftest import Proc, free_port, wait_for, zenoh_cfg
+from tripilot.services.station.operator import POSES
 from tripilot.shared import keys
 from tripilot.shared import messages as m
 from tripilot.shared.transport import Node
@@ -78,7 +79,8 @@ def test_commands_from_the_station_move_the_base_and_arms(system):
         s = _state(sub)
         assert s.watchdog_tripped is False and s.command_age_ms < 100
         # The cruise script holds the arms in the "ready" pose: the followers got there from "home".
-        wait_for(lambda: abs(_state(sub).arm_q_rad[1] - 1.0) < 0.05, 30, "left joint2 reaches the ready pose")
+        ready = np.asarray(POSES["ready"])
+        wait_for(lambda: np.max(np.abs(_state(sub).arm_q_rad - ready)) < 0.05, 30, "both arms reach 'ready'")
     finally:
         node.close()
 
@@ -281,7 +283,10 @@ def test_both_services_run_end_to_end_on_the_simulated_buses(system):
         wait_for(lambda: _state(sub).mode == "TELEOP", 60, "TELEOP over simulated buses")
         x0 = _state(sub).base_pose.x_m
         wait_for(lambda: _state(sub).base_pose.x_m > x0 + 0.2, 40, "the simulated Ranger drives")
-        wait_for(lambda: abs(_state(sub).arm_q_rad[1] - 1.0) < 0.1, 40, "the simulated followers reach 'ready'")
+        ready = np.asarray(POSES["ready"])
+        wait_for(
+            lambda: np.max(np.abs(_state(sub).arm_q_rad - ready)) < 0.1, 40, "the simulated followers reach 'ready'"
+        )
         wait_for(lambda: scans.get() is not None and len(scans.get().msg.ranges_m) > 300, 10, "C1 scans")
     finally:
         node.close()
