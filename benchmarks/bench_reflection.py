@@ -23,7 +23,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import Service, free_port, pct, row, verdict, wait_for
+from common import BareLoop, Service, free_port, pct, row, verdict, wait_for
 
 from tripilot.shared import keys
 from tripilot.shared import messages as m
@@ -60,6 +60,7 @@ def main() -> int:
         wait_for(lambda: arm.get() is not None and not arm.get().msg.stale, 90, "reflection running")
         before = node.request(keys.STATS.key(rid, service="station"), None, m.ServiceStats)
         ping = node.session.declare_publisher(keys.PING.key(rid, service="station"), express=True)
+        bare = BareLoop(250.0, args.seconds)
         t_end = time.monotonic() + args.seconds
         i = 0
         while time.monotonic() < t_end:
@@ -72,6 +73,7 @@ def main() -> int:
         node.close()
         for s in reversed(services):
             s.stop()
+    floor = bare.result()
     p50_e, p99_e, _max_e, n_e = after.latencies_ms["effort_to_leader_ms"]
     _, p99_r = pct(raw, 50, 99)
     loop = next(lp for lp in after.loops if lp.name == "station.haptics")
@@ -87,6 +89,11 @@ def main() -> int:
     print(
         f"  leader loop: {loop.achieved_hz:.1f}/{loop.rate_hz:.0f} Hz, {overruns} overruns in {ticks} ticks "
         f"({100 * share:.2f} %; goal >= 200 Hz, < 1 %)  {verdict(loop.achieved_hz >= 200 and share < 0.01)}"
+    )
+    bare_share = floor["overruns"] / floor["ticks"] if floor["ticks"] else 1.0
+    print(
+        f"  same-run floor, an empty 250 Hz loop in its own process: {floor['hz']:.1f} Hz, "
+        f"{100 * bare_share:.2f} % overruns (what the host's scheduler alone costs)"
     )
     print(
         f"  leader loop jitter p50 {loop.jitter_p50_ms:.3f} ms, p99 {loop.jitter_p99_ms:.3f} ms, "

@@ -67,3 +67,35 @@ def row(label: str, values: Sequence[float] | np.ndarray, unit: str = "ms") -> s
 
 def verdict(ok: bool) -> str:
     return "PASS" if ok else "MISS"
+
+
+_BARE_LOOP = """
+import json, sys, threading
+from tripilot.shared.loop import RateLoop
+rate, seconds = float(sys.argv[1]), float(sys.argv[2])
+loop = RateLoop("bare", rate, warn_overruns=False, nice=-10)
+stop = threading.Event()
+threading.Timer(seconds, stop.set).start()
+loop.run(lambda now: None, stop)
+s = loop.stats()
+print(json.dumps({"ticks": s.ticks, "overruns": s.overruns, "hz": s.achieved_hz, "jitter_p99_ms": s.jitter_p99_ms}))
+"""
+
+
+class BareLoop:
+    """The host's own floor: an empty `RateLoop` in its own process, run beside a measurement.
+
+    On a shared VM the scheduler alone stalls threads for tens of milliseconds; a loop's overruns mean
+    little without the overruns of a loop that does nothing, measured at the same time.
+    """
+
+    def __init__(self, rate_hz: float, seconds: float) -> None:
+        self.proc = subprocess.Popen(
+            [sys.executable, "-c", _BARE_LOOP, str(rate_hz), str(seconds)], stdout=subprocess.PIPE, text=True
+        )
+
+    def result(self) -> dict[str, float]:
+        import json
+
+        out, _ = self.proc.communicate(timeout=120)
+        return dict(json.loads(out.strip().splitlines()[-1]))
