@@ -87,8 +87,13 @@ def role_probe(endpoint: str, robot_id: str, seconds: float, rate_hz: float) -> 
     out: list[float] = []
     lock = threading.Lock()
 
+    pad = b"\0" * 576  # about a WholeBodyCommand
+
     def on_echo(sample: Any) -> None:
-        t_recv, t_send, _ = struct.unpack("<qqq", sample.payload.to_bytes()[:24])
+        raw = sample.payload.to_bytes()
+        if len(raw) != 8 + 16 + len(pad):
+            return  # not ours: the ui pings the robot too (its status panel's latency estimate)
+        t_recv, t_send, _ = struct.unpack("<qqq", raw[:24])
         with lock:
             out.append((t_recv - t_send) * 1e-6)
 
@@ -111,7 +116,6 @@ def role_probe(endpoint: str, robot_id: str, seconds: float, rate_hz: float) -> 
         express=True,
         congestion_control=zenoh.CongestionControl.DROP,
     )
-    pad = b"\0" * 576  # about a WholeBodyCommand
     period = 1.0 / rate_hz
     for _ in range(20):  # warm the route
         pub.put(struct.pack("<qq", time.monotonic_ns(), -1) + pad)

@@ -72,18 +72,22 @@ def run(pedal_on: bool, seconds: float) -> dict[str, object]:
     try:
         state = node.latest(keys.ROBOT_STATE, m.RobotState)
         wait_for(lambda: state.get() and state.get().msg.mode == "TELEOP", 90, "TELEOP")
-        t_end = time.monotonic() + seconds
-        while time.monotonic() < t_end:
+        # Watch until the base has pushed at the wall for `seconds`, however slowly a loaded host gets it there.
+        t_end = time.monotonic() + 120
+        t_near: float | None = None
+        while time.monotonic() < t_end and (t_near is None or time.monotonic() - t_near < seconds):
             s = state.get().msg
             gaps.append(wall - (s.base_pose.x_m + front))
             speeds.append(s.base_twist.vx_mps)
+            if gaps[-1] < 0.35:
+                t_near = t_near or time.monotonic()
             time.sleep(0.02)
         stats = node.request(keys.STATS.key(rid, service="robot"), None, m.ServiceStats)
     finally:
         node.close()
         for s in reversed(services):
             s.stop()
-    near = [v for g, v in zip(gaps, speeds, strict=True) if g < 0.35]
+    near = [v for g, v in zip(gaps, speeds, strict=True) if 0.25 <= g < 0.30]
     return {
         "gaps": gaps,
         "speeds": speeds,
@@ -96,12 +100,12 @@ def run(pedal_on: bool, seconds: float) -> dict[str, object]:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--seconds", type=float, default=22.0, help="observation time per run")
+    ap.add_argument("--seconds", type=float, default=6.0, help="how long to watch it push at the wall, per run")
     ap.add_argument("--plot", type=Path, help="write a PNG of speed against gap")
     args = ap.parse_args()
     results = {"off": run(False, args.seconds), "on": run(True, args.seconds)}
     print("Pedal feedback, scene corridor, script 'approach' (drive at the end wall at 0.4 m/s and keep pushing)")
-    head = ("feedback", "speed within 0.35 m", "closest gap", "collision events", "watchdog holds")
+    head = ("feedback", "speed at 0.25-0.30 m", "closest gap", "collision events", "watchdog holds")
     print("  {:<9s} {:>20s} {:>12s} {:>17s} {:>15s}".format(*head))
     for name, r in results.items():
         speed, gap = r["approach_speed"], r["closest_gap"]

@@ -198,7 +198,7 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
         add_args = getattr(module, "add_arguments", None)
         if add_args is not None:
             add_args(p)
-        p.set_defaults(_cmd=cmd, _missing=missing)
+        p.set_defaults(_cmd=cmd, _missing=missing, _parser=p)
     return parser
 
 
@@ -215,7 +215,10 @@ def _requested_command(argv: list[str] | None) -> str | None:
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser(argv)
-    args = parser.parse_args(argv)
+    args, unknown = parser.parse_known_args(argv)
+    if unknown:
+        # Name the subcommand's own usage, not the top level's.
+        getattr(args, "_parser", parser).error(f"unrecognized arguments: {' '.join(unknown)}")
     cmd: Command | None = getattr(args, "_cmd", None)
     if cmd is None:
         parser.print_help()

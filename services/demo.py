@@ -29,7 +29,7 @@ from typing import Any
 
 from tripilot.shared import keys
 from tripilot.shared import messages as m
-from tripilot.shared.errors import TransportError, TripilotError
+from tripilot.shared.errors import ConfigError, TransportError, TripilotError
 from tripilot.shared.runtime import install_stop_signals, setup_logging
 from tripilot.shared.transport import Node, ZenohConfig
 
@@ -66,6 +66,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--log-dir", type=Path, help="write each service's log here (default: a temporary folder)")
 
 
+def _port_free(port: int) -> bool:
+    with socket.socket() as s:
+        try:
+            s.bind(("127.0.0.1", port))
+        except OSError:
+            return False
+    return True
+
+
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -97,7 +106,10 @@ class Summary:
             f" (applied {self.counter('robot', 'commands_applied'):.0f})"
         )
         out.append(f"  distance driven: {self.counter('robot', 'distance_driven_m'):.2f} m")
-        out.append(f"  watchdog events: {self.counter('robot', 'watchdog_events'):.0f}")
+        out.append(
+            f"  watchdog events: {self.counter('robot', 'watchdog_events'):.0f}"
+            f" (and {self.counter('robot', 'own_stalls'):.0f} stalls of the robot's own loop, waited out)"
+        )
         out.append(f"  collisions (robot-environment contact events): {self.counter('robot', 'collision_events'):.0f}")
         lat = self.stats.get("robot")
         if lat and "command_apply_ms" in lat.latencies_ms:
@@ -243,6 +255,13 @@ def run(args: argparse.Namespace) -> int:
     setup_logging("INFO")
     stop = threading.Event()
     install_stop_signals(stop)
+    if args.duration is not None and args.duration <= 0:
+        raise ConfigError(f"--duration must be a positive number of seconds, got {args.duration:g}")
+    if not args.headless and not _port_free(args.ui_port):
+        raise ConfigError(
+            f"--ui-port {args.ui_port}: something on this machine already listens there; "
+            "pick another (--ui-port 8090) or stop it"
+        )
     demo = Demo(args)
     duration = args.duration
     if duration is None and args.headless:

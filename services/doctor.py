@@ -5,6 +5,7 @@
     tripilot doctor --rig deploy/rig.toml --station   # only the operator station's
     tripilot doctor --simulated                       # the same checks against simulated firmware
     tripilot doctor --simulated --inject lidar:health-error --inject left_follower:silent
+    tripilot doctor --example-rig > rig.toml          # the example rig shipped in the package, to edit
 
 One line per check: OK, WARN or FAIL, what was found, and for a problem the fix.
 The exit code is 0 only if nothing FAILs; ``--json`` prints the checks as JSON.
@@ -18,7 +19,9 @@ What is checked, per device in the rig file:
   ``firmware_override`` if one is set, MIT is supported on it when ``mode = "mit"``,
   joint feedback flows, and the arm is not in the firmware's teach-input mode;
 * DM-J4310 pedal motors: each answers a refresh (0x7FF 0xCC) on its feedback id,
-  reports no error, and its PMAX/VMAX/TMAX registers match the config;
+  reports no error, its CTRL_MODE register is MIT, its PMAX/VMAX/TMAX registers
+  match the config, and its CAN timeout (register 9) against ``can_timeout_s``
+  (the driver writes it at connect; a different stored value is a warning);
 * the Ranger base: system state (0x211) arrives; vehicle state, control mode,
   battery and error codes;
 * the C1 lidar: the serial port exists and is accessible (udev rule hint),
@@ -59,7 +62,7 @@ from tripilot.shared.hardware.damiao.sim import SimDamiaoBus, SimDamiaoMotor
 from tripilot.shared.hardware.piper import SimPiperFirmware, profile_for
 from tripilot.shared.hardware.piper import protocol as pp
 from tripilot.shared.hardware.ranger import protocol as rp
-from tripilot.shared.hardware.ranger.sim import SimRanger
+from tripilot.shared.hardware.ranger.sim import SimRanger, SimRangerConfig
 from tripilot.shared.hardware.realsense import connected_serials, import_pyrealsense2, match_cameras
 from tripilot.shared.hardware.rig import (
     C1_BAUDRATE,
@@ -67,6 +70,7 @@ from tripilot.shared.hardware.rig import (
     DamiaoMotorConfig,
     PiperArmConfig,
     RigConfig,
+    example_rig_text,
 )
 from tripilot.shared.hardware.rplidar import SimC1, SimC1Config
 from tripilot.shared.hardware.rplidar.driver import C1Lidar
@@ -323,13 +327,24 @@ def check_piper(label: str, bus: can.BusABC, cfg: PiperArmConfig, timeout_s: flo
         prof = profile_for(version)
         out.append(Check(f"{name} firmware", "OK", f"{version} ({prof.name})"))
         if (cfg.mode == "mit" or not follower) and not prof.trusted:
-            fix = (
-                f'set {label}.mode = "position"'
-                if follower
-                else "a leader runs in MIT mode: flash S-V1.8-7 or older, or accept the documented guess with "
-                "PiperArm(trust_unconfirmed_mit=True)"
-            )
-            out.append(Check(f"{name} MIT", "FAIL", f"MIT on {version} is not trusted: {prof.reason}", fix))
+            trust = f"{label}.trust_unconfirmed_mit = true"
+            if cfg.trust_unconfirmed_mit:
+                out.append(
+                    Check(
+                        f"{name} MIT",
+                        "WARN",
+                        f"MIT on {version} uses the unconfirmed frame layout ({trust} in the rig file)",
+                        "watch the first motions closely; prefer S-V1.8-7 or older firmware",
+                    )
+                )
+            else:
+                fix = (
+                    f'set {label}.mode = "position" in the rig file, or accept the documented guess with {trust}'
+                    if follower
+                    else "a leader runs in MIT mode: flash S-V1.8-7 or older, or accept the documented guess with "
+                    f"{trust} in the rig file"
+                )
+                out.append(Check(f"{name} MIT", "FAIL", f"MIT on {version} is not trusted: {prof.reason}", fix))
     if not seen_joint:
         out.append(
             Check(
@@ -361,7 +376,7 @@ def check_piper(label: str, bus: can.BusABC, cfg: PiperArmConfig, timeout_s: flo
 
 
 def check_damiao(label: str, bus: can.BusABC, m: DamiaoMotorConfig, timeout_s: float) -> list[Check]:
-    """Refresh, error code, and the PMAX/VMAX/TMAX registers against the config."""
+    """Refresh, error code, CTRL_MODE (10), PMAX/VMAX/TMAX (21-23) and the CAN timeout (9) against the config."""
     name = f"{label} motor 0x{m.motor_id:02x}"
     limits = dmp.MotorLimits(m.p_max, m.v_max, m.t_max)
 
@@ -405,31 +420,63 @@ def check_damiao(label: str, bus: can.BusABC, m: DamiaoMotorConfig, timeout_s: f
         )
     else:
         out.append(Check(name, "OK", f"answers ({fb.message}), {fb.t_mos_c} C MOS, {fb.t_rotor_c} C rotor"))
+
+    def read(rid: int) -> float | int | None:
+        msg = ask(dmp.read_register_request(m.motor_id, rid), functools.partial(_is_register_reply, m, rid))
+        return None if msg is None else dmp.decode_register(msg.data).value
+
     wrong: list[str] = []
+    mode = read(dmp.REG_CTRL_MODE)
+    if mode is None:
+        out.append(Check(f"{name} registers", "WARN", "register 10 did not answer", "retry; check the motor"))
+        return out
+    if int(mode) != dmp.CTRL_MODE_MIT:
+        wrong.append(f"CTRL_MODE (register 10) is {mode} ({dmp.CTRL_MODES.get(int(mode), 'unknown')}), not 1 (MIT)")
     for rid, want_v, what in (
         (dmp.REG_PMAX, m.p_max, "p_max"),
         (dmp.REG_VMAX, m.v_max, "v_max"),
         (dmp.REG_TMAX, m.t_max, "t_max"),
     ):
-        msg = ask(dmp.read_register_request(m.motor_id, rid), functools.partial(_is_register_reply, m, rid))
-        if msg is None:
+        value = read(rid)
+        if value is None:
             out.append(Check(f"{name} registers", "WARN", f"register {rid} did not answer", "retry; check the motor"))
             return out
-        value = float(dmp.decode_register(msg.data).value)
-        if abs(value - want_v) > 1e-3 * max(1.0, abs(want_v)):
-            wrong.append(f"{what} {want_v} but the motor's register {rid} says {value:g}")
+        if abs(float(value) - want_v) > 1e-3 * max(1.0, abs(want_v)):
+            wrong.append(f"{what} {want_v} but the motor's register {rid} says {float(value):g}")
     if wrong:
         out.append(
             Check(
                 f"{name} registers",
                 "FAIL",
                 "; ".join(wrong),
-                "make the config match the motor (the MIT fields scale with these registers)",
+                "make the config match the motor (the MIT fields scale with PMAX/VMAX/TMAX) and set CTRL_MODE to "
+                "MIT with Damiao's debugging tool",
             )
         )
     else:
-        out.append(Check(f"{name} registers", "OK", f"PMAX/VMAX/TMAX = {m.p_max:g}/{m.v_max:g}/{m.t_max:g}"))
+        out.append(Check(f"{name} registers", "OK", f"MIT; PMAX/VMAX/TMAX = {m.p_max:g}/{m.v_max:g}/{m.t_max:g}"))
+    out.append(_check_can_timeout(name, m, read(dmp.REG_TIMEOUT)))
     return out
+
+
+def _check_can_timeout(name: str, m: DamiaoMotorConfig, units: float | int | None) -> Check:
+    """Register 9 against ``can_timeout_s``: the driver writes it at connect, so a mismatch only warns."""
+    check = f"{name} CAN timeout"
+    want = m.can_timeout_units
+    if units is None:
+        return Check(check, "WARN", "register 9 (TIMEOUT) did not answer", "retry; check the motor firmware")
+    got = int(units)
+    stored = "off" if got == 0 else f"{got * dmp.TIMEOUT_UNIT_S * 1e3:g} ms"
+    if got == want:
+        return Check(check, "OK", f"register 9 = {got} x 50 us ({stored}), as can_timeout_s")
+    return Check(
+        check,
+        "WARN",
+        f"register 9 holds {got} ({stored}); the driver sets {want} ({m.can_timeout_s * 1e3:g} ms, can_timeout_s) "
+        "at every connect, but until then the motor " + ("never times out" if got == 0 else "uses the stored value"),
+        "nothing is needed for the driver; to have it from power-up, write register 9 and save it to flash with "
+        "Damiao's debugging tool (motor disabled)",
+    )
 
 
 def _is_register_reply(m: DamiaoMotorConfig, rid: int, f: can.Message) -> bool:
@@ -722,7 +769,7 @@ def simulated_rig(
             left, right = arm("left_follower", r.left_follower), arm("right_follower", r.right_follower)
             base_bus = vbus(r.base.bus, "base")
             if r.base.enabled:
-                sim.base = SimRanger(base_bus.channel).start()
+                sim.base = SimRanger(base_bus.channel, SimRangerConfig.for_rig(r.base)).start()
             lidar_cfg = r.lidar
             if r.lidar.enabled:
                 sim.lidar = SimC1(config=SimC1Config(angle_direction=r.lidar.angle_direction)).start()
@@ -743,6 +790,7 @@ def simulated_rig(
                     motor_id=m.motor_id,
                     feedback_id=m.feedback_id,
                     limits=dmp.MotorLimits(m.p_max, m.v_max, m.t_max),
+                    timeout_units=m.can_timeout_units,  # as if saved to flash
                 )
                 for m in s.pedal_motors
             ]
@@ -861,6 +909,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "left_follower:silent, base:base-error, pedal0:motor-error, right_leader:firmware=S-V1.8-2",
     )
     parser.add_argument("--json", action="store_true", help="print the checks as JSON")
+    parser.add_argument(
+        "--example-rig",
+        action="store_true",
+        help="print the example rig file shipped in the package (e.g. > rig.toml), then exit",
+    )
     parser.add_argument("--listen", type=float, default=0.3, metavar="S", help="seconds to listen for bus traffic")
     parser.add_argument("--timeout", type=float, default=1.0, metavar="S", help="seconds to wait for a device answer")
 
@@ -893,8 +946,17 @@ def diagnose(
         return (doc.check_robot() if robot else []) + (doc.check_station() if station else [])
 
 
+MISSING_RIG_FIX = (
+    "write the example with `tripilot doctor --example-rig > rig.toml`, edit it for your rig "
+    "(docs/hardware.md), and pass `--rig rig.toml`; or try the checks on simulated firmware with --simulated"
+)
+
+
 def run(args: argparse.Namespace) -> int:
     """Exit 0 only if nothing FAILs."""
+    if getattr(args, "example_rig", False):
+        sys.stdout.write(example_rig_text())
+        return 0
     path = Path(args.rig)
     if path.is_file():
         rig = load(RigConfig, path)
@@ -903,7 +965,7 @@ def run(args: argparse.Namespace) -> int:
         rig = RigConfig()
         source = "built-in example rig (no file)"
     else:
-        raise ConfigError(f"rig file {path} does not exist (write one from deploy/rig.toml, or use --simulated)")
+        raise ConfigError(f"rig file {path} does not exist: {MISSING_RIG_FIX}")
     # The checks provoke faults on purpose; their drivers' own log lines would only repeat the report.
     quiet = [logging.getLogger("tripilot.shared.hardware"), logging.getLogger("can")]
     levels = [lg.level for lg in quiet]

@@ -1,7 +1,7 @@
 """``tripilot field``: make and inspect the manipulability-field artifact.
 
     tripilot field train [--samples N] [--out PATH] [--plot PNG]
-    tripilot field report [--path PATH] [--plot PNG]
+    tripilot field report [--path PATH] [--plot PNG] [--no-gate] [--r-stretch M] [--m-min M]
 
 ``train`` samples m(x) from forward kinematics (see
 :mod:`tripilot.shared.feedback.field` for the sampling and normalisation),
@@ -10,6 +10,14 @@ fits m-hat with torch, scores it on held-out voxels and writes the artifact
 ``shared/feedback/data/manipulability_field.npz`` (about 2-3 minutes on two
 cores). ``report`` prints an artifact's metadata and held-out accuracy and can
 plot m against m-hat on two slices.
+
+Both also print how often m-hat agrees with m on guidance's gate decision
+(active iff the arm is stretched, |x| > r_stretch, and m < m_min) on the
+held-out points. ``train`` stores it in the artifact; for an artifact without it
+(or other gate parameters), ``report`` rebuilds the training set from the
+recorded sampling parameters and seed (the shipped one: 128 M FK samples, about
+half a minute), takes the same held-out split, and checks that it reproduced
+the stored held-out MAE before it reports.
 """
 
 from __future__ import annotations
@@ -32,6 +40,8 @@ from tripilot.shared.feedback.field import (
     VoxelField,
     accuracy,
     build_metadata,
+    gate_agreement,
+    holdout_indices,
     kinematics_fingerprint,
     reach_arrays,
     sample_field,
@@ -39,11 +49,13 @@ from tripilot.shared.feedback.field import (
     train_mlp,
     training_set,
 )
+from tripilot.shared.feedback.guidance import GuidanceConfig
 
 log = logging.getLogger(__name__)
 
 _SAMPLING = FieldSamplingConfig()
 _TRAIN = FieldTrainConfig()
+_GUIDANCE = GuidanceConfig()
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -84,6 +96,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=16_000_000,
         help="FK samples for the reference m(x) of the plot; default %(default)s",
     )
+    report.add_argument(
+        "--no-gate", action="store_true", help="skip the gate agreement when the artifact does not store it"
+    )
+    for p in (train, report):
+        p.add_argument(
+            "--r-stretch",
+            type=float,
+            default=_GUIDANCE.r_stretch_m,
+            help="guidance gate: |x| above this (m); default %(default)s",
+        )
+        p.add_argument(
+            "--m-min", type=float, default=_GUIDANCE.m_min, help="guidance gate: m below this; default %(default)s"
+        )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -119,13 +144,66 @@ def _train(args: argparse.Namespace) -> int:
     x, m, reached = training_set(field)  # m on the normalised scale
     log.info("field: %d voxels reached, %d training voxels; w_max %.5f", int(reached.sum()), len(m), field.w_max)
     weights, metrics = train_mlp(x, m, reached, train_cfg, progress=progress, log=log.info)
-    meta = build_metadata(field, sampling, train_cfg, metrics)
+    hold, _ = holdout_indices(len(m), train_cfg.holdout_fraction, train_cfg.seed)
+    metrics["holdout_gate"] = _gate(ManipulabilityField(weights, {}), x[hold], m[hold], reached[hold], args)
+    extra = (("train_seed", train_cfg.seed), ("holdout_fraction", train_cfg.holdout_fraction))
+    meta = build_metadata(field, sampling, train_cfg, metrics, extra=extra)
     out = save_artifact(args.out, {**weights, **reach_arrays(field)}, meta)
     print(f"wrote {out} and {out.with_suffix('.json').name}")
     _print_accuracy(meta)
+    _print_gate(metrics["holdout_gate"])
     if args.plot is not None:
         _plot(ManipulabilityField.load(out), field, args.plot)
     return 0
+
+
+def _gate(
+    fld: ManipulabilityField, x: np.ndarray, m: np.ndarray, reached: np.ndarray, args: argparse.Namespace
+) -> dict[str, Any]:
+    """Gate agreement of m-hat with m on held-out points: reached voxels, and all (with the beyond-reach zeros)."""
+    pred = fld.value(x)
+    gate = {"r_stretch_m": float(args.r_stretch), "m_min": float(args.m_min)}
+    return {
+        **gate,
+        "reached": gate_agreement(x[reached], m[reached], pred[reached], **gate),
+        "all": gate_agreement(x, m, pred, **gate),
+    }
+
+
+def _reproduce_gate(fld: ManipulabilityField, args: argparse.Namespace) -> dict[str, Any] | None:
+    """Rebuild the artifact's training set and held-out split from its metadata, then score the gate there."""
+    meta = fld.metadata
+    acc = meta.get("accuracy", {})
+    try:
+        sampling = FieldSamplingConfig(
+            configurations=int(meta["configurations"]),
+            q1_copies=int(meta["q1_copies"]),
+            voxel_m=float(meta["voxel_m"]),
+            m_exponent=float(meta.get("normalisation", {}).get("exponent", 1.0)),
+            seed=int(meta["seed"]),
+        )
+    except (KeyError, TypeError, ValueError):
+        print("  guidance gate: the artifact does not record its sampling parameters; cannot rebuild its split")
+        return None
+    print(
+        f"  guidance gate: rebuilding the held-out split ({sampling.configurations * sampling.q1_copies:,} FK "
+        "samples; --no-gate skips this) ..."
+    )
+    field = sample_field(sampling, progress=False)
+    x, m, reached = training_set(field)
+    seed = int(meta.get("train_seed", sampling.seed))
+    hold, _ = holdout_indices(len(m), float(meta.get("holdout_fraction", _TRAIN.holdout_fraction)), seed)
+    stored = acc.get("holdout_reached", {})
+    check = accuracy(m[hold][reached[hold]], fld.value(x[hold][reached[hold]]))
+    same = len(hold) == acc.get("holdout_count") and abs(check["mae"] - float(stored.get("mae", -1.0))) < 1e-9
+    if not same:
+        print(
+            "  guidance gate: WARNING: the rebuilt held-out set differs from the one the artifact was scored on "
+            f"(MAE {check['mae']:.6f} vs stored {stored.get('mae')}); reporting on the rebuilt one"
+        )
+    out = _gate(fld, x[hold], m[hold], reached[hold], args)
+    out["reproduced"] = same
+    return out
 
 
 def _report(args: argparse.Namespace) -> int:
@@ -145,6 +223,11 @@ def _report(args: argparse.Namespace) -> int:
         f"({'matches' if same else 'DOES NOT MATCH'} the current description {kinematics_fingerprint()})"
     )
     _print_accuracy(meta)
+    gate = meta.get("accuracy", {}).get("holdout_gate")
+    if not (gate and gate.get("r_stretch_m") == args.r_stretch and gate.get("m_min") == args.m_min):
+        gate = None if args.no_gate else _reproduce_gate(fld, args)
+    if gate is not None:
+        _print_gate(gate)
     if args.plot is not None:
         q1 = int(meta.get("q1_copies", _SAMPLING.q1_copies))
         exponent = float(meta.get("normalisation", {}).get("exponent", 1.0))
@@ -170,6 +253,22 @@ def _print_accuracy(meta: dict[str, Any]) -> None:
             print(
                 f"    {label:16s} MAE {a['mae']:.4f}  RMSE {a['rmse']:.4f}  max {a['max_error']:.3f}  "
                 f"R2 {a['r2']:.4f}  ({a['count']} voxels)"
+            )
+
+
+def _print_gate(gate: dict[str, Any]) -> None:
+    print(
+        f"  guidance gate (active iff |x| > {gate['r_stretch_m']:g} m and m < {gate['m_min']:g}), "
+        "m-hat against m on held-out points:"
+    )
+    for label, key in (("reached voxels", "reached"), ("all held-out", "all")):
+        g = gate.get(key)
+        if g:
+            print(
+                f"    {label:16s} agree {100 * g['agreement']:.2f} % of {g['count']}; "
+                f"of {g['stretched']} stretched {100 * g['agreement_stretched']:.2f} %  "
+                f"(active: m {g['active_m']}, m-hat {g['active_m_hat']}; missed {g['missed']}, "
+                f"false {g['false_active']})"
             )
 
 

@@ -9,6 +9,7 @@ import argparse
 import json
 
 from tripilot.shared import keys
+from tripilot.shared.errors import ConfigError
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -19,7 +20,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     rows = keys.table_rows()
     if args.robot_id:
-        keys.check_robot_id(args.robot_id)
+        try:
+            keys.check_robot_id(args.robot_id)
+        except ValueError as exc:
+            raise ConfigError(f"--robot-id: {exc}") from None
         for row in rows:
             row["key"] = row["key"].replace("<robot_id>", args.robot_id)
     if args.json:

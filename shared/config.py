@@ -109,10 +109,12 @@ def _convert(tp: Any, value: Any, path: str, meta: Mapping[str, Any], problems: 
         problems.add(path, f"expected {_type_name(tp)}, got {value!r}")
         return value
     if origin is tuple:
+        args = get_args(tp)
+        if len(args) == 2 and args[1] is Ellipsis and isinstance(value, (str, int, float)):
+            value = (value,)  # `--set zenoh.connect=tcp/10.0.0.2:7447`: one value for a list of them
         if not isinstance(value, Sequence) or isinstance(value, str):
             problems.add(path, f"expected {_type_name(tp)}, got {value!r}")
             return value
-        args = get_args(tp)
         if len(args) == 2 and args[1] is Ellipsis:
             return tuple(_convert(args[0], v, f"{path}[{i}]", meta, problems) for i, v in enumerate(value))
         if len(value) != len(args):
@@ -195,7 +197,8 @@ def _build(cls: type[T], data: Mapping[str, Any], prefix: str, problems: _Proble
         try:
             check()
         except (ValueError, ConfigError) as exc:
-            problems.add(prefix.rstrip("."), str(exc))
+            field = getattr(exc, "field", None)  # ConfigError(..., field="scene") names the field itself
+            problems.add(f"{prefix}{field}" if field else prefix.rstrip("."), str(exc))
     return obj
 
 

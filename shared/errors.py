@@ -28,6 +28,10 @@ class ConfigError(TripilotError, ValueError):
     The message always names the field (``section.key``) and what is allowed.
     """
 
+    def __init__(self, message: str, *, field: str | None = None) -> None:
+        super().__init__(message)
+        self.field = field
+
 
 class MessageError(TripilotError, ValueError):
     """A network payload was rejected.

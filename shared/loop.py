@@ -114,6 +114,9 @@ class RateLoop:
                     break
                 now = time.monotonic()
             lateness = now - next_t
+            # Jitter is how late the tick started against its schedule, stalls included (measured before
+            # the skip-ahead below, which would otherwise hide every stall longer than a period).
+            self._jitter_ms.add(max(0.0, lateness) * 1e3)
             if lateness > period:
                 self.overruns += 1
                 skipped = int(lateness // period)
@@ -127,7 +130,6 @@ class RateLoop:
                         period * 1e3,
                         self.overruns,
                     )
-            self._jitter_ms.add(max(0.0, now - next_t) * 1e3)
             if prev_start is not None:
                 self._period_ms.add((now - prev_start) * 1e3)
             prev_start = now

@@ -30,10 +30,11 @@ import os
 import socket
 import time
 from collections.abc import Iterator
-from typing import Any, ClassVar, Literal, TypeVar
+from typing import Annotated, Any, ClassVar, Literal, TypeVar
 
 import msgspec
 import numpy as np
+from msgspec import Meta
 
 from .errors import MessageError
 
@@ -110,11 +111,11 @@ class Struct(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=Tr
 class Header(Struct, frozen=True):
     """Stamped by the sender's publisher; see :class:`Stamper`."""
 
-    schema: int
-    source: str
-    seq: int
-    t_mono_ns: int
-    t_wall_ns: int
+    schema: Annotated[int, Meta(ge=0)]
+    source: Annotated[str, Meta(max_length=256)]
+    seq: Annotated[int, Meta(ge=0)]
+    t_mono_ns: Annotated[int, Meta(ge=0)]
+    t_wall_ns: Annotated[int, Meta(ge=0)]
 
 
 class Message(Struct, frozen=True):
@@ -488,11 +489,23 @@ class PedalCue(Message, frozen=True):
     resistance_nm: np.ndarray
     guidance_nm: np.ndarray
     pedal_q_rad: np.ndarray
+    #: The pedal device's own faults (limp, silent, bus-off, motor errors) as it reported them.
+    device_faults: tuple[str, ...] = ()
+    #: True while the station sends a zero base twist because the pedal is faulted.
+    base_zeroed: bool = False
 
 
 @register
 class ArmCue(Message, frozen=True):
-    """Leader-arm force reflection of eq. (1), per joint of both arms."""
+    """Leader-arm force reflection of eq. (1), per joint of both arms (left joints 1-6, then right).
+
+    ``stale`` is true when either arm renders gravity compensation only because an input is stale;
+    ``stale_arms`` says which (rows: left, right). ``tau_requested_nm`` is eq. (1) before any limit,
+    ``tau_ff_nm`` what was sent; ``clamped`` marks every joint where a limit acted: the 18 N·m clip,
+    the MIT torque field on the station's side, or the leader driver's own clamp when it reports one.
+    ``tau_filtered_nm`` is the filtered follower effort tau^r (zero while stale). ``hold``: the station
+    asks the robot to hold (teleop false) because a leader arm is faulted (``leader_faults``).
+    """
 
     TYPE: ClassVar[str] = "ArmCue"
 
@@ -503,6 +516,11 @@ class ArmCue(Message, frozen=True):
     tau_residual_nm: np.ndarray
     gravity_leader_nm: np.ndarray
     clamped: np.ndarray
+    tau_requested_nm: np.ndarray | None = None
+    tau_filtered_nm: np.ndarray | None = None
+    stale_arms: np.ndarray | None = None
+    leader_faults: tuple[str, ...] = ()
+    hold: bool = False
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -513,6 +531,10 @@ class ArmCue(Message, frozen=True):
             gravity_leader_nm=self.gravity_leader_nm,
             clamped=self.clamped,
         )
+        optional = {"tau_requested_nm": self.tau_requested_nm, "tau_filtered_nm": self.tau_filtered_nm}
+        _check_joint_vector(self.arm_joint_names, **{k: v for k, v in optional.items() if v is not None})
+        if self.stale_arms is not None and self.stale_arms.shape != (len(self.arm_joint_names) // 6,):
+            raise ValueError(f"stale_arms has shape {self.stale_arms.shape}, expected one flag per arm")
 
 
 @register
@@ -535,6 +557,8 @@ class GuidanceCue(Message, frozen=True):
     active: np.ndarray
     v_guide: np.ndarray
     base_twist_intent: Twist2D
+    #: Per arm (rows as ``arms``): no fresh joint state (follower state or leader sample), so no guidance.
+    stale_arms: np.ndarray | None = None
 
 
 @register

@@ -17,6 +17,7 @@ from types import FrameType
 from typing import Literal
 
 from .config import section, setting
+from .errors import ConfigError
 from .transport import ZenohConfig
 
 LogLevel = Literal["DEBUG", "INFO", "WARNING", "ERROR"]
@@ -33,7 +34,10 @@ class ServiceBase:
     def validate(self) -> None:
         from .keys import check_robot_id
 
-        check_robot_id(self.robot_id)
+        try:
+            check_robot_id(self.robot_id)
+        except ValueError as exc:
+            raise ConfigError(str(exc), field="robot_id") from None
 
 
 def setup_logging(level: str = "INFO") -> None:

@@ -18,6 +18,7 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
+import re
 import struct
 import threading
 import time
@@ -30,7 +31,7 @@ import zenoh
 from . import keys
 from . import messages as m
 from .config import setting
-from .errors import MessageError, TransportError
+from .errors import ConfigError, MessageError, TransportError
 from .loop import RateLoop, Samples
 
 log = logging.getLogger(__name__)
@@ -58,11 +59,38 @@ class ZenohConfig:
     )
 
     def validate(self) -> None:
-        for ep in self.connect + self.listen:
-            if "/" not in ep:
-                raise ValueError(f"endpoint {ep!r} must look like tcp/HOST:PORT")
+        for name, eps in (("connect", self.connect), ("listen", self.listen)):
+            for ep in eps:
+                try:
+                    check_endpoint(ep, listen=name == "listen")
+                except ValueError as exc:
+                    raise ConfigError(str(exc), field=name) from None
         if self.mode == "client" and not self.connect:
-            raise ValueError("mode 'client' needs at least one `connect` endpoint (the router)")
+            raise ConfigError("mode 'client' needs at least one `connect` endpoint (the router)", field="connect")
+
+
+def _zerror(exc: BaseException) -> str:
+    """Zenoh's error text without its Rust source locations."""
+    text = re.sub(r"\s+at /\S+\.rs:\d+\.?", "", str(exc)).strip()
+    return text.splitlines()[0][:200] if text else type(exc).__name__
+
+
+_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws", "unixsock-stream")
+
+
+def check_endpoint(ep: str, *, listen: bool) -> None:
+    """A Zenoh locator we can use: PROTO/HOST:PORT (a bad one would otherwise read as "router not reachable")."""
+    proto, sep, rest = ep.partition("/")
+    if not sep or proto not in _PROTOCOLS:
+        raise ValueError(f"endpoint {ep!r} must look like tcp/HOST:PORT (protocols: {', '.join(_PROTOCOLS)})")
+    if proto == "unixsock-stream":
+        return
+    host, colon, port = rest.split("#", 1)[0].rpartition(":")
+    if not colon or not host:
+        raise ValueError(f"endpoint {ep!r} needs a host and a port, e.g. {proto}/127.0.0.1:7447")
+    lowest = 0 if listen else 1
+    if not port.isdigit() or not lowest <= int(port) <= 65535:
+        raise ValueError(f"endpoint {ep!r}: port must be a number from {lowest} to 65535")
 
 
 def zenoh_config(cfg: ZenohConfig, mode: str | None = None) -> zenoh.Config:
@@ -94,19 +122,28 @@ def open_session(
         try:
             session = zenoh.open(zenoh_config(cfg, mode))
         except zenoh.ZError as exc:
+            if (mode or cfg.mode) == "router" or not cfg.connect:
+                # Nothing to wait for: a listener that cannot open (port in use, address not on this host) fails.
+                where = ", ".join(cfg.listen) or "(nothing)"
+                raise TransportError(
+                    f"{what}: cannot open a zenoh session listening on {where}: {_zerror(exc)}. "
+                    "Is another router or service already using that port?"
+                ) from None
             waited = time.monotonic() - t0
             if cfg.connect_timeout_s and waited >= cfg.connect_timeout_s:
+                where = ", ".join(cfg.connect)
                 raise TransportError(
-                    f"{what}: could not reach {', '.join(cfg.connect)} within {cfg.connect_timeout_s:.0f} s: {exc}. "
+                    f"{what}: could not reach {where} within {cfg.connect_timeout_s:.0f} s: {_zerror(exc)}. "
                     "Is `tripilot router` running there, and is the endpoint right (--connect tcp/HOST:PORT)?"
                 ) from None
             level = logging.WARNING if attempt == 1 or attempt % 10 == 0 else logging.DEBUG
             log.log(
                 level,
-                "%s: router %s not reachable yet (attempt %d): retrying in %.1f s",
+                "%s: router %s not reachable yet (attempt %d: %s): retrying in %.1f s",
                 what,
                 ", ".join(cfg.connect),
                 attempt,
+                _zerror(exc),
                 delay,
             )
             if stop is not None and stop.wait(delay):

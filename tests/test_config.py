@@ -74,3 +74,26 @@ def test_reference_lists_every_leaf_field():
     for key in ("`name`", "`enabled`", "`box`", "`inner.rate_hz`", "`inner.mode`", "`inner.ids`"):
         assert key in ref
     assert "≤ 200.0" in ref and "[Hz]" in ref
+
+
+def test_service_configs_name_the_field_that_is_wrong():
+    from tripilot.services.robot.service import RobotServiceConfig
+
+    cases = {
+        "mujoco.scene": {"mujoco.scene": "moon"},
+        "mujoco.camera_names": {"mujoco.camera_names": ["nose"]},
+        "robot_id": {"robot_id": "a/b"},
+        "zenoh.connect": {"zenoh.connect": ["tcp/127.0.0.1"]},
+        "zenoh.listen": {"zenoh.listen": ["foo/bar:1"]},
+        "rates.state_hz": {"rates.state_hz": 200.0, "rates.control_hz": 100.0},
+    }
+    for field, overrides in cases.items():
+        with pytest.raises(ConfigError, match=rf"- {field}: "):
+            config.load(RobotServiceConfig, overrides=overrides)
+
+
+def test_one_value_for_a_list_field_is_a_list_of_one():
+    from tripilot.services.robot.service import RobotServiceConfig
+
+    cfg = config.load(RobotServiceConfig, overrides={"zenoh.connect": "tcp/10.0.0.2:7447"})
+    assert cfg.zenoh.connect == ("tcp/10.0.0.2:7447",)

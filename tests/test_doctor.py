@@ -111,6 +111,7 @@ def test_healthy_simulated_rig_passes() -> None:
         "robot.base Ranger",
         "robot.lidar C1 health",
         "station.pedal motor 0x03 registers",
+        "station.pedal motor 0x03 CAN timeout",
         "station.right_leader PiPER feedback",
     ):
         assert part in names
@@ -139,9 +140,22 @@ def test_injected_faults_are_named() -> None:
     assert "0xB" in fails["station.pedal motor 0x02"].detail
     assert "bus-off" in fails["robot.right_follower CAN interface"].detail
     assert "S-V1.8-8" in fails["station.right_leader PiPER MIT"].detail
+    assert (
+        "station.right_leader.trust_unconfirmed_mit = true in the rig file"
+        in fails["station.right_leader PiPER MIT"].fix
+    )
     assert "unplugged" in fails["station.left_leader CAN interface"].detail
     assert len(fails) == 7
     assert by_name(checks, "station.pedal motor 0x01")[0].status == "OK"  # the other motors are fine
+
+
+def test_trusted_unconfirmed_mit_is_a_warning_not_a_failure() -> None:
+    rig = RigConfig()
+    leader = dataclasses.replace(rig.station.right_leader, trust_unconfirmed_mit=True)
+    rig = dataclasses.replace(rig, station=dataclasses.replace(rig.station, right_leader=leader))
+    checks = diagnose(rig, simulated=True, robot=False, inject=["right_leader:firmware=S-V1.8-8"], **FAST)
+    mit = next(c for c in checks if c.name == "station.right_leader PiPER MIT")
+    assert mit.status == "WARN" and "trust_unconfirmed_mit = true" in mit.detail
 
 
 def test_firmware_mismatch_and_register_mismatch(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -201,8 +215,35 @@ def test_cli_exit_codes_and_json(tmp_path, capsys: pytest.CaptureFixture[str]) -
     assert code == 1 and report["ok"] is False and report["fail"] >= 1
     failing = [c for c in report["checks"] if c["status"] == "FAIL"]
     assert failing[0]["name"] == "robot.base bus traffic" and failing[0]["fix"]
-    with pytest.raises(ConfigError, match="does not exist"):
+    with pytest.raises(ConfigError, match=r"does not exist: write the example with `tripilot doctor --example-rig"):
         doctor.run(_args("--rig", missing))
+
+
+def test_example_rig_is_printed_from_the_package(tmp_path, capsys: pytest.CaptureFixture[str]) -> None:
+    from tripilot.shared.config import load
+
+    assert doctor.run(_args("--example-rig")) == 0
+    out = capsys.readouterr().out
+    f = tmp_path / "rig.toml"
+    f.write_text(out)
+    rig = load(RigConfig, f)  # what a user outside the repository gets is a valid rig
+    assert rig.robot.base.bus.bitrate == 500_000 and "tripilot doctor --example-rig" in out
+
+
+def test_pedal_registers_ctrl_mode_and_can_timeout() -> None:
+    rig = RigConfig()
+    with doctor.simulated_rig(rig, robot=False) as sim:
+        sim.pedal_motors[0].registers[10] = 2  # POS_VEL
+        sim.pedal_motors[1].registers[9] = 0  # timeout off in flash: the driver sets it at connect
+        checks = doctor.Doctor(sim.rig, simulated=True, listen_s=0.15, timeout_s=0.6).check_station()
+    by = {c.name: c for c in checks}
+    reg = by["station.pedal motor 0x01 registers"]
+    assert reg.status == "FAIL" and "CTRL_MODE (register 10) is 2 (POS_VEL), not 1 (MIT)" in reg.detail
+    tmo = by["station.pedal motor 0x02 CAN timeout"]
+    assert tmo.status == "WARN" and "holds 0 (off)" in tmo.detail and "never times out" in tmo.detail
+    assert "save it to flash" in tmo.fix
+    ok = by["station.pedal motor 0x03 CAN timeout"]
+    assert ok.status == "OK" and "2000 x 50 us (100 ms)" in ok.detail
 
 
 def test_cli_reads_the_example_rig_file() -> None:

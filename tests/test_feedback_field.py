@@ -22,6 +22,7 @@ from tripilot.shared.feedback.field import (
     BatchKinematics,
     FieldSamplingConfig,
     ManipulabilityField,
+    gate_agreement,
     kinematics_fingerprint,
     metadata_path,
     sample_field,
@@ -157,3 +158,44 @@ def test_train_and_report_commands(tmp_path: Path, capsys: pytest.CaptureFixture
     text = capsys.readouterr().out
     assert "MAE" in text and "R2" in text and "matches the current description" in text
     assert field_cli.run(parser.parse_args(["report", "--path", str(tmp_path / "nope.npz")])) == 2
+
+
+def test_gate_agreement_by_hand() -> None:
+    x = np.array([[0.7, 0.0, 0.0], [0.7, 0.0, 0.0], [0.7, 0.0, 0.0], [0.3, 0.0, 0.0]])  # 3 stretched, 1 not
+    m_true = np.array([0.1, 0.3, 0.1, 0.1])
+    m_pred = np.array([0.1, 0.1, 0.3, 0.3])
+    g = gate_agreement(x, m_true, m_pred, r_stretch_m=0.6, m_min=0.175)
+    assert (g["count"], g["stretched"], g["active_m"], g["active_m_hat"]) == (4, 3, 2, 2)
+    assert (g["missed"], g["false_active"]) == (1, 1)
+    assert g["agreement"] == pytest.approx(0.5) and g["agreement_stretched"] == pytest.approx(1 / 3)
+
+
+def test_report_prints_the_gate_agreement_and_rebuilds_it_when_missing(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    parser = argparse.ArgumentParser()
+    field_cli.add_arguments(parser)
+    out = tmp_path / "small.npz"
+    train = ["train", "--samples", "320000", "--epochs", "3", "--out", str(out), "--quiet"]
+    assert field_cli.run(parser.parse_args(train)) == 0
+    meta = json.loads(metadata_path(out).read_text())
+    stored = meta["accuracy"]["holdout_gate"]
+    assert stored["r_stretch_m"] == 0.6 and stored["m_min"] == 0.175
+    assert stored["reached"]["count"] == meta["accuracy"]["holdout_reached"]["count"]
+    capsys.readouterr()
+    assert field_cli.run(parser.parse_args(["report", "--path", str(out)])) == 0
+    text = capsys.readouterr().out
+    assert "guidance gate (active iff |x| > 0.6 m and m < 0.175)" in text and "rebuilding" not in text
+    printed = [line for line in text.splitlines() if "agree" in line]
+    # An artifact without the stored figure (like the shipped one): the split is rebuilt from the seed, exactly.
+    del meta["accuracy"]["holdout_gate"]
+    metadata_path(out).write_text(json.dumps(meta))
+    assert field_cli.run(parser.parse_args(["report", "--path", str(out)])) == 0
+    text = capsys.readouterr().out
+    assert "rebuilding the held-out split" in text and "WARNING" not in text
+    assert [line for line in text.splitlines() if "agree" in line] == printed
+    assert field_cli.run(parser.parse_args(["report", "--path", str(out), "--no-gate"])) == 0
+    assert "guidance gate" not in capsys.readouterr().out
+    # Other gate parameters are scored on the rebuilt split too.
+    assert field_cli.run(parser.parse_args(["report", "--path", str(out), "--m-min", "0.3"])) == 0
+    assert "m < 0.3)" in capsys.readouterr().out

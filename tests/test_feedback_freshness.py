@@ -11,6 +11,7 @@ from tripilot.shared.feedback.freshness import (
     CLEARANCE,
     FOLLOWER_EFFORT,
     JOINT_STATE,
+    LEADER_STATE,
     Freshness,
     FreshnessConfig,
 )
@@ -23,7 +24,7 @@ MS = 1_000_000
 
 def test_budgets_follow_the_input_rates() -> None:
     budgets = FreshnessConfig().budgets_ms()
-    assert budgets == {CLEARANCE: 300.0, FOLLOWER_EFFORT: 50.0, JOINT_STATE: 50.0}
+    assert budgets == {CLEARANCE: 300.0, FOLLOWER_EFFORT: 50.0, JOINT_STATE: 50.0, LEADER_STATE: 100.0}
     tight = FreshnessConfig(follower_effort_min_budget_ms=10.0, follower_effort_slack_periods=2.0)
     assert tight.budgets_ms()[FOLLOWER_EFFORT] == pytest.approx(20.0)
 
@@ -33,7 +34,7 @@ def test_never_received_is_stale_but_not_an_event() -> None:
     states = f.check(10 * MS)
     assert all(s.stale for s in states.values())
     assert states[CLEARANCE].age_ms == pytest.approx(10.0)
-    assert f.stale_events == {CLEARANCE: 0, FOLLOWER_EFFORT: 0, JOINT_STATE: 0}
+    assert f.stale_events == {CLEARANCE: 0, FOLLOWER_EFFORT: 0, JOINT_STATE: 0, LEADER_STATE: 0}
 
 
 def test_stale_after_budget_and_fresh_again(caplog: pytest.LogCaptureFixture) -> None:
@@ -106,9 +107,9 @@ def test_snapshot_fits_the_cue_status_message() -> None:
         channels_enabled=("pedal", "force", "guidance"),
     )
     back = decode(encode(msg), CueStatus)
-    assert back.inputs == (CLEARANCE, FOLLOWER_EFFORT, JOINT_STATE)
-    assert back.stale.tolist() == [True, False, True]
-    assert back.age_ms.tolist() == pytest.approx([20.0, 15.0, 20.0])
+    assert back.inputs == (CLEARANCE, FOLLOWER_EFFORT, JOINT_STATE, LEADER_STATE)
+    assert back.stale.tolist() == [True, False, True, True]
+    assert back.age_ms.tolist() == pytest.approx([20.0, 15.0, 20.0, 20.0])
 
 
 class _Gravity:

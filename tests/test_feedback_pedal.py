@@ -129,7 +129,7 @@ def test_clearance_along_interpolates_and_wraps() -> None:
 def test_filter_and_threshold_switch_the_spring_centre() -> None:
     cue = PedalCue()
     prof = _profile(0.0, r_near=0.3)  # w = 1 straight ahead
-    outs = [cue.step(_q(0.2), prof, 0.02 * k) for k in range(4)]
+    outs = [cue.step(_q(0.2), prof, 0.05 * k) for k in range(4)]  # the paper's 20 Hz render ticks
     # w_f = 1 - 0.9^k along +x: 0.1 (not past eta), 0.19, 0.271, ...
     assert [o.weight_filtered for o in outs] == pytest.approx([0.1, 0.19, 0.271, 0.3439])
     assert outs[0].spring_centre_rad[0] == 0.0
@@ -190,14 +190,14 @@ def test_stale_clearance_returns_the_centre_to_neutral_at_once() -> None:
     cue = PedalCue()
     prof = _profile(0.0)
     for k in range(20):
-        out = cue.step(_q(0.2), prof, 0.02 * k)
+        out = cue.step(_q(0.2), prof, 0.05 * k)
     assert out.spring_centre_rad[0] == pytest.approx(-0.1)
-    out = cue.step(_q(0.2), None, 0.5)
+    out = cue.step(_q(0.2), None, 1.0)
     assert out.stale and out.spring_centre_rad == pytest.approx([0, 0, 0]) and out.weight_filtered == 0.0
     assert out.resistance_nm == pytest.approx([0, 0, 0]) and out.direction_rad is None
-    out = cue.step(_q(0.2), prof, 0.52)  # fresh again: the filter starts from zero
-    assert out.weight_filtered == pytest.approx(0.1) and out.spring_centre_rad[0] == 0.0
-    off = cue.step(_q(0.2), prof, 0.54, enabled=False)
+    out = cue.step(_q(0.2), prof, 1.04)  # fresh again: the filter starts from zero
+    assert out.weight_filtered == pytest.approx(1.0 - 0.9**0.8) and out.spring_centre_rad[0] == 0.0
+    off = cue.step(_q(0.2), prof, 1.10, enabled=False)
     assert not off.stale and not off.enabled and off.spring_centre_rad[0] == 0.0
 
 
@@ -253,7 +253,7 @@ def _drive_at_wall(form: str) -> dict[str, np.ndarray]:
     phase, t_phase = "push", 0.0
     rows = []
     vx = vy = 0.0
-    for k in range(9000):
+    for k in range(11000):
         t = k * 1e-3
         if k % 20 == 0:  # 50 Hz render ticks, 1 kHz pedal physics
             pts = np.stack([np.full_like(ys, wall_x - base_x), ys], axis=1)
@@ -340,7 +340,7 @@ def test_continuous_cue_is_opposite_to_d_projected_and_bounded() -> None:
     cfg = PedalCueConfig(form="continuous")
     cue = PedalCue(cfg)
     prof = np.full(N, 0.45)
-    for k in range(200):
+    for k in range(400):  # 8 s: the filter (time constant ~0.47 s) has settled
         out = cue.step(_q(0.15, 0.15), prof, 0.02 * k)
     f = repulsive_force_nm(0.45, cfg)
     assert out.direction_rad == pytest.approx(math.pi / 4)
@@ -348,7 +348,7 @@ def test_continuous_cue_is_opposite_to_d_projected_and_bounded() -> None:
     assert out.spring_centre_rad == pytest.approx([0, 0, 0])
     assert out.resistance_nm == pytest.approx(out.tau_ff_nm)
     cue = PedalCue(cfg)
-    for k in range(200):
+    for k in range(400):
         out = cue.step(_q(0.2), np.full(N, 0.05), 0.02 * k)
     assert np.hypot(*out.tau_ff_nm[:2]) == pytest.approx(cfg.tau_cue_max_nm)
 

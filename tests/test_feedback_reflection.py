@@ -8,7 +8,7 @@ import pytest
 from tripilot.shared.config import load
 from tripilot.shared.dynamics import ArmModel
 from tripilot.shared.errors import ConfigError
-from tripilot.shared.feedback.reflection import ForceReflection, ReflectionConfig
+from tripilot.shared.feedback.reflection import ForceReflection, ReflectionConfig, leader_wire_gains, lost_gains
 from tripilot.shared.hardware.piper.firmware import LEGACY_X4, V183_TO_V187, profile_for, quantize_mit_torque
 
 S = np.array([0.5, 0.15, 0.6, 0.5, 0.15, 0.6])
@@ -32,7 +32,7 @@ def arm() -> ArmModel:
 
 def test_defaults_are_the_papers() -> None:
     cfg = ReflectionConfig()
-    assert (cfg.follower_kp, cfg.follower_kd) == (7.0, 0.8)
+    assert not hasattr(cfg, "follower_kp")  # the follower's gains are the robot's (gains.kp / gains.kd)
     assert cfg.leader_kp == (0.05, 0.1, 0.1, 0.05, 0.1, 0.1)
     assert cfg.leader_kd == (0.1, 0.1, 0.01, 0.1, 0.1, 0.1)
     assert cfg.alpha_tau == 0.5 and cfg.tau_max_nm == 18.0
@@ -142,3 +142,28 @@ def test_real_model_free_space_reflects_nothing_and_contact_reflects_scaled(arm:
     refl.reset()
     out = refl.step(q, g + contact, q, 0.01)
     assert out.tau_requested_nm - g == pytest.approx(-S * contact, abs=1e-12)
+
+
+def test_requested_torque_is_eq1_before_every_limit() -> None:
+    refl = ForceReflection(_LinearGravity(), ReflectionConfig(firmware="S-V1.8-2"))
+    q_lead = np.array([25.0, 0.0, 0.0, 0.0, 0.0, 0.0])  # g_lead = 25 N·m on J1: past the 18 N·m clip
+    out = refl.step(q_lead, None, None, 0.0)
+    assert out.tau_eq1_nm[0] == pytest.approx(25.0) and out.tau_requested_nm[0] == pytest.approx(18.0)
+
+
+def test_firmware_argument_beats_the_config() -> None:
+    """The station passes what the leader reported over 0x4AF; the config is only the fallback."""
+    refl = ForceReflection(_LinearGravity(), ReflectionConfig(firmware="S-V1.8-7"), firmware="S-V1.8-2")
+    assert refl.profile is LEGACY_X4 and refl.firmware == "S-V1.8-2"
+    assert ForceReflection(_LinearGravity(), ReflectionConfig()).profile is V183_TO_V187
+
+
+def test_the_papers_leader_kp_is_below_the_wire_resolution() -> None:
+    cfg = ReflectionConfig()
+    kp, kd = leader_wire_gains(cfg)
+    assert kp == pytest.approx(np.zeros(6))  # one kp code is 500 / 4095 = 0.122 > 0.1
+    assert kd == pytest.approx(cfg.leader_kd, abs=10.0 / 4095)  # kd keeps its value within one code
+    assert lost_gains(cfg) == [f"kp[J{j + 1}] {v:g} -> 0" for j, v in enumerate(cfg.leader_kp)]
+    assert lost_gains(ReflectionConfig(leader_kp=(0.13,) * 6)) == []
+    # A tiny positive kd lands on the code just below zero: the sign flips, which is reported too.
+    assert lost_gains(ReflectionConfig(leader_kp=(0.0,) * 6, leader_kd=(0.001,) * 6))[0].startswith("kd[J1] 0.001")

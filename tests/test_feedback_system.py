@@ -15,6 +15,8 @@ from tripilot.shared.transport import Node
 
 pytestmark = pytest.mark.slow
 
+ROBOT_INPUTS = ("clearance", "follower_effort", "joint_state")  # what a dead robot stops
+
 
 def _start(procs: list[Proc], scene: str, script: str, *station_extra: str) -> tuple[str, int]:
     rid = f"f{uuid.uuid4().hex[:8]}"
@@ -51,15 +53,21 @@ def test_cues_flow_go_stale_with_the_robot_and_come_back(procs):
         # Kill the robot: every input goes stale on the station's clock and the cues render zero.
         robot = next(p for p in procs if p.name == "robot")
         robot.kill()
-        wait_for(lambda: status.get().msg.stale.all(), 5, "inputs flagged stale")
+
+        def robot_inputs(values: np.ndarray) -> np.ndarray:
+            names = status.get().msg.inputs
+            return np.array([v for n, v in zip(names, values, strict=True) if n in ROBOT_INPUTS])
+
+        wait_for(lambda: robot_inputs(status.get().msg.stale).all(), 5, "inputs flagged stale")
+        assert not status.get().msg.stale[status.get().msg.inputs.index("leader_state")]  # the leaders are fine
         wait_for(lambda: arm.get().msg.stale, 5, "arm cue stale")
         a = arm.get().msg
         np.testing.assert_allclose(a.tau_ff_nm, a.gravity_leader_nm, atol=0.1), "gravity compensation only"
-        assert np.allclose(a.tau_residual_nm, 0.0)
+        assert np.allclose(a.tau_residual_nm, 0.0) and a.stale_arms.all()
         wait_for(lambda: guide.get().msg.stale and not guide.get().msg.active.any(), 5, "guidance off")
         assert np.allclose(pedal.get().msg.spring_centre_rad, 0.0)
-        events = status.get().msg.stale_events
-        assert (events >= 1).all()
+        events = robot_inputs(status.get().msg.stale_events)
+        assert len(events) == len(ROBOT_INPUTS) and (events >= 1).all()
         # A new robot brings every cue back.
         procs.append(
             Proc(
@@ -116,11 +124,15 @@ def _approach(procs: list[Proc], pedal_on: bool) -> dict[str, float]:
 
         front = desc.ROBOT.base.footprint.x_max_m
         wall = desc.CORRIDOR["end_wall_x_m"]
-        t_end = time.monotonic() + 25
-        while time.monotonic() < t_end:
+        # Watch until the base has spent 5 s near the wall (it keeps pushing), however slow a loaded host is.
+        t_end = time.monotonic() + 90
+        t_near: float | None = None
+        while time.monotonic() < t_end and (t_near is None or time.monotonic() - t_near < 5.0):
             s = state.get().msg
             gap = wall - (s.base_pose.x_m + front)
             if gap < 0.35:
+                t_near = t_near or time.monotonic()
+            if 0.25 <= gap < 0.30:  # past the cue's band (0.40-0.50 m): the base should be slowing by now
                 near.append(s.base_twist.vx_mps)
             time.sleep(0.02)
         stats = node.request(keys.STATS.key(rid, service="robot"), None, m.ServiceStats)
@@ -141,6 +153,7 @@ def _approach(procs: list[Proc], pedal_on: bool) -> dict[str, float]:
 def test_pedal_feedback_lowers_approach_speed_and_prevents_the_collision(procs):
     off = _approach(procs, pedal_on=False)
     on = _approach(procs, pedal_on=True)
+    assert off["near_samples"] > 0, f"never got within 0.30 m of the wall: {off}"
     assert off["collisions"] >= 1, off
     assert on["collisions"] < off["collisions"], (on, off)
     assert on["speed_near_max"] < 0.8 * off["speed_near_max"], (on, off)

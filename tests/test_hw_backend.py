@@ -9,6 +9,7 @@ import math
 import threading
 import time
 from collections.abc import Callable, Iterator
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -154,13 +155,16 @@ def test_twist_moves_the_simulated_base(backend: HardwareBackend) -> None:
 
 def test_scans_arrive_at_10hz_and_see_the_room(backend: HardwareBackend) -> None:
     revs = []
-    t_end = time.monotonic() + 1.25
-    while time.monotonic() < t_end:
+    t_end = time.monotonic() + 3.0
+    while time.monotonic() < t_end and len(revs) < 12:
         r = backend.poll_scan()
         if r is not None:
             revs.append(r)
         time.sleep(0.01)
-    assert 9 <= len(revs) <= 14
+    assert len(revs) == 12
+    # The median period, so one revolution superseded on a starved host does not count as a slow lidar.
+    period_s = float(np.median(np.diff([r.t_mono_ns for r in revs]))) * 1e-9
+    assert 0.08 <= period_s <= 0.125
     rev = revs[-1]
     # Base at the room centre (2.5, 2.0); lidar 0.30 m ahead; a box's near face at x = 3.8: 1.0 m ahead.
     i = int(np.argmin(np.abs(rev.angles_rad)))
@@ -307,12 +311,64 @@ def test_rig_validation_names_collisions(tmp_path) -> None:
     f.write_text('[robot.lidar]\nangle_direction = "up"\n')
     with pytest.raises(ConfigError, match="angle_direction"):
         load(RigConfig, f)
-    # Two arms may share a bus when their 0x470 id offsets differ.
-    f.write_text(
-        '[robot.left_follower.bus]\nchannel = "can0"\n[robot.right_follower]\nid_offset = 16\n'
+    # Two arms on one bus with distinct 0x470 id offsets still mix 0x251-0x266 and 0x4AF: refused unless both opt in.
+    shared = (
+        '[robot.left_follower.bus]\nchannel = "can0"\n[robot.right_follower]\nid_offset = 16\n{opt}'
         '[robot.right_follower.bus]\nchannel = "can0"\n'
     )
+    f.write_text(shared.format(opt=""))
+    with pytest.raises(
+        ConfigError,
+        match=r"0x251-0x266.*\[UNCONFIRMED\].*trust_unconfirmed_shared_bus = true in "
+        r"\[robot\.left_follower\] and \[robot\.right_follower\]",
+    ):
+        load(RigConfig, f)
+    f.write_text(shared.format(opt="trust_unconfirmed_shared_bus = true\n"))
+    with pytest.raises(ConfigError, match=r"true in \[robot\.left_follower\]$"):
+        load(RigConfig, f)
+    f.write_text(
+        "[robot.left_follower]\ntrust_unconfirmed_shared_bus = true\n"
+        + shared.format(opt="trust_unconfirmed_shared_bus = true\n")
+    )
     assert load(RigConfig, f).robot.right_follower.id_offset == 16
+    # The driver's staleness stop must come before the base's own receive timeout.
+    f.write_text("[robot.base]\ntimeout_s = 0.6\nbase_timeout_s = 0.5\n")
+    with pytest.raises(ConfigError, match=r"robot\.base: timeout_s 0\.6 s must be below base_timeout_s 0\.5 s"):
+        load(RigConfig, f)
+    f.write_text("[robot.base]\ncommand_rate_hz = 50.0\n")
+    with pytest.raises(ConfigError, match=r"command_rate_hz: 50\.0 is below the minimum 60\.0"):
+        load(RigConfig, f)
+    f.write_text("[robot.left_follower]\nenable_all_code = 8\n")
+    with pytest.raises(ConfigError, match="enable_all_code: 8 must be 7"):
+        load(RigConfig, f)
+
+
+def test_the_rigs_unconfirmed_settings_reach_the_drivers_and_the_simulators() -> None:
+    base = dataclasses.replace(RIG.base, timeout_s=0.15, base_timeout_s=0.35)
+    left = dataclasses.replace(
+        RIG.left_follower, firmware_override="S-V1.8-8", trust_unconfirmed_mit=True, enable_all_code=255
+    )
+    rig = dataclasses.replace(RIG, left_follower=left, base=base, lidar=dataclasses.replace(RIG.lidar, enabled=False))
+    be = build_hardware_backend(rig, simulated=True)
+    be.connect()  # MIT on S-V1.8-8 is refused unless the rig trusts it
+    try:
+        assert be.sim is not None and be.sim.base is not None
+        assert be.sim.base.cfg.receive_timeout_s == 0.35  # the rig's base_timeout_s, not the simulator's 0.5 s
+        assert be.sim.left.snapshot().last_enable_motor_num == 255
+        assert be.sim.right.snapshot().last_enable_motor_num == 7
+        assert be._followers["left"].arm.trust_unconfirmed_mit and be._followers["left"].arm.profile.name.startswith(
+            "S-V1.8-8"
+        )
+    finally:
+        be.close()
+
+
+def test_the_example_rig_ships_inside_the_package() -> None:
+    from tripilot.shared.hardware.rig import example_rig_text
+
+    assert example_rig_text() == Path("deploy/rig.toml").read_text(encoding="utf-8"), (
+        "the packaged example must equal deploy/rig.toml: cp deploy/rig.toml shared/hardware/rig_example.toml"
+    )
 
 
 # --------------------------------------------------------------------------- RealSense (without the library)

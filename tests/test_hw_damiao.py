@@ -7,15 +7,16 @@ import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
+import can
 import numpy as np
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
 from tripilot.services.station.devices import PedalCommand, PedalDevice
-from tripilot.shared.errors import DeviceTimeoutError
-from tripilot.shared.hardware.canbus import CanEndpoint, open_bus
-from tripilot.shared.hardware.damiao import DamiaoMotor, DamiaoPedal, SimDamiaoBus, SimDamiaoMotor
+from tripilot.shared.errors import DeviceError, DeviceTimeoutError
+from tripilot.shared.hardware.canbus import CanEndpoint, fault_injector, open_bus, open_device_side
+from tripilot.shared.hardware.damiao import DamiaoMotor, DamiaoPedal, SimDamiaoBus, SimDamiaoMotor, SimDamiaoParams
 from tripilot.shared.hardware.damiao import protocol as dp
 
 _ch = itertools.count()
@@ -45,6 +46,8 @@ class MotorCfg:
     p_max: float = 12.5
     v_max: float = 30.0
     t_max: float = 10.0
+    can_timeout_s: float = 0.1
+    travel_rad: float = 1.0
 
 
 # --------------------------------------------------------------------------- protocol
@@ -196,13 +199,17 @@ def test_motor_watchdog_loss_of_feedback_and_errors(
 def pedal_rig() -> Iterator[Callable[..., tuple[list[SimDamiaoMotor], DamiaoPedal]]]:
     made: list[tuple[SimDamiaoBus, DamiaoPedal]] = []
 
-    def make(timeout_units: int = 0, **pedal_kw: object) -> tuple[list[SimDamiaoMotor], DamiaoPedal]:
+    def make(
+        can_timeout_s: float = 0.1, sim_limits: dp.MotorLimits | None = None, **pedal_kw: object
+    ) -> tuple[list[SimDamiaoMotor], DamiaoPedal]:
         ch = channel("pedal")
-        cfgs = [MotorCfg(1, 0x11), MotorCfg(2, 0x12, sign=-1.0), MotorCfg(3, 0x13, offset_rad=0.1)]
+        cfgs = [
+            MotorCfg(1, 0x11, can_timeout_s=can_timeout_s),
+            MotorCfg(2, 0x12, sign=-1.0, can_timeout_s=can_timeout_s),
+            MotorCfg(3, 0x13, offset_rad=0.1, can_timeout_s=can_timeout_s),
+        ]
         sims = [
-            SimDamiaoMotor(
-                ch, motor_id=c.motor_id, feedback_id=c.feedback_id, timeout_units=timeout_units, q0_rad=c.offset_rad
-            )
+            SimDamiaoMotor(ch, motor_id=c.motor_id, feedback_id=c.feedback_id, q0_rad=c.offset_rad, limits=sim_limits)
             for c in cfgs
         ]
         bus = SimDamiaoBus(ch, sims)
@@ -291,7 +298,7 @@ def test_pedal_latches_motor_errors_until_cleared(
 def test_pedal_recovers_from_the_motor_watchdog(
     pedal_rig: Callable[..., tuple[list[SimDamiaoMotor], DamiaoPedal]],
 ) -> None:
-    sims, pedal = pedal_rig(timeout_units=400, recover_ramp_s=0.0)  # 20 ms
+    sims, pedal = pedal_rig(can_timeout_s=0.02, recover_ramp_s=0.0)  # 20 ms
     pedal.connect()
     sims[0].inject_error(dp.ERR_COMM_LOST)  # as if commands had stopped for longer than the timeout
     wait_for(lambda: pedal.is_limp)
@@ -322,3 +329,225 @@ def test_pedal_connect_fails_clearly_without_motors() -> None:
     with pytest.raises(DeviceTimeoutError, match="no feedback"):
         pedal.connect(timeout_s=0.2)
     pedal.close()
+
+
+# --------------------------------------------------------------------------- registers at connect (gaps 1, 10)
+
+
+def test_connect_writes_the_can_timeout_and_the_firmware_uses_it(
+    pedal_rig: Callable[..., tuple[list[SimDamiaoMotor], DamiaoPedal]],
+) -> None:
+    sims, pedal = pedal_rig(can_timeout_s=0.05)
+    assert all(s.timeout_s == 0.0 for s in sims)  # power-up value: off (the real default is not known)
+    pedal.connect()
+    assert [s.registers[dp.REG_TIMEOUT] for s in sims] == [1000, 1000, 1000]  # 0.05 s / 50 us
+    assert all(s.timeout_s == pytest.approx(0.05) for s in sims)
+
+
+class _StubbornMotor(SimDamiaoMotor):
+    """Firmware that echoes a register-9 write but keeps its old value (what a read-back must catch)."""
+
+    def _on_register(self, data: bytes) -> list[tuple[int, bytes]]:
+        if len(data) == 8 and data[2] == dp.OP_WRITE and data[3] == dp.REG_TIMEOUT:
+            return [(self.feedback_id, bytes(data))]
+        return super()._on_register(data)
+
+
+def test_connect_refuses_a_timeout_that_does_not_read_back() -> None:
+    ch = channel("stubborn")
+    cfgs = [MotorCfg(1, 0x11), MotorCfg(2, 0x12), MotorCfg(3, 0x13)]
+    sims: list[SimDamiaoMotor] = [
+        SimDamiaoMotor(ch, motor_id=1, feedback_id=0x11),
+        _StubbornMotor(ch, motor_id=2, feedback_id=0x12),
+    ]
+    sims.append(SimDamiaoMotor(ch, motor_id=3, feedback_id=0x13))
+    with SimDamiaoBus(ch, sims):
+        pedal = DamiaoPedal(open_bus("virtual", ch, 1_000_000), cfgs)  # type: ignore[arg-type]
+        try:
+            with pytest.raises(DeviceError, match=r"pedal\.y .*register 9 TIMEOUT = 2000.*reads back 0"):
+                pedal.connect()
+            assert not sims[1].enabled  # nothing was enabled
+        finally:
+            pedal.close()
+
+
+def test_connect_checks_ctrl_mode_and_the_mit_ranges(
+    pedal_rig: Callable[..., tuple[list[SimDamiaoMotor], DamiaoPedal]],
+) -> None:
+    sims, pedal = pedal_rig()
+    sims[1].registers[dp.REG_CTRL_MODE] = 2
+    with pytest.raises(DeviceError, match=r"register 10 CTRL_MODE is 2 \(POS_VEL\), the pedal needs 1 \(MIT\)"):
+        pedal.connect(timeout_s=1.0)
+    assert not any(s.enabled for s in sims)
+    sims, pedal = pedal_rig(sim_limits=dp.MotorLimits(12.5, 30.0, 20.0))  # the motors' TMAX is 20, the rig says 10
+    with pytest.raises(
+        DeviceError, match=r"register 23 TMAX is 20 but station\.pedal_motors\[0\]\.t_max is 10.*set t_max = 20"
+    ):
+        pedal.connect(timeout_s=1.0)
+
+
+# --------------------------------------------------------------------------- bus faults (gaps 1, 9)
+
+
+def _first_after(sim: SimDamiaoMotor, t0: float, *, enabled_only: bool = False) -> dp.DmMitCommand:
+    for t, enabled, cmd in list(sim.mit_log):
+        if t > t0 and (enabled or not enabled_only):
+            return cmd
+    pytest.fail(f"motor 0x{sim.motor_id:02x} got no MIT frame after the bus came back")
+
+
+def _is_limp(cmd: dp.DmMitCommand) -> bool:
+    return cmd.kp == 0.0 and cmd.kd == 0.0 and abs(cmd.tau_nm) < 0.01
+
+
+def test_bus_off_limps_the_motors_by_their_own_timeout_then_resumes_limp_first(
+    pedal_rig: Callable[..., tuple[list[SimDamiaoMotor], DamiaoPedal]],
+) -> None:
+    sims, pedal = pedal_rig(can_timeout_s=0.05, recover_ramp_s=0.0)
+    pedal.connect()
+    pedal.write(_spring([0.1, 0.0, 0.0]))
+    wait_for(lambda: all(s.last_command.kp > 19.0 for s in sims))
+    inj = fault_injector(sims[0].channel)
+    inj.bus_off()
+    assert wait_for(lambda: pedal.is_limp, 1.0) < 0.1
+    assert any("bus_off" in f for f in pedal.faults)
+    # The host cannot reach the motors; their own 50 ms timeout (written at connect) makes them limp.
+    wait_for(lambda: all(not s.enabled and s.fault_code == dp.ERR_COMM_LOST for s in sims), 1.0)
+    assert all(s.timeouts == 1 for s in sims)
+    t_back = time.monotonic()
+    inj.recover()
+    wait_for(lambda: not pedal.is_limp, 3.0)
+    wait_for(lambda: all(s.last_command.kp > 19.0 and s.enabled for s in sims), 2.0)
+    for s in sims:  # re-enabled with 0xD cleared, and the first frame an enabled motor saw was limp
+        assert _is_limp(_first_after(s, t_back, enabled_only=True))
+    assert pedal.recoveries >= 1
+
+
+def test_short_outage_resumes_with_a_limp_frame_before_the_spring(
+    pedal_rig: Callable[..., tuple[list[SimDamiaoMotor], DamiaoPedal]],
+) -> None:
+    sims, pedal = pedal_rig(can_timeout_s=2.0, recover_ramp_s=0.0)  # the motors' timeout outlasts the outage
+    pedal.connect()
+    pedal.write(_spring([0.1, 0.0, 0.0]))
+    wait_for(lambda: all(s.last_command.kp > 19.0 for s in sims))
+    inj = fault_injector(sims[0].channel)
+    inj.bus_off()
+    wait_for(lambda: pedal.is_limp, 1.0)
+    time.sleep(0.1)
+    assert all(s.enabled and s.last_command.kp > 19.0 for s in sims)  # still holding the spring: no way to reach them
+    t_back = time.monotonic()
+    inj.recover()
+    wait_for(lambda: not pedal.is_limp, 3.0)
+    wait_for(lambda: all(s.last_command.kp > 19.0 for s in sims), 2.0)
+    for s in sims:
+        assert _is_limp(_first_after(s, t_back))  # a limp frame went out (and was answered) before the spring
+
+
+def test_adapter_unplug_goes_limp_and_recovers_on_replug(
+    pedal_rig: Callable[..., tuple[list[SimDamiaoMotor], DamiaoPedal]],
+) -> None:
+    sims, pedal = pedal_rig(can_timeout_s=0.05, recover_ramp_s=0.2)
+    pedal.connect()
+    pedal.write(_spring([0.05, 0.05, 0.05]))
+    wait_for(lambda: all(s.last_command.kp > 19.0 for s in sims))
+    inj = fault_injector(sims[0].channel)
+    inj.unplug()
+    assert wait_for(lambda: pedal.is_limp, 1.0) < 0.1
+    wait_for(lambda: any("bus_down" in f for f in pedal.faults), 1.0)
+    wait_for(lambda: all(not s.enabled for s in sims), 1.0)  # their own timeout
+    time.sleep(0.1)
+    assert pedal.read().faults  # still reported while the adapter is gone
+    t_back = time.monotonic()
+    inj.replug()
+    wait_for(lambda: not pedal.is_limp, 3.0)
+    wait_for(lambda: all(s.last_command.kp > 19.0 for s in sims), 2.0)
+    for s in sims:
+        assert _is_limp(_first_after(s, t_back, enabled_only=True))
+    assert pedal._ep.reconnects >= 1
+
+
+# --------------------------------------------------------------------------- implausible feedback (gap 2)
+
+
+def test_published_feedback_stays_sane_under_bad_frames(
+    pedal_rig: Callable[..., tuple[list[SimDamiaoMotor], DamiaoPedal]],
+) -> None:
+    sims, pedal = pedal_rig(recover_ramp_s=0.0, feedback_timeout_s=0.5)
+    pedal.connect()
+    centre = np.array([0.1, -0.1, 0.05])
+    pedal.write(_spring(list(centre)))
+    wait_for(lambda: np.max(np.abs(pedal.read().q_rad - centre)) < 0.005, 3.0)
+    for s in sims:
+        s.bad_frames(400)
+    seen = []
+    t_end = time.monotonic() + 0.6
+    while time.monotonic() < t_end:
+        seen.append(pedal.read())
+        time.sleep(0.0005)
+    q = np.array([p.q_rad for p in seen])
+    dq = np.array([p.dq_radps for p in seen])
+    tau = np.array([p.tau_nm for p in seen])
+    assert np.max(np.abs(q - centre)) < 0.01  # every published sample is the pedal at rest
+    assert np.max(np.abs(dq)) < 0.5 and np.max(np.abs(tau)) < 0.5
+    assert all(m.implausible_frames > 0 and m.bad_frames > 0 for m in pedal.motors)
+
+
+def test_implausible_frames_are_rejected_and_a_consistent_run_re_anchors() -> None:
+    ch = channel("plaus")
+    ep = CanEndpoint.open("virtual", ch, 1_000_000).start()
+    dev = open_device_side(ch)
+    m = DamiaoMotor(ep, name="m1", motor_id=0x01, feedback_id=0x11, travel_rad=1.0)
+
+    def feed(q: float, dq: float = 0.0, err: int = dp.ERR_ENABLED, t_mos: int = 30) -> None:
+        data = dp.encode_feedback(dp.DmFeedback(1, err, q, dq, 0.0, t_mos, 30))
+        dev.send(can.Message(arbitration_id=0x11, data=data, is_extended_id=False))
+        time.sleep(0.003)
+
+    try:
+        feed(0.2)
+        wait_for(lambda: m.feedback_frames == 1)
+        rejected = [
+            (0.9, 0.0, 1, 30, "position jumped"),
+            (1.2, 0.0, 1, 30, "outside the travel"),
+            (0.2, 30.0, 1, 30, "VMAX end"),
+            (0.2, 0.0, 0x3, 30, "undocumented status"),
+            (0.2, 0.0, 1, 90, "temperature jumped"),
+            (12.5, 0.0, 1, 30, "PMAX end"),
+        ]
+        for k, (q, dq, err, tm, why) in enumerate(rejected):
+            feed(q, dq, err, tm)
+            wait_for(lambda k=k: m.implausible_frames == k + 1)  # type: ignore[misc]
+            assert why in m.last_rejected
+            assert m.read().q_rad == pytest.approx(0.2, abs=1e-3)  # nothing rejected is ever published
+        for _ in range(3):  # the pedal really moved (a fast foot): three frames agree, the check follows
+            feed(0.7)
+        wait_for(lambda: m.read().q_rad == pytest.approx(0.7, abs=1e-3))
+        m.set_zero()
+        feed(0.0)
+        wait_for(lambda: abs(m.read().q_rad) < 1e-3)  # after a set-zero the jump to 0 is expected
+    finally:
+        dev.shutdown()
+        ep.close()
+
+
+def test_an_unzeroed_pedal_fails_to_connect_naming_the_calibration() -> None:
+    ch = channel("unzeroed")
+    far = SimDamiaoParams(q_min_rad=-3.0, q_max_rad=3.0)
+    sims = [
+        SimDamiaoMotor(ch, motor_id=1, feedback_id=0x11),
+        SimDamiaoMotor(ch, motor_id=2, feedback_id=0x12, params=far, q0_rad=1.6),  # 1.6 rad from its zero
+        SimDamiaoMotor(ch, motor_id=3, feedback_id=0x13),
+    ]
+    with SimDamiaoBus(ch, sims):
+        pedal = DamiaoPedal(
+            open_bus("virtual", ch, 1_000_000), [MotorCfg(1, 0x11), MotorCfg(2, 0x12), MotorCfg(3, 0x13)]
+        )  # type: ignore[list-item]
+        try:
+            with pytest.raises(
+                DeviceTimeoutError,
+                match=r"pedal\.y \(id 0x02\): feedback rejected \(position \+1\.600 rad outside the travel ±1 rad "
+                r"\(zero the pedal, or fix station\.pedal_motors\[1\]\.offset_rad / travel_rad\)",
+            ):
+                pedal.connect(timeout_s=0.3)
+        finally:
+            pedal.close()

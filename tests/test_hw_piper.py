@@ -242,6 +242,61 @@ def test_quantize_mit_torque_in_joint_units() -> None:
     np.testing.assert_allclose(batch.sent[4] * np.array(fw.LEGACY_X4.mit_torque_scale), q)
 
 
+# --------------------------------------------------------------------------- one quantiser (gap 5)
+
+PROFILES = (fw.LEGACY_X4, fw.V183_TO_V187, fw.V188_PLUS)
+_RANGES = (pp.MIT_P_RANGE, pp.MIT_V_RANGE, pp.MIT_KP_RANGE, pp.MIT_KD_RANGE)
+
+
+def _random_mit_fields(rng: np.random.Generator, profile: fw.FirmwareProfile) -> list[np.ndarray]:
+    """Six joints' (p, v, kp, kd, t): in range, out of range, and values that are exact codes."""
+    t = profile.mit_t_range_nm
+    out = []
+    for k, ((lo, hi), bits) in enumerate(zip((*_RANGES, (-t, t)), (16, 12, 12, 12, profile.mit_t_bits), strict=True)):
+        kind = rng.integers(0, 3, 6)
+        levels = (1 << bits) - 1
+        x = rng.uniform(lo - 0.2 * (hi - lo), hi + 0.2 * (hi - lo), 6)
+        inside = rng.uniform(lo, hi, 6)
+        exact = rng.integers(0, levels + 1, 6) * (hi - lo) / levels + lo  # decoded values (mit_from_raw)
+        out.append(np.where(kind == 0, x, np.where(kind == 1, inside, exact)))
+        del k
+    return out
+
+
+def test_encode_mit_batch_quantises_exactly_like_encode_mit() -> None:
+    rng = np.random.default_rng(7)
+    for profile in PROFILES:
+        for _ in range(400):
+            p, v, kp, kd, t = _random_mit_fields(rng, profile)
+            batch = pp.encode_mit_batch(p, v, kp, kd, t, profile)
+            for j in range(6):
+                one = pp.encode_mit(pp.MitCommand(p[j], v[j], kp[j], kd[j], t[j]), profile)
+                assert batch.frames[j] == one.data, (profile.name, j, p[j], v[j], kp[j], kd[j], t[j])
+                s = one.sent
+                assert tuple(batch.sent[:, j]) == (s.p_rad, s.v_radps, s.kp, s.kd, s.t_nm)
+                assert {pp.MIT_FIELDS[r] for r in np.nonzero(batch.clamped[:, j])[0]} == set(one.clamped)
+
+
+def test_quantise_encode_decode_re_encode_is_idempotent() -> None:
+    rng = np.random.default_rng(11)
+    for profile in PROFILES:
+        for _ in range(400):
+            fields = _random_mit_fields(rng, profile)
+            first = pp.encode_mit_batch(*fields, profile)
+            decoded = [pp.mit_from_raw(pp.unpack_mit_raw(f, profile)[0], profile) for f in first.frames]
+            again = pp.encode_mit_batch(*(np.array(r) for r in first.sent), profile)
+            assert again.frames == first.frames  # re-encoding what the frame carries never loses a step
+            for f, d in zip(first.frames, decoded, strict=True):
+                assert pp.encode_mit(d, profile).data == f
+        # The torque the force reflection already quantised goes out on the very same code.
+        tau = rng.uniform(-40.0, 40.0, 6)
+        q_tau, _ = fw.quantize_mit_torque(tau, profile)
+        wire = q_tau / np.asarray(profile.mit_torque_scale)
+        z = np.zeros(6)
+        sent = pp.encode_mit_batch(z, z, z, z, wire, profile).sent[4] * np.asarray(profile.mit_torque_scale)
+        np.testing.assert_array_equal(sent, q_tau)
+
+
 # --------------------------------------------------------------------------- hypothesis round trips
 
 i32 = st.integers(-(1 << 31), (1 << 31) - 1)
@@ -770,3 +825,56 @@ def test_estop_latches_and_resume_re_enables(rig: Callable[..., tuple[SimPiperFi
     assert not arm.healthy  # never leaves e-stop by itself
     arm.resume()
     assert arm.healthy and all(sim.snapshot().enabled) and not sim.snapshot().estopped
+
+
+# --------------------------------------------------------------------------- defaults and unconfirmed settings
+
+
+def test_default_feedback_timeout_reports_a_silent_arm_within_100_ms(
+    rig: Callable[..., tuple[SimPiperFirmware, PiperArm]],
+) -> None:
+    sim, arm = rig()  # the driver's and the rig's defaults: 80 ms + the 5 ms supervisor poll
+    arm.connect()
+    lat = _latency(sim.go_silent, lambda: not arm.healthy, sim.resume_feedback, lambda: arm.healthy)
+    assert lat < 0.1
+
+
+def test_stale_enable_bits_do_not_read_as_enabled(rig: Callable[..., tuple[SimPiperFirmware, PiperArm]]) -> None:
+    sim, arm = rig(low_speed_timeout_s=0.1)
+    arm.connect()
+    assert all(arm.read().joint_enabled)
+    sim.silence_low_speed()  # joint and fast driver feedback keep streaming; the enable bits stop
+    wait_for(lambda: not any(arm.read().joint_enabled), 1.0)
+    assert not arm.read().enabled and all(sim.snapshot().enabled)  # the arm is enabled, but we cannot know it
+    wait_for(lambda: not arm.healthy)
+    assert any("enable state unknown" in f for f in arm.faults)
+    sim.silence_low_speed(False)
+    wait_for(lambda: arm.healthy, 2.0)
+
+
+def test_the_enable_all_code_is_configurable(rig: Callable[..., tuple[SimPiperFirmware, PiperArm]]) -> None:
+    _, arm = rig(sim_kw={"enable_all_codes": (0xFF,)}, rig_table="robot.left_follower")  # a firmware that wants 0xFF
+    with pytest.raises(DeviceTimeoutError, match=r"try robot\.left_follower\.enable_all_code = 255"):
+        arm.connect(timeout_s=0.4)
+    sim, arm = rig(sim_kw={"enable_all_codes": (0xFF,)}, enable_all_code=0xFF)
+    arm.connect()
+    assert arm.healthy and sim.snapshot().last_enable_motor_num == 0xFF
+
+
+def test_mit_refusal_names_the_rig_file_key(rig: Callable[..., tuple[SimPiperFirmware, PiperArm]]) -> None:
+    _, arm = rig(version="S-V1.8-8", role="leader", rig_table="station.right_leader")
+    with pytest.raises(SafetyError, match=r"station\.right_leader\.trust_unconfirmed_mit = true in the rig file"):
+        arm.connect()
+
+
+def test_resume_on_a_follower_warns_that_the_arm_loses_power(
+    rig: Callable[..., tuple[SimPiperFirmware, PiperArm]], caplog: pytest.LogCaptureFixture
+) -> None:
+    _, arm = rig()
+    arm.connect()
+    arm.estop()
+    wait_for(lambda: any("e-stop latched" in f for f in arm.faults))
+    with caplog.at_level("WARNING"):
+        arm.resume()
+    assert "loses power" in (PiperArm.resume.__doc__ or "")
+    assert any("cuts the arm's motor power" in r.getMessage() and r.levelname == "WARNING" for r in caplog.records)

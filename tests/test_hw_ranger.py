@@ -195,13 +195,16 @@ def rig() -> Iterator[tuple[SimRanger, RangerBase]]:
         sim.close()
 
 
-def test_connect_enables_can_mode_and_streams_0x111(rig: tuple[SimRanger, RangerBase]) -> None:
+def test_connect_enables_can_mode_and_streams_0x111_at_50_hz_or_more(rig: tuple[SimRanger, RangerBase]) -> None:
     sim, base = rig
     assert sim.can_mode and sim.received[RangerId.CONTROL_MODE] >= 1
+    assert base.cfg.command_rate_hz == 100.0  # the default: twice the minimum, so late ticks never drop below it
     n0 = sim.received.get(RangerId.MOTION_COMMAND, 0)
-    time.sleep(0.5)
+    t0 = time.monotonic()
+    time.sleep(1.0)
     n = sim.received[RangerId.MOTION_COMMAND] - n0
-    assert n >= 0.5 * 50 * 0.7  # 50 Hz nominal; the base needs >= 50 Hz (ugv_sdk), 30 % slack for a loaded host
+    rate_hz = n / (time.monotonic() - t0)
+    assert rate_hz >= 50.0  # what the base needs (ugv_sdk: "must be called at a frequency >= 50Hz")
     assert base.read().system is not None and base.healthy
 
 
@@ -347,6 +350,25 @@ def test_bus_off_goes_safe_and_recovers(rig: tuple[SimRanger, RangerBase]) -> No
     _wait(lambda: abs(sim.twist[0]) < 0.02, 2.0, "the base to stop (its own timeout)")
     sim.bus_faults.recover()
     _wait(lambda: base.healthy, 2.0, "recovery")
+    _drive(base, (0.3, 0.0, 0.0), 0.8)
+    assert sim.twist[0] > 0.2
+
+
+def test_adapter_unplug_mid_stream_stops_safely_and_recovers(rig: tuple[SimRanger, RangerBase]) -> None:
+    sim, base = rig
+    _drive(base, (0.4, 0.0, 0.0), 0.5)
+    assert sim.twist[0] > 0.3
+    timeouts = sim.timeouts
+    sim.bus_faults.unplug()
+    _wait(lambda: any("bus_down" in f for f in base.faults), 0.5, "the unplug to be reported")
+    assert not base.healthy
+    t_unplug = time.monotonic()
+    _drive(base, (0.4, 0.0, 0.0), 0.3)  # the service keeps asking: nothing may reach the base
+    _wait(lambda: abs(sim.twist[0]) < 0.02, 2.0, "the base to stop by its own receive timeout")
+    assert sim.timeouts == timeouts + 1 and time.monotonic() - t_unplug >= sim.cfg.receive_timeout_s - 0.05
+    sim.bus_faults.replug()
+    _wait(lambda: base.healthy, 3.0, "the bus to be reopened")
+    assert base._endpoint is not None and base._endpoint.reconnects >= 1
     _drive(base, (0.3, 0.0, 0.0), 0.8)
     assert sim.twist[0] > 0.2
 

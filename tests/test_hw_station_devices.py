@@ -163,3 +163,29 @@ def test_hardware_path_opens_the_configured_buses_and_fails_clearly() -> None:
             dev.leaders.left.connect(0.2)  # type: ignore[attr-defined]
     finally:
         dev.close()
+
+
+def test_rig_settings_reach_the_leader_drivers_and_the_pedal_motors() -> None:
+    from tripilot.shared.errors import SafetyError
+
+    base = StationRigConfig()
+    trusting = dataclasses.replace(
+        base.left_leader, firmware_override="S-V1.8-8", trust_unconfirmed_mit=True, enable_all_code=255
+    )
+    dev = build_station_devices(dataclasses.replace(base, left_leader=trusting), simulated=True)
+    try:
+        dev.pedal.connect()
+        dev.leaders.connect()  # a leader runs MIT: refused on S-V1.8-8 unless the rig trusts it
+        arms = [f for f in dev.firmware if isinstance(f, SimPiperFirmware)]
+        assert [a.snapshot().last_enable_motor_num for a in arms] == [255, 7]
+        # The driver wrote the rig's CAN timeout (relaxed to the simulated deadline) into register 9 at connect.
+        assert [m.timeout_s for m in _pedal_sims(dev)] == [pytest.approx(0.3)] * 3
+    finally:
+        dev.close()
+    refusing = dataclasses.replace(base.left_leader, firmware_override="S-V1.8-8")
+    dev = build_station_devices(dataclasses.replace(base, left_leader=refusing), simulated=True)
+    try:
+        with pytest.raises(SafetyError, match=r"station\.left_leader\.trust_unconfirmed_mit = true"):
+            dev.leaders.connect()
+    finally:
+        dev.close()

@@ -55,6 +55,21 @@ def test_stats_report_rate_and_jitter():
     assert "overruns" in loop.summary_line()
 
 
+def test_a_stall_shows_in_the_jitter_and_the_overruns():
+    loop = RateLoop("stall", 100.0, warn_overruns=False)
+    stalled = []
+
+    def body(now: float) -> None:
+        if loop.ticks == 5 and not stalled:
+            stalled.append(now)
+            time.sleep(0.055)  # one 55 ms stall in a 10 ms loop
+
+    run_for(loop, body, 0.3)
+    s = loop.stats()
+    assert s.overruns >= 1
+    assert s.jitter_max_ms >= 40.0, s  # the stall, not one period's worth
+
+
 def test_bad_rate_is_rejected():
     with pytest.raises(ValueError, match="rate_hz"):
         RateLoop("x", 0.0)

@@ -264,6 +264,9 @@ def test_wrong_type_for_key_is_unexpected():
         lambda b: b.__setitem__("extra_field", 1),
         lambda b: b.pop("gripper_m"),
         lambda b: b["header"].__setitem__("schema", 7),
+        lambda b: b["header"].__setitem__("seq", -5),
+        lambda b: b["header"].__setitem__("t_mono_ns", -1),
+        lambda b: b["header"].__setitem__("source", "x" * 300),
     ],
     ids=[
         "nan",
@@ -277,6 +280,9 @@ def test_wrong_type_for_key_is_unexpected():
         "unknown-field",
         "missing-field",
         "header-schema",
+        "negative-seq",
+        "negative-clock",
+        "huge-source",
     ],
 )
 def test_invalid_fields_are_rejected(mutate):

@@ -56,10 +56,12 @@ def test_implements_the_backend_protocols() -> None:
 
 
 def test_config_is_validated() -> None:
-    with pytest.raises(ConfigError, match="kp_scale"):
+    with pytest.raises(ConfigError, match="6 finite non-negative") as exc:
         MujocoBackend(MujocoBackendConfig(kp_scale=(1.0, 2.0)))
-    with pytest.raises(ConfigError, match="valid scenes"):
+    assert exc.value.field == "kp_scale"  # config loading reports it as mujoco.kp_scale
+    with pytest.raises(ConfigError, match="valid scenes") as exc:
         MujocoBackend(MujocoBackendConfig(scene="moon"))
+    assert exc.value.field == "scene"
     with pytest.raises(ConfigError, match="unknown camera"):
         MujocoBackend(MujocoBackendConfig(camera_names=("chest",)))
     with pytest.raises(ConfigError, match="physics_dt_s"):

@@ -75,6 +75,15 @@ def test_joint_limits_are_clamped_and_reported():
     assert f.clamped_now == ("left_joint2",) and f.tally.joint_position == 1
 
 
+def test_a_leader_resting_on_its_stop_is_held_at_the_margin_without_a_clamp_event():
+    f = CommandFilter(spec(), SafetyConfig(joint_margin_rad=0.01))
+    home = np.full(12, 0.5)
+    home[1] = -0.004  # the PiPER's home has J2 on its lower limit (0); the leader reads a few mrad past it
+    out = f.arm(home, 0.0)
+    assert out[1] == pytest.approx(0.01)  # still held inside the margin
+    assert f.clamped_now == () and f.tally.joint_position == 0
+
+
 def test_jump_guard_limits_target_speed():
     f = CommandFilter(spec(), SafetyConfig())
     f.arm(np.full(12, 0.5), 0.0)

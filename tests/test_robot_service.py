@@ -113,3 +113,6 @@ def test_sigterm_shuts_down_cleanly(robot):
     assert proc.stop(signal.SIGTERM) == 0
     out = proc.output()
     assert "robot: stopped" in out and "Traceback" not in out
+    # Once at start-up (HOLD), once more on the way out, before the summary: base zero, arms holding.
+    safe = "safe stop (base zero, arms holding)"
+    assert out.count(safe) >= 2 and out.rindex(safe) < out.rindex("commands received"), out[-2000:]

@@ -197,3 +197,19 @@ def test_array_messages_cross_the_wire_intact(router):
     finally:
         a.close()
         b.close()
+
+
+def test_a_router_whose_port_is_taken_fails_at_once_and_says_why():
+    import socket
+
+    from tripilot.shared.errors import TransportError
+    from tripilot.shared.transport import open_session
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        ep = f"tcp/127.0.0.1:{s.getsockname()[1]}"
+        t0 = time.monotonic()
+        with pytest.raises(TransportError, match="Address already in use"):
+            open_session(ZenohConfig(mode="peer", connect=(), listen=(ep,)), mode="router", what="router")
+        assert time.monotonic() - t0 < 5.0  # no retry loop for a listener

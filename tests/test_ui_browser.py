@@ -185,12 +185,14 @@ _RECORD_ESTOP_CLICK = """() => {
 def test_estop_click_stops_the_simulated_base_within_the_watchdog_deadline(
     playwright_browser: Any, stack: dict[str, Any]
 ) -> None:
-    """Click E-STOP while the MuJoCo base drives: the robot's commanded base twist is zero within 100 ms.
+    """Click E-STOP while the MuJoCo base drives and the arms move: the base command is zero within 100 ms,
+    then the measured base velocity goes to zero and the arms hold still while commands keep coming.
 
     Measured from the moment the page handles the click (wall clock, read in the page) to the robot's
     first state that is in ESTOP with a zero base command (its header's wall-clock stamp; one host, so
-    one clock). The browser's own input queue before that (large under software WebGL on a loaded
-    2-core host) is not the system's e-stop path and is reported, not asserted.
+    one clock), split at the EStop message's own stamp into the ui's part and the robot's part. The
+    browser's own input queue before that (large under software WebGL on a loaded 2-core host) is not
+    the system's e-stop path and is reported, not asserted.
     """
     node: Node = stack["node"]
     rid = "robot"
@@ -208,16 +210,20 @@ def test_estop_click_stops_the_simulated_base_within_the_watchdog_deadline(
         wait_for(lambda: state.get() is not None, 60.0, "robot state from the MuJoCo robot")
     except AssertionError:
         raise AssertionError(_dump(stack["procs"])) from None
-    # Drive the base like a station would: 100 Hz commands forward, in TELEOP.
+    # Drive like a station would: 100 Hz commands, base forward, both arms' J1 swinging (0.25 rad, 0.5 Hz).
     cmd_pub = node.publisher(keys.COMMAND)
     st0 = state.get()
     assert st0 is not None
     names, q0 = st0.msg.arm_joint_names, np.asarray(st0.msg.arm_q_rad)
+    swing = np.zeros(len(names))
+    swing[[0, 6]] = 0.25
     stop_cmd = threading.Event()
 
     def commands() -> None:
         tw = m.Twist2D(vx_mps=0.3)
+        t0 = time.monotonic()
         while not stop_cmd.wait(0.01):
+            q = q0 + swing * np.sin(2 * np.pi * 0.5 * (time.monotonic() - t0))
             cmd_pub.put(
                 m.WholeBodyCommand(
                     header=cmd_pub.header(),
@@ -225,7 +231,7 @@ def test_estop_click_stops_the_simulated_base_within_the_watchdog_deadline(
                     base_twist_pedal=tw,
                     base_twist_intent=m.Twist2D(),
                     arm_joint_names=names,
-                    arm_q_rad=m.f64(q0),
+                    arm_q_rad=m.f64(q),
                     arm_dq_radps=m.f64(np.zeros(len(names))),
                     gripper_names=st0.msg.gripper_names,
                     gripper_m=m.f64(st0.msg.gripper_m),
@@ -236,7 +242,8 @@ def test_estop_click_stops_the_simulated_base_within_the_watchdog_deadline(
     try:
         req = m.ModeRequest(header=node.header_stamper(m.ModeRequest)(), mode="TELEOP")
         wait_for(lambda: node.request(keys.MODE.key(rid), req, m.ModeReply).mode == "TELEOP", 10.0, "TELEOP")
-        wait_for(lambda: state.get().msg.base_twist_applied.vx_mps > 0.1, 10.0, "base moving")
+        wait_for(lambda: state.get().msg.base_twist.vx_mps > 0.1, 10.0, "base moving")
+        wait_for(lambda: np.abs(state.get().msg.arm_dq_radps[[0, 6]]).max() > 0.1, 10.0, "arms moving")
         with dashboard_page(playwright_browser, stack["http_port"]) as page:
             page.wait_for_timeout(3000)  # let the first scene load settle
             page.evaluate(_RECORD_ESTOP_CLICK)
@@ -252,16 +259,37 @@ def test_estop_click_stops_the_simulated_base_within_the_watchdog_deadline(
             elapsed_ms = stop_ms - click_ms
             sent = estops.get()
             sent_ms = sent.msg.header.t_wall_ns * 1e-6 if sent is not None else float("nan")
-            print(
+            breakdown = (
                 f"e-stop: page input delay {click_ms - t_request * 1e3:.0f} ms; click to EStop sent by the ui "
-                f"{sent_ms - click_ms:.1f} ms; sent to the robot's stopped state {stop_ms - sent_ms:.1f} ms; "
-                f"click to base stop {elapsed_ms:.1f} ms"
+                f"{sent_ms - click_ms:.1f} ms (ui); EStop sent to the robot's stopped state {stop_ms - sent_ms:.1f} ms "
+                f"(robot); click to base stop {elapsed_ms:.1f} ms"
             )
-            assert 0.0 <= elapsed_ms <= 100.0, f"base stopped {elapsed_ms:.0f} ms after the click (deadline 100 ms)"
-            # Commands keep coming, and the latched ESTOP ignores them.
+            print(breakdown)
+            assert 0.0 <= elapsed_ms <= 100.0, (
+                f"base stopped {elapsed_ms:.0f} ms after the click (deadline 100 ms). {breakdown}"
+            )
+            # The base really stops: the measured (odometry) velocity goes to zero, not only the command.
+            try:
+                wait_for(
+                    lambda: (
+                        abs(state.get().msg.base_twist.vx_mps) < 0.01 and abs(state.get().msg.base_twist.vy_mps) < 0.01
+                    ),
+                    2.0,
+                    "measured base velocity ~0",
+                )
+                # The arms hold: joint velocities settle near zero, and the pose stays put although the
+                # commands keep swinging J1 (0.25 rad in 0.5 s if they were followed).
+                wait_for(lambda: np.abs(state.get().msg.arm_dq_radps).max() < 0.05, 2.0, "arm joint velocities ~0")
+            except AssertionError as exc:
+                raise AssertionError(f"{exc}; last state {state.get().msg}; {breakdown}") from None
+            q_a = np.asarray(state.get().msg.arm_q_rad)
             page.wait_for_timeout(500)
-            assert state.get().msg.base_twist_applied.vx_mps == 0.0
-            assert state.get().msg.mode == "ESTOP"
+            last = state.get().msg
+            assert np.abs(np.asarray(last.arm_q_rad) - q_a).max() < 0.01, f"arms moved after the e-stop; {breakdown}"
+            assert np.abs(last.arm_dq_radps).max() < 0.05 and abs(last.base_twist.vx_mps) < 0.01
+            # Commands keep coming, and the latched ESTOP ignores them.
+            assert last.base_twist_applied.vx_mps == 0.0
+            assert last.mode == "ESTOP"
     finally:
         stop_cmd.set()
 
@@ -347,8 +375,9 @@ def dash_page(playwright_browser: Any, dash_env: tuple[Any, Harness, int]) -> It
         yield page, wire
 
 
-def test_page_shows_robot_and_panels(dash_page: tuple[Any, WireLog]) -> None:
+def test_page_shows_robot_and_panels(dash_page: tuple[Any, WireLog], dash_env: tuple[Any, Harness, int]) -> None:
     page, wire = dash_page
+    dash = dash_env[0]
     for text in ("Cameras", "Plots", "Feedback channels", "Mode", "Left follower effort τ_fol [N·m]"):
         page.get_by_text(text, exact=True).first.wait_for(timeout=10_000)
     # The robot reached the page as batched primitives, and keeps moving there.
@@ -359,6 +388,18 @@ def test_page_shows_robot_and_panels(dash_page: tuple[Any, WireLog]) -> None:
     assert len(wire.times("SceneNodeUpdateMessage", "/base/robot/cylinder", "batched_positions", since=t0)) > 5
     assert len(wire.times("SetPositionMessage", "/base", since=t0)) > 5
     assert len(wire.times("SceneNodeUpdateMessage", "/base/lidar", "points", since=t0)) >= 1
+    # The view follows the driving base (on by default): the page's camera is moved, and it keeps its offset
+    # from the base (the harness base drives 0.2 m/s, so it would drift 0.3 m in 1.5 s otherwise).
+    assert dash.follow_box.value is True
+    assert len(wire.times("SetCameraPositionMessage", "", since=t0)) >= 3
+
+    def offset() -> np.ndarray:
+        client = next(iter(dash.server.get_clients().values()))
+        return np.asarray(client.camera.look_at)[:2] - np.asarray(dash.scene.base.position)[:2]
+
+    o1 = offset()
+    page.wait_for_timeout(1500)
+    assert np.linalg.norm(offset() - o1) < 0.08
     # The status tab lists the services and streams.
     page.get_by_text("Status", exact=True).click()
     page.get_by_text("robot state", exact=True).wait_for(timeout=5_000)

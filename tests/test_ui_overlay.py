@@ -322,3 +322,81 @@ def test_field_grid_interpolates_and_is_zero_outside() -> None:
     p2 = rng.uniform(-0.5, 0.5, (2000, 3))
     assert np.abs(g2(p2) - bowl(p2)).max() < 0.05
     assert np.median(np.abs(g2(p2) - bowl(p2))) < 0.005
+
+
+def test_table_top_in_the_mujoco_room_back_projects_to_its_height() -> None:
+    """The real scene, the real path: the MuJoCo robot in room renders its head camera; the frames go through the
+    robot's wire encoding; the overlay's back-projection puts known table-top points back on the 0.75 m top."""
+    pytest.importorskip("mujoco")
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    import time
+
+    from tripilot.services.robot.mujoco_backend import MujocoBackend, MujocoBackendConfig
+    from tripilot.services.robot.service import encode_image
+    from tripilot.shared import description as desc
+
+    W, H = 160, 120
+    cfg = MujocoBackendConfig(
+        scene="room", cameras_enabled=True, camera_names=("head",), camera_width=W, camera_height=H
+    )
+    b = MujocoBackend(cfg)
+    try:
+        b.connect()
+    except Exception as exc:  # no EGL on this host
+        pytest.skip(f"MuJoCo cannot render here: {exc}")
+    try:
+        got: dict[str, object] = {}
+        deadline = time.monotonic() + 20.0
+        while len(got) < 2 and time.monotonic() < deadline:
+            b.step_n(34)
+            time.sleep(0.01)
+            for img in b.poll_images():
+                got[img.stream] = img
+        assert len(got) == 2, f"no head colour+depth pair from the renderer, got {sorted(got)}"
+    finally:
+        b.close()
+    stamp = m.Header(schema=1, source="robot@h:1", seq=1, t_mono_ns=0, t_wall_ns=0)
+    color = encode_image(stamp, got["color"], 90)
+    depth = encode_image(stamp, got["depth"], 90)
+    intr = ov.Intrinsics.of(depth)
+    T = np.asarray(depth.T_base_camera)
+    np.testing.assert_allclose(T, desc.T_base_camera("head"), atol=1e-6)  # base at the room's start pose
+    r = desc.ROOM
+    top = r["table_top_z_m"]
+    # Known points of the table top, away from its edges and from the cube, can and block on it.
+    xs = np.linspace(r["table_x_min_m"] + 0.05, r["table_x_max_m"] - 0.05, 12)
+    ys = np.linspace(-r["table_y_half_m"] + 0.05, r["table_y_half_m"] - 0.05, 16)
+    P = np.array([(x, y, top) for x in xs for y in ys])
+    T_cam_base = ov.invert_transform(T)
+    u, v, z = ov.project(ov.transform_points(T_cam_base, P), intr)
+    ui, vi = np.round(u).astype(int), np.round(v).astype(int)
+    inside = (z > 0) & (ui >= 0) & (vi >= 0) & (ui < W) & (vi < H)
+    # Leave out what the objects hide: the pixel box of each (cube, can, block: at most 5 cm across and 10 cm
+    # tall), two pixels wider, covers the object and the table behind it.
+    corners = np.array([(dx, dy, dz) for dx in (-0.05, 0.05) for dy in (-0.05, 0.05) for dz in (0.0, 0.10)])
+    for name in ("cube", "can", "block"):
+        c = np.array([r[f"{name}_x_m"], r[f"{name}_y_m"], top]) + corners
+        cu, cv, _ = ov.project(ov.transform_points(T_cam_base, c), intr)
+        hidden = (u >= cu.min() - 2) & (u <= cu.max() + 2) & (v >= cv.min() - 2) & (v <= cv.max() + 2)
+        inside &= ~hidden
+    assert inside.sum() >= 40, "the head camera should see most of the table"
+    depth_m = ov.decode_depth_mm(depth).astype(np.float64) * 1e-3
+    pts_cam, valid = ov.backproject(depth_m, intr, stride=1)
+    assert valid[vi[inside], ui[inside]].all()  # the top has depth everywhere it is seen
+    back = ov.transform_points(T, pts_cam[vi[inside], ui[inside]])
+    # On the top: at its height within the millimetre depth quantisation and the sub-pixel rounding ...
+    assert np.abs(back[:, 2] - top).max() < 0.01
+    # ... and where the point was, within what rounding to a pixel moves it at that range (under 1.5 cm).
+    assert np.linalg.norm(back[:, :2] - P[inside, :2], axis=1).max() < 0.015
+    # The overlay itself (the dashboard's path, colour and depth from the same camera) sees the same surface.
+    res = ov.reach_overlay(
+        ov.decode_color(color),
+        ov.Intrinsics.of(color),
+        np.asarray(color.T_base_camera),
+        depth_m,
+        intr,
+        T,
+        [ov.ArmField("any", np.eye(4), lambda p: np.ones(p.shape[0]), 10.0)],
+        stride=1,
+    )
+    assert np.allclose(res.points_base[vi[inside], ui[inside]], back)

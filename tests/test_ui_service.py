@@ -102,6 +102,8 @@ class Harness:
         self.pose = [0.0, 0.0, 0.0]
         self.twist = m.Twist2D()
         self.published = {"state": 0, "lidar": 0, "camera": 0}
+        #: The last published robot states by sequence number (tests check plots against the exact state).
+        self.sent_states: dict[int, m.RobotState] = {}
         self._threads: list[threading.Thread] = []
 
     # -- queryables and subscribers (the way the robot and station answer) --------------
@@ -345,7 +347,10 @@ class Harness:
         self.pose[0] += (c * tw.vx_mps - s * tw.vy_mps) * dt
         self.pose[1] += (s * tw.vx_mps + c * tw.vy_mps) * dt
         self.pose[2] += tw.wz_radps * dt
-        self.pub_state.put(self.state_msg(t))
+        msg = self.state_msg(t)
+        self.pub_state.put(msg)
+        self.sent_states[msg.header.seq] = msg
+        self.sent_states.pop(msg.header.seq - 2000, None)
         self.published["state"] += 1
 
     def _lidar_body(self, _t: float) -> None:
@@ -526,18 +531,22 @@ def test_stale_stream_is_highlighted(ui: UiUnderTest) -> None:
 
 
 def test_plots_sample_the_streams(ui: UiUnderTest) -> None:
-    dash = ui.dash
+    dash, h = ui.dash, ui.harness
     wait_for(lambda: all(len(b) > 3 for b in dash.plots.buffers), 5.0, "plot samples")
-    rec = dash.feeds.robot_state.get()
-    assert rec is not None
-    got = dash.plots.buffers[0].last()
-    assert got is not None
+    # Read the newest sample and the message it came from in one scene tick's gap (the loop holds this lock).
+    with dash._busy_lock:
+        got = dash.plots.buffers[0].last()
+        src = dash.plots.sampled(0)
+    assert got is not None and src is not None
     t_s, last = got
     assert last.shape == (6,)
-    # Left follower efforts are what the robot reported: the harness's efforts change at most 1 N·m/s, so the
-    # sample and the newest state differ by at most that times the time between them.
-    dt = abs(t_s - rec.t_recv_ns * 1e-9)
-    assert np.allclose(last, rec.msg.arm_tau_nm[:6], atol=0.02 + 1.1 * dt)
+    # The sample is exactly the left follower efforts of a state the robot sent, stamped with that state's
+    # arrival at the ui (so no tolerance depends on how loaded the host is).
+    sent = h.sent_states.get(src.msg.header.seq)
+    assert sent is not None and sent.header.source == src.msg.header.source
+    assert np.array_equal(last, np.asarray(sent.arm_tau_nm[:6]))
+    assert t_s == pytest.approx(src.t_recv_ns * 1e-9, abs=1e-6)
+    assert src.t_recv_ns >= sent.header.t_mono_ns  # one host: it arrived after it was sent
     man = dash.plots.latest(6)
     assert man is not None and man[0] == pytest.approx(0.3) and man[2] == pytest.approx(dash.colours.m_min)
     handle = dash.plots.handles[0]
@@ -546,12 +555,149 @@ def test_plots_sample_the_streams(ui: UiUnderTest) -> None:
 
 
 def test_camera_panels_show_frames_with_overlay(ui: UiUnderTest) -> None:
+    from tripilot.services.ui import overlay as ov
+
     dash = ui.dash
     wait_for(lambda: dash.cameras.overlays_done >= 3, 10.0, "camera overlays")
     view = dash.cameras.views["head"]
-    img = view.image.image
-    assert img.shape == (120, 160, 3)
-    assert "head" in view.caption.content
+    shown = wait_for(
+        lambda: view.shown if view.shown is not None and view.shown.depth is not None else None,
+        5.0,
+        "a head frame blended with its depth",
+    )
+    assert shown.image.shape == (120, 160, 3)
+    # The harness publishes a capture's colour and depth together: each colour frame gets its own depth.
+    assert shown.pairing == "matched" and shown.depth.header.seq == shown.frame.header.seq
+    # The overlay really blends: the wall 0.7 m in front of the head camera is in both arms' reach, so most
+    # pixels differ from the decoded colour frame, and exactly as the overlay maths says they should.
+    raw = ov.decode_color(shown.frame)
+    changed = np.abs(shown.image.astype(np.int16) - raw.astype(np.int16)).max(axis=-1) > 10
+    assert changed.mean() > 0.3
+    depth_m = ov.decode_depth_mm(shown.depth).astype(np.float32) * np.float32(1e-3)
+    want = ov.reach_overlay(
+        raw,
+        ov.Intrinsics.of(shown.frame),
+        np.asarray(shown.frame.T_base_camera),
+        depth_m,
+        ov.Intrinsics.of(shown.depth),
+        np.asarray(shown.depth.T_base_camera),
+        dash.arms,
+        alpha=dash.cameras.alpha,
+        stride=dash.cfg.cameras.overlay_stride,
+        colours=dash.colours,
+    )
+    assert np.array_equal(shown.image, want.image)
+    # The caption carries the m̂ readout of that overlay.
+    m_max = float(want.m_hat[want.arm >= 0].max())
+    assert f"m̂ max {m_max:.2f}" in shown.caption and "head" in shown.caption
+    wait_for(lambda: "m̂ max" in view.caption.content, 3.0, "caption with the m̂ readout")
+
+
+def _colour_frame(seq: int, t_ns: int, w: int = 160, h: int = 120) -> m.CameraFrame:
+    from tripilot.services.ui.overlay import encode_color
+
+    rgb = np.full((h, w, 3), 90, np.uint8)
+    return _frame("color", "jpeg", encode_color(rgb), seq, t_ns, w, h)
+
+
+def _depth_frame(seq: int, t_ns: int, mm: int, w: int = 160, h: int = 120) -> m.CameraFrame:
+    from tripilot.services.ui.overlay import encode_depth_mm
+
+    return _frame("depth", "zlib-u16-mm", encode_depth_mm(np.full((h, w), mm, np.uint16)), seq, t_ns, w, h)
+
+
+def _frame(stream: str, enc: str, data: bytes, seq: int, t_ns: int, w: int, h: int) -> m.CameraFrame:
+    from tripilot.shared import description as desc
+
+    f = 0.5 * h / math.tan(math.radians(42.0) / 2)
+    return m.CameraFrame(
+        header=m.Header(schema=1, source="robot@host:1", seq=seq, t_mono_ns=t_ns, t_wall_ns=t_ns),
+        camera="head",
+        stream=stream,  # type: ignore[arg-type]
+        encoding=enc,  # type: ignore[arg-type]
+        width=w,
+        height=h,
+        fx_px=f,
+        fy_px=f,
+        cx_px=(w - 1) / 2,
+        cy_px=(h - 1) / 2,
+        T_base_camera=m.f64(desc.T_base_camera("head")),
+        data=data,
+    )
+
+
+class _OneLatest:
+    """Stands in for a Latest subscriber: the newest received message, set by the test."""
+
+    def __init__(self) -> None:
+        self.rec: Any = None
+
+    def get(self) -> Any:
+        return self.rec
+
+
+def test_each_colour_frame_waits_for_its_own_depth_then_falls_back() -> None:
+    """Colour k is shown with depth k; if depth k is late the frame waits a tick, then takes an earlier one."""
+    import types
+
+    import viser
+
+    from tripilot.services.ui.config import CameraPanelConfig
+    from tripilot.services.ui.feeds import DepthBuffer
+    from tripilot.services.ui.overlay import ArmField
+    from tripilot.services.ui.panels import CameraPanels
+    from tripilot.shared import description as desc
+    from tripilot.shared.loop import Samples
+    from tripilot.shared.transport import Received
+
+    def everywhere(p: np.ndarray) -> np.ndarray:
+        return np.full(p.shape[0], 0.6)
+
+    arms = [ArmField(s, np.asarray(desc.T_base_armbase(s)), everywhere, 1.5) for s in desc.SIDES]
+    cfg = CameraPanelConfig(names=("head",), pair_window_ms=50.0, pair_wait_ms=60.0)
+    color = _OneLatest()
+    depth = DepthBuffer(8)
+    feeds = types.SimpleNamespace(cameras={("head", "color"): color}, depth={"head": depth})
+    server = viser.ViserServer(host="127.0.0.1", port=free_port(), verbose=False)
+    try:
+        from tripilot.services.ui.overlay import ReachColours
+
+        panels = CameraPanels(server.gui, cfg, feeds, arms, ReachColours(), Samples())  # type: ignore[arg-type]
+        view = panels.views["head"]
+        ms = 1_000_000
+        t0 = 10_000 * ms
+        # Capture 4 came complete; capture 5's colour is here, its (larger, later) depth not yet.
+        depth.add(Received(_depth_frame(4, t0, 700), t0))
+        color.rec = Received(_colour_frame(5, t0 + 33 * ms), t0 + 34 * ms)
+        panels.tick(t0 + 40 * ms)
+        assert view.shown is None and panels.pairings["waited"] == 1  # not shown, not consumed
+        depth.add(Received(_depth_frame(5, t0 + 33 * ms, 650), t0 + 38 * ms))
+        panels.tick(t0 + 140 * ms)
+        shown = view.shown
+        assert shown is not None and shown.pairing == "matched" and shown.depth is not None
+        assert shown.depth.header.seq == 5 and "m̂ max 0.60" in shown.caption
+        panels.tick(t0 + 240 * ms)
+        assert panels.frames_shown == 1  # a frame is shown once
+        # Capture 6's depth never comes: one tick of waiting, then the nearest earlier depth (33 ms older).
+        color.rec = Received(_colour_frame(6, t0 + 66 * ms), t0 + 250 * ms)
+        panels.tick(t0 + 300 * ms)
+        assert view.shown is shown
+        panels.tick(t0 + 400 * ms)
+        assert view.shown is not None and view.shown.pairing == "nearest earlier"
+        assert view.shown.depth is not None and view.shown.depth.header.seq == 5
+        assert "33 ms older" in view.shown.caption
+        # Capture 9's depth never comes either, and every earlier one is more than 50 ms older: shown bare.
+        color.rec = Received(_colour_frame(9, t0 + 166 * ms), t0 + 450 * ms)
+        panels.tick(t0 + 500 * ms)
+        panels.tick(t0 + 600 * ms)
+        assert view.shown.pairing == "too old" and view.shown.depth is None
+        assert "depth too old for this frame" in view.shown.caption
+        assert np.array_equal(view.shown.image, np.asarray(view.image.image))
+        assert panels.pairings["matched"] == 1 and panels.pairings["nearest earlier"] == 1
+        # A depth frame of the same sequence from another capture (stamps far apart) is no match.
+        assert depth.matching(_colour_frame(5, t0 + 500 * ms), 50 * ms) is None
+    finally:
+        server.stop()
 
 
 def test_channel_toggle_reaches_the_station_and_shows(ui: UiUnderTest) -> None:
@@ -572,7 +718,9 @@ def test_estop_sends_both_and_shows_reset(ui: UiUnderTest) -> None:
     dash, h = ui.dash, ui.harness
     n0 = len(h.log.estops)
     dash._on_estop(Ev(client_id=3))
-    assert len(h.log.estops) > n0 and "client 3" in h.log.estops[-1].reason
+    # The EStop is fire-and-forget (event QoS, its own subscriber at the robot): wait for it to land.
+    wait_for(lambda: len(h.log.estops) > n0, 3.0, "EStop at the robot")
+    assert "client 3" in h.log.estops[-1].reason
     assert h.log.mode_requests[-1] == "ESTOP"
     assert dash.commander.last_mode_reply is not None and dash.commander.last_mode_reply.mode == "ESTOP"
     wait_for(lambda: dash.reset_button.visible, 3.0, "reset button shown in ESTOP")
@@ -638,6 +786,380 @@ def test_virtual_operator_publishes_ik_targets_and_pedal(ui: UiUnderTest) -> Non
     n = len(h.log.operator)
     time.sleep(0.3)
     assert len(h.log.operator) <= n + 1  # stopped publishing
+
+
+def test_command_resistance_and_guidance_arrows(ui: UiUnderTest) -> None:
+    """The arrows are the harness's command, pedal cue and guidance cue, and follow the channel toggles."""
+    dash = ui.dash
+    sc, k = dash.scene, dash.cfg.scene.arrow_scale_s
+    shown = ("twist", "pedal", "yaw", "resistance", "guide_right")
+    wait_for(lambda: all(sc.arrows[n].visible for n in shown), 5.0, "arrows drawn")
+    with dash._busy_lock:  # one scene tick's state
+        pts = {n: np.asarray(h.points, dtype=np.float64)[0] for n, h in sc.arrows.items()}
+        vis = {n: bool(h.visible) for n, h in sc.arrows.items()}
+        hand_right = dash._hands["right"].pos_m.copy()
+    # Commanded twist (0.2 m/s, 0, 0.2 rad/s): forward from 0.35 m above the base centre, k metres per m/s.
+    assert pts["twist"][0] == pytest.approx([0.0, 0.0, 0.35], abs=1e-6)
+    assert pts["twist"][1] - pts["twist"][0] == pytest.approx([0.2 * k, 0.0, 0.0], abs=1e-6)
+    assert pts["pedal"][1] - pts["pedal"][0] == pytest.approx([0.2 * k, 0.0, 0.0], abs=1e-6)
+    assert pts["yaw"][1] - pts["yaw"][0] == pytest.approx([0.0, 0.45 * 0.2 * k, 0.0], abs=1e-6)
+    assert not vis["intent"] and not vis["guide_left"]  # zero intent, zero guidance for the left arm
+    # Pedal resistance: the cue's -(1.5 +- 0.5) N·m on x, drawn backwards at 0.2 m per N·m.
+    res = pts["resistance"][1] - pts["resistance"][0]
+    scale = dash.cfg.scene.torque_arrow_scale_m_per_nm
+    assert -2.0 * scale - 1e-6 <= res[0] <= -1.0 * scale + 1e-6 and res[1:] == pytest.approx([0.0, 0.0], abs=1e-6)
+    # Guidance for the right arm: a unit vector (+x, base frame) from the right hand, guidance_arrow_m long.
+    assert pts["guide_right"][0] == pytest.approx(hand_right, abs=0.02)  # the hand moves slowly meanwhile
+    g = pts["guide_right"][1] - pts["guide_right"][0]
+    assert g == pytest.approx([dash.cfg.scene.guidance_arrow_m, 0.0, 0.0], abs=1e-6)
+    # Switching a channel off on the station removes its arrow; back on, it returns.
+    try:
+        assert dash.commander.set_channels(None, pedal=False, guidance=False).ok
+        wait_for(lambda: not sc.arrows["resistance"].visible, 3.0, "resistance arrow gone with pedal off")
+        wait_for(lambda: not sc.arrows["guide_right"].visible, 3.0, "guidance arrow gone with guidance off")
+    finally:
+        dash.commander.set_channels(None, pedal=True, guidance=True)
+    wait_for(lambda: sc.arrows["resistance"].visible and sc.arrows["guide_right"].visible, 3.0, "arrows back")
+    # The View toggle hides every arrow.
+    dash.show_arrows.value = False
+    try:
+        wait_for(lambda: not any(h.visible for h in sc.arrows.values()), 3.0, "arrows hidden")
+    finally:
+        dash.show_arrows.value = True
+
+
+def test_odometry_trail_is_the_reported_base_path(ui: UiUnderTest) -> None:
+    dash, h = ui.dash, ui.harness
+    sc = dash.scene
+    step = dash.cfg.scene.trail_step_m
+    wait_for(lambda: sc.trail.visible and len(sc._trail_pts) >= 10, 10.0, "a trail of 10 points")
+    with dash._busy_lock:
+        segs = np.asarray(sc.trail.points, dtype=np.float64)
+        base = np.asarray(sc.base.position, dtype=np.float64)
+    assert segs.ndim == 3 and segs.shape[1:] == (2, 3)
+    assert np.allclose(segs[1:, 0], segs[:-1, 1])  # one polyline: each segment starts where the last ended
+    pts = np.concatenate([segs[:, 0], segs[-1:, 1]])
+    assert np.linalg.norm(np.diff(pts[:, :2], axis=0), axis=1).min() >= step - 1e-6
+    # Every recent trail point is a base pose the robot reported (float32 on the wire to the browser).
+    sent = np.array([(s.base_pose.x_m, s.base_pose.y_m) for s in list(h.sent_states.values())])
+    for p in pts[-10:]:
+        assert np.min(np.linalg.norm(sent - p[:2], axis=1)) < 1e-5
+    assert np.linalg.norm(pts[-1, :2] - base[:2]) < step + 0.01  # the newest point is at the base
+    # The harness base turns (0.2 m/s, 0.2 rad/s): the trail bends, it is not a straight line.
+    d = np.diff(pts[-10:, :2], axis=0)
+    heading = np.unwrap(np.arctan2(d[:, 1], d[:, 0]))
+    assert heading[-1] - heading[0] > 0.01
+    dash.show_trail.value = False
+    try:
+        assert not sc.trail.visible
+    finally:
+        dash.show_trail.value = True
+    assert sc.trail.visible
+
+
+def test_reachability_3d_view_toggle(ui: UiUnderTest) -> None:
+    from tripilot.services.ui.overlay import colour_m_hat
+
+    dash = ui.dash
+    assert dash.arms, "the shipped manipulability field did not load"
+    clouds = dash.scene.field_clouds
+    assert all(not c[3].visible for c in clouds.values())  # off by default
+    step = dash.cfg.scene.field_step_m
+    try:
+        dash.field_view.value = "volume"
+        for arm in dash.arms:
+            frame, pts, vals, cloud = clouds[arm.name]
+            assert cloud.visible and len(pts) > 500
+            assert np.asarray(cloud.points).shape == (len(pts), 3)
+            assert np.array_equal(np.asarray(cloud.colors), colour_m_hat(vals, dash.colours))
+            assert np.allclose(frame.position, arm.T_base_armbase[:3, 3])  # drawn at the arm's base
+            assert vals.min() >= dash.cfg.scene.field_min
+        dash.field_view.value = "slice"
+        with dash._busy_lock:
+            hands = dict(dash._hands)
+        for arm in dash.arms:
+            _, pts, vals, cloud = clouds[arm.name]
+            z_hand = float(hands[arm.name].pos_m[2] - arm.T_base_armbase[2, 3])
+            sl = np.asarray(cloud.points, dtype=np.float64)
+            assert cloud.visible and 0 < len(sl) < len(pts)
+            assert np.abs(sl[:, 2] - z_hand).max() <= step / 2 + 1e-6  # the layer at hand height
+        dash.field_view.value = "off"
+        assert all(not c[3].visible for c in clouds.values())
+    finally:
+        dash.field_view.value = "off"
+
+
+def test_hands_show_their_m_hat(ui: UiUnderTest) -> None:
+    from tripilot.services.ui.overlay import colour_m_hat
+    from tripilot.shared import description as desc
+
+    dash = ui.dash
+    sc = dash.scene
+    wait_for(lambda: all(sc.hands[s].visible and "m̂" in sc.hand_labels[s].text for s in desc.SIDES), 5.0, "labels")
+    with dash._busy_lock:
+        hands = dict(dash._hands)
+        labels = {s: sc.hand_labels[s].text for s in desc.SIDES}
+        colours = {s: tuple(int(c) for c in sc.hands[s].color) for s in desc.SIDES}
+        positions = {s: np.asarray(sc.hands[s].position, dtype=np.float64) for s in desc.SIDES}
+    assert dash.field is not None
+    for side in desc.SIDES:
+        hand = hands[side]
+        # m̂ of the field at the follower's TCP, in that arm's base frame.
+        local = hand.pos_m - np.asarray(desc.T_base_armbase(side))[:3, 3]
+        m_hat = float(dash.field.value(local.reshape(1, 3))[0])
+        assert hand.m_hat == pytest.approx(m_hat, abs=1e-9)
+        assert labels[side] == f"{side} m̂ {m_hat:.2f}"
+        assert colours[side] == tuple(int(c) for c in colour_m_hat(np.array([m_hat]), dash.colours)[0])
+        assert positions[side] == pytest.approx(hand.pos_m, abs=1e-6)
+
+
+class _Browser:
+    """The part of viser's ClientHandle the dashboard's refusals use: notifications."""
+
+    def __init__(self) -> None:
+        self.notes: list[tuple[str, str]] = []
+
+    def add_notification(self, title: str, body: str, **_kw: Any) -> None:
+        self.notes.append((title, body))
+
+
+def test_a_denying_authorize_blocks_every_control_that_moves_the_robot(ui: UiUnderTest) -> None:
+    from tripilot.services.ui import controls
+    from tripilot.services.ui.controls import RecordingAction
+
+    dash, h = ui.dash, ui.harness
+    asked: list[tuple[int | None, str]] = []
+
+    def deny_browsers(client_id: int | None, action: str) -> bool:
+        asked.append((client_id, action))
+        return client_id is None  # the service itself may act; no browser may
+
+    browser = _Browser()
+    ev = lambda target=None: Ev(client_id=9, target=target, client=browser)  # noqa: E731
+    assert dash._seed_operator()  # hand targets exist (the service's own seeding)
+    before = {side: dash.operator.target(side) for side in ("left", "right")}
+    n_op, n_mode, n_chan = len(h.log.operator), len(h.log.mode_requests), len(h.log.channel_requests)
+    previous = controls.set_authorizer(deny_browsers)
+    try:
+        # Drive from the browser: the box goes back off, nothing is published.
+        dash.drive_box._impl.value = True
+        dash._on_drive(ev(dash.drive_box))
+        assert not dash.operator.enabled and dash.drive_box.value is False
+        # A hand gizmo: the target does not move, the gizmo snaps back.
+        giz = dash.gizmos["left"]
+        giz.position = before["left"].pos_m + np.array([0.05, 0.0, 0.0])
+        dash._gizmo_callback("left")(ev())
+        assert dash.operator.target("left") is before["left"]
+        assert np.allclose(giz.position, before["left"].pos_m)
+        # The base sliders: the twist stays zero, the slider goes back.
+        dash.vx._impl.value = 0.5
+        dash._on_twist_slider(ev(dash.vx))
+        assert dash.operator.twist.vx_mps == 0.0 and dash.vx.value == 0.0
+        # A gripper slider.
+        g0 = dash.operator.gripper(0)
+        dash.grip[0]._impl.value = 0.06
+        dash._gripper_callback(0)(ev(dash.grip[0]))
+        assert dash.operator.gripper(0) == g0 and dash.grip[0].value == pytest.approx(g0)
+        # "Hands to the robot's pose" leaves the targets alone.
+        dash._on_reseed(ev())
+        assert dash.operator.target("right") is before["right"]
+        # Recording actions do not run.
+        ran: list[int | None] = []
+        action = RecordingAction("Start", lambda cid: ran.append(cid) or "recording")
+        dash._recording_callback(action)(ev())
+        assert not ran
+        # Mode and channel requests never reach the robot or the station.
+        dash._on_mode(ev(types_ns(value="Hold")))
+        dash._channel_callback("pedal")(ev(types_ns(value=False)))
+        assert len(h.log.mode_requests) == n_mode and len(h.log.channel_requests) == n_chan
+        # Each refusal told the browser, and each went through authorize().
+        assert len(browser.notes) == 8 and all(t == "Not done" for t, _ in browser.notes)
+        assert all("not allowed" in b for _, b in browser.notes)
+        assert {a for cid, a in asked if cid == 9} >= {
+            "drive from the browser",
+            "move the left hand target",
+            "drive the base",
+            "move gripper left_gripper",
+            "put the hands to the robot's pose",
+            "recording: Start",
+            "mode HOLD",
+        }
+        time.sleep(0.2)
+        assert len(h.log.operator) == n_op  # the virtual operator never published
+        # E-stop is never refused.
+        n_estop = len(h.log.estops)
+        dash._on_estop(ev())
+        wait_for(lambda: len(h.log.estops) > n_estop, 3.0, "EStop despite the policy")
+    finally:
+        controls.set_authorizer(previous)
+        dash.commander.set_mode(None, "RESET")
+        dash.commander.set_mode(None, "TELEOP")
+    assert controls.authorize(9, "drive from the browser")  # the default allows again
+
+
+def types_ns(**kw: Any) -> Any:
+    import types
+
+    return types.SimpleNamespace(**kw)
+
+
+def test_status_shows_command_latency_measured_or_estimated() -> None:
+    """Same host: the robot's publish-to-apply figures. Across hosts: half the ping round trip, labelled."""
+    from tripilot.services.ui.panels import StatusSnapshot, status_html
+
+    def stats(lat: dict[str, tuple[float, float, float, int]]) -> m.ServiceStats:
+        return m.ServiceStats(
+            header=m.Header(schema=1, source="robot@a:1", seq=1, t_mono_ns=0, t_wall_ns=0),
+            service="robot",
+            uptime_s=1.0,
+            loops=(),
+            bad_messages={},
+            counters={},
+            latencies_ms=lat,
+        )
+
+    def snap(lat: dict[str, tuple[float, float, float, int]], ping: dict[str, Any]) -> str:
+        return status_html(
+            StatusSnapshot(
+                robot=None,
+                robot_stale=True,
+                streams=(),
+                presence=(),
+                stats={"robot": (0.0, stats(lat))},
+                cue_status=None,
+                cue_status_stale=True,
+                ui_bad_messages={},
+                expected=("robot", "station"),
+                now_s=0.0,
+                ping_one_way_ms=ping,
+            )
+        )
+
+    same = snap({"command_apply_ms": (1.25, 3.5, 4.0, 900)}, {"robot": (0.11, 0.2, 40), "station": None})
+    assert "command latency" in same and "p50 1.25 / p99 3.50 ms" in same and "measured" in same
+    assert "robot ≈ 0.11 ms (p99 0.20)" in same and "station no echo yet" in same
+    cross = snap({"command_handling_ms": (0.1, 0.2, 0.3, 50)}, {"robot": (2.4, 3.1, 40), "station": (1.6, 2.0, 40)})
+    assert "not measured" in cross and "one-way estimate, half the ui's ping round trip" in cross
+    assert "robot ≈ 2.40 ms (p99 3.10)" in cross and "station ≈ 1.60 ms (p99 2.00)" in cross
+
+
+def test_pinger_measures_round_trips_to_robot_and_station(ui: UiUnderTest) -> None:
+    dash = ui.dash
+    p = dash.pinger
+    assert set(p.services) == {"robot", "station"}
+    wait_for(lambda: p.one_way_ms("robot") and p.one_way_ms("station"), 5.0, "ping echoes")
+    for service in p.services:
+        one_way = p.one_way_ms(service)
+        assert one_way is not None
+        p50_rtt = p.rtt_ms[service].percentiles(50)[0]
+        assert one_way[0] == pytest.approx(p50_rtt / 2) and 0.0 < one_way[0] < 1000.0
+    # Another pinger's echo (a benchmark's, sent at t = 1 ns) is not ours: it would read as a 3-hour round trip.
+    foreign = types_ns(payload=types_ns(to_bytes=lambda: (0).to_bytes(8, "little") + p._REQUEST.pack(1, 1, 2)))
+    p._echo_handler("robot")(foreign)
+    assert p.rtt_ms["robot"].percentiles(100)[0] < 1e4
+    wait_for(lambda: "robot ≈" in dash.status_html.content, 5.0, "estimate in the status panel")
+    assert "command latency" in dash.status_html.content
+
+
+class _Camera:
+    def __init__(self, position: tuple[float, float, float], look_at: tuple[float, float, float]) -> None:
+        self._p = np.asarray(position, dtype=np.float64)
+        self.look_at = np.asarray(look_at, dtype=np.float64)
+
+    @property
+    def position(self) -> np.ndarray:
+        return self._p
+
+    @position.setter
+    def position(self, value: np.ndarray) -> None:  # viser moves look_at with position
+        value = np.asarray(value, dtype=np.float64)
+        self.look_at = self.look_at + (value - self._p)
+        self._p = value
+
+
+def test_camera_follows_the_base(ui: UiUnderTest) -> None:
+    from tripilot.services.ui.dashboard import CameraFollow
+
+    assert ui.dash.follow_box.value is True  # on by default
+    follow = CameraFollow(min_step_m=0.005)
+    a = types_ns(camera=_Camera((-2.2, -1.6, 1.8), (0.3, 0.0, 0.6)))
+    clients: dict[int, Any] = {1: a}
+    assert follow.update((0.0, 0.0), clients) == 0  # first sight: its offset is taken, nothing moves
+    assert follow.update((0.002, 0.0), clients) == 0  # below the step
+    assert follow.update((1.0, 0.5), clients) == 1
+    # The target keeps its offset from the base; the camera moved with it (same view direction and distance).
+    assert a.camera.look_at == pytest.approx([1.3, 0.5, 0.6]) and a.camera.position == pytest.approx([-1.2, -1.1, 1.8])
+    # The browser orbits (position moves, target stays) and its report crosses our next move: the target is
+    # still put at base + offset, from whatever the browser last reported, and the orbit is kept.
+    a.camera = _Camera((1.3, -2.5, 2.0), (1.3, 0.5, 0.6))
+    stale = _Camera((1.3, -2.5, 2.0), (1.3, 0.5, 0.6))
+    follow.update((2.0, 0.5), clients)
+    a.camera = stale  # the report sent before our move arrived after it
+    follow.update((2.1, 0.5), clients)
+    assert a.camera.look_at == pytest.approx([2.4, 0.5, 0.6]) and a.camera.position == pytest.approx([2.4, -2.5, 2.0])
+    # A second browser that joins later keeps its own view as its offset: nothing jumps.
+    b = types_ns(camera=_Camera((0.0, -3.0, 2.0), (1.0, 0.5, 0.5)))
+    clients[2] = b
+    follow.update((2.1, 0.5), clients)
+    assert b.camera.look_at == pytest.approx([1.0, 0.5, 0.5])
+    follow.update((2.6, 0.5), clients)
+    assert b.camera.look_at == pytest.approx([1.5, 0.5, 0.5]) and a.camera.look_at == pytest.approx([2.9, 0.5, 0.6])
+    # Following off and on again: the offsets are the views as they are then (a pan made meanwhile is kept).
+    a.camera.position = a.camera.position + np.array([0.0, 1.0, 0.0])  # the user pans 1 m
+    follow.reset()
+    follow.update((2.6, 0.5), clients)
+    follow.update((3.6, 0.5), clients)
+    assert a.camera.look_at == pytest.approx([3.9, 1.5, 0.6])
+    del clients[1]
+    follow.update((3.6, 0.5), clients)
+    assert set(follow.offsets()) == {2}
+
+
+def test_virtual_operator_targets_stay_where_the_robot_does_not_clamp() -> None:
+    """From the folded rest pose (J2 and J3 on their limits) and with targets out of reach, what the virtual
+    operator sends is inside the robot's clamp range, and "out of reach" says by how much."""
+    from tripilot.services.robot.mujoco_backend import robot_spec
+    from tripilot.services.robot.safety import CommandFilter, SafetyConfig
+    from tripilot.services.ui.controls import VirtualOperator
+    from tripilot.shared import description as desc
+
+    vo = VirtualOperator(ik_iters=60, joint_margin_rad=0.03)
+    hdr = m.Header(schema=1, source="ui@h:1", seq=1, t_mono_ns=0, t_wall_ns=0)
+    robot = CommandFilter(robot_spec(), SafetyConfig())
+    # A simulated follower at rest reads a few mrad past its J2/J3 limits.
+    rest = np.tile([0.0, -0.0005, 0.0003, 0.0, 0.0, 0.0], 2)
+    seeded = vo.seed_from_joints(rest, np.array([0.03, 0.09]))
+    assert seeded["left"].at_limit == ("left_joint2", "left_joint3") and seeded["left"].reachable
+    assert vo.gripper(1) == pytest.approx(desc.PIPER.gripper_max_m)
+    sent = [np.asarray(vo.input(hdr).arm_q_target_rad)]
+    p0 = {s: vo.target(s).pos_m.copy() for s in desc.SIDES}  # type: ignore[union-attr]
+    R0 = {s: vo.target(s).R.copy() for s in desc.SIDES}  # type: ignore[union-attr]
+    for k in range(40):  # a user dragging both hands about, well beyond what the folded arm can do
+        t = k / 10
+        off_l = np.array([0.3 * math.sin(t), 0.0, 0.2 * math.sin(1.7 * t)])
+        off_r = np.array([0.0, 0.25 * math.sin(1.3 * t), -0.3 * math.sin(t)])
+        vo.set_ee_target("left", p0["left"] + off_l, R0["left"])
+        vo.set_ee_target("right", p0["right"] + off_r, R0["right"])
+        sent.append(np.asarray(vo.input(hdr).arm_q_target_rad))
+    q = np.array(sent)
+    lo, hi = np.tile(desc.PIPER.q_min_rad, 2), np.tile(desc.PIPER.q_max_rad, 2)
+    assert np.all(q >= lo + 0.03 - 1e-12) and np.all(q <= hi - 0.03 + 1e-12)
+    for i, qi in enumerate(q):
+        robot.arm(qi, 0.01 * i)
+    assert robot.tally.joint_position == 0  # the robot never had to clamp a joint position
+    # "Out of reach" is honest: it names the miss that forward kinematics of the sent joints really has.
+    far = vo.set_ee_target("left", p0["left"] + np.array([1.0, 0.0, 0.0]), R0["left"])
+    pos, _ = vo.ee_of("left", far.q_rad)
+    assert not far.reachable and far.pos_err_m == pytest.approx(float(np.linalg.norm(pos - far.pos_m)), abs=1e-9)
+    assert far.pos_err_m > 0.3 and f"out of reach** by {far.pos_err_m * 1e3:.0f} mm" in far.describe()
+    # A target a few centimetres from the ready pose is reached, within the tolerance.
+    vo.seed_from_joints(np.tile(desc.PIPER.q_ready_rad, 2))
+    ready = vo.target("left")
+    assert ready is not None
+    near = vo.set_ee_target("left", ready.pos_m + np.array([0.04, 0.02, -0.03]), ready.R)
+    assert near.reachable and near.pos_err_m < vo.reach_tol_m and near.describe() == "ok"
+    pos, _ = vo.ee_of("left", near.q_rad)
+    assert np.linalg.norm(pos - near.pos_m) < vo.reach_tol_m
 
 
 def test_bad_payload_is_counted_and_shown(ui: UiUnderTest) -> None:

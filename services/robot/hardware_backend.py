@@ -25,7 +25,10 @@ two :class:`~tripilot.shared.hardware.piper.PiperArm` followers, a
 :func:`build_hardware_backend` with ``simulated=True`` creates python-can
 virtual channels and a pseudo-terminal and starts SimPiperFirmware x2,
 SimRanger and SimC1 in this process, so ``tripilot robot --hardware sim-can``
-runs the full robot service on the real drivers. The simulated lidar sees a
+runs the full robot service on the real drivers. The rig's unconfirmed-item
+settings reach the drivers and the simulators alike (``trust_unconfirmed_mit``,
+``enable_all_code``, ``low_speed_timeout_s`` per arm; ``base_timeout_s`` is the
+simulated base's receive timeout). The simulated lidar sees a
 5 m x 4 m room from wherever the simulated base has driven. Feedback deadlines
 are relaxed to :data:`SIM_FEEDBACK_TIMEOUT_S` there (see its comment).
 """
@@ -56,7 +59,7 @@ from tripilot.shared.description import (
 from tripilot.shared.errors import DeviceError, SafetyError
 from tripilot.shared.hardware.canbus import open_bus
 from tripilot.shared.hardware.piper import PiperArm, PiperFeedback, SimPiperFirmware
-from tripilot.shared.hardware.ranger import RangerBase, SimRanger
+from tripilot.shared.hardware.ranger import RangerBase, SimRanger, SimRangerConfig
 from tripilot.shared.hardware.realsense import RealSenseCameras
 from tripilot.shared.hardware.rig import CanBusConfig, PiperArmConfig, RobotRigConfig
 from tripilot.shared.hardware.rplidar import C1Lidar, SimC1, SimC1Config, room_world
@@ -252,7 +255,11 @@ class HardwareBackend:
                     joint_signs=[int(v) for v in cfg.joint_signs],
                     joint_offsets_rad=cfg.joint_offsets_rad,
                     feedback_timeout_s=cfg.feedback_timeout_s,
+                    low_speed_timeout_s=cfg.low_speed_timeout_s,
                     id_offset=cfg.id_offset,
+                    trust_unconfirmed_mit=cfg.trust_unconfirmed_mit,
+                    enable_all_code=cfg.enable_all_code,
+                    rig_table=f"robot.{side}_follower",
                 )
                 f = _Follower(side, cfg, arm)
                 self._followers[side] = f
@@ -512,7 +519,7 @@ def build_hardware_backend(rig: RobotRigConfig, *, simulated: bool) -> HardwareB
         started.append(right)
         base: SimRanger | None = None
         if rig.base.enabled:
-            base = SimRanger(base_bus.channel, start_pose=SIM_START_POSE).start()
+            base = SimRanger(base_bus.channel, SimRangerConfig.for_rig(rig.base), start_pose=SIM_START_POSE).start()
             started.append(base)
         lidar: SimC1 | None = None
         lidar_cfg = rig.lidar

@@ -140,14 +140,19 @@ class MujocoBackendConfig:
     )
 
     def validate(self) -> None:
-        desc.get_scene(self.scene)
+        try:
+            desc.get_scene(self.scene)
+        except (ValueError, ConfigError) as exc:
+            raise ConfigError(str(exc), field="scene") from None
         for name in ("kp_scale", "kd_scale", "effort_report_scale"):
             values = getattr(self, name)
             if len(values) != 6 or any(v < 0 or not math.isfinite(v) for v in values):
-                raise ConfigError(f"{name} must be 6 finite non-negative numbers (joints 1-6), got {values}")
+                raise ConfigError(f"must be 6 finite non-negative numbers (joints 1-6), got {values}", field=name)
         unknown = [c for c in self.camera_names if c not in desc.CAMERA_NAMES]
         if unknown:
-            raise ConfigError(f"unknown camera(s) {unknown}; cameras: {', '.join(desc.CAMERA_NAMES)}")
+            raise ConfigError(
+                f"unknown camera(s) {unknown}; cameras: {', '.join(desc.CAMERA_NAMES)}", field="camera_names"
+            )
 
 
 def robot_spec() -> RobotSpec:

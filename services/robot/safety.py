@@ -31,6 +31,14 @@ class SafetyConfig:
     """Limits the robot service enforces on every command."""
 
     joint_margin_rad: float = setting(0.01, "Keep joint targets this far inside the joint limits", min=0.0, unit="rad")
+    clamp_report_tolerance_rad: float = setting(
+        0.02,
+        "Count a joint-position clamp only when it moves the target by more than this: a leader resting on its "
+        "mechanical stop (the PiPER's home pose has J2 and J3 on their limits) reads a few mrad past it, and is "
+        "still held at the margin, but is not an event",
+        min=0.0,
+        unit="rad",
+    )
     joint_velocity_scale: float = setting(
         1.0, "Fraction of each joint's velocity limit a target may move at", min=0.05, max=1.0
     )
@@ -126,7 +134,7 @@ class CommandFilter:
         q = np.asarray(q_cmd, dtype=np.float64)
         clamped = np.zeros(q.shape, dtype=bool)
         q_lim = np.clip(q, self._q_lo, self._q_hi)
-        pos_clamped = q_lim != q
+        pos_clamped = np.abs(q_lim - q) > self.cfg.clamp_report_tolerance_rad
         if pos_clamped.any():
             self.tally.joint_position += 1
             clamped |= pos_clamped

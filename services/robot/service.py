@@ -29,7 +29,7 @@ import numpy as np
 from tripilot.shared import keys
 from tripilot.shared import messages as m
 from tripilot.shared.config import section, setting
-from tripilot.shared.errors import DeviceError, SafetyError
+from tripilot.shared.errors import ConfigError, DeviceError, SafetyError
 from tripilot.shared.feedback.clearance import ClearanceConfig, clearance_profile
 from tripilot.shared.loop import Every, RateLoop
 from tripilot.shared.runtime import ServiceBase
@@ -66,6 +66,14 @@ class RatesConfig:
         min=-20,
         max=19,
     )
+
+    def validate(self) -> None:
+        if self.state_hz > self.control_hz:
+            raise ConfigError(
+                f"{self.state_hz:g} Hz is above control_hz ({self.control_hz:g} Hz): state is published from the "
+                "control loop, so it can run at most that fast",
+                field="state_hz",
+            )
 
 
 @dataclass(frozen=True)
@@ -172,6 +180,9 @@ class RobotService:
         self._last_cmd_seq = 0
         self._mode_t_s = time.monotonic()
         self.watchdog_events = 0
+        self.own_stalls = 0
+        self._prev_tick_s: float | None = None
+        self._graced = False
         self.watchdog_tripped = False
         self.watchdog_trip_age_ms = -1.0
         self._publish_now = False
@@ -277,6 +288,7 @@ class RobotService:
         mode, _ = self.modes.snapshot()
         if mode == "TELEOP":
             self.modes.request("HOLD", reason)
+        self._publish_now = True  # everyone sees the stop on the next control tick, not the next state tick
 
     def _on_estop(self, rec: Received[m.EStop]) -> None:
         self.estop(rec.msg.reason or "e-stop message")
@@ -326,12 +338,22 @@ class RobotService:
     def control_tick(self, now_s: float) -> None:
         self.backend.step(now_s)
         now_ns = int(now_s * 1e9)
+        # A tick that comes long after the previous one means this process itself was stalled (host
+        # scheduler, swap): the commands that arrived meanwhile are still queued behind it. Judge their age
+        # on the next tick, once the subscriber has run, rather than blame the station for our own stall.
+        # One tick of grace, never two in a row: a loop that is always this late still trips.
+        gap_ms = 0.0 if self._prev_tick_s is None else (now_s - self._prev_tick_s) * 1e3
+        stalled = gap_ms > self.cfg.watchdog.deadline_ms / 2 and not self._graced
+        self._graced = stalled
+        self._prev_tick_s = now_s
+        if stalled:
+            self.own_stalls += 1
         with self._lock:
             mode, _ = self.modes.snapshot()
             if mode == "TELEOP":
                 ref_ns = self._last_cmd_t_ns if self._last_cmd_t_ns is not None else int(self._mode_t_s * 1e9)
                 ref_ns = max(ref_ns, int(self._mode_t_s * 1e9))
-                if (now_ns - ref_ns) * 1e-6 > self.cfg.watchdog.deadline_ms:
+                if (now_ns - ref_ns) * 1e-6 > self.cfg.watchdog.deadline_ms and not stalled:
                     if self.modes.watchdog_trip():
                         self.watchdog_events += 1
                         self.watchdog_tripped = True
@@ -405,6 +427,7 @@ class RobotService:
         c["commands_received"] = self.commands_received
         c["commands_applied"] = self.commands_applied
         c["watchdog_events"] = self.watchdog_events
+        c["own_stalls"] = self.own_stalls
         c["distance_driven_m"] = self.distance_m
         c["contacts_now"] = sample.contacts
         c["collision_events"] = float(getattr(self.backend, "collision_events", 0))
@@ -449,8 +472,10 @@ class RobotService:
     def camera_tick(self, now_s: float) -> None:
         if not isinstance(self.backend, CameraSource):
             return
-        for img in self.backend.poll_images():
-            key = (img.camera, img.stream)
+        # The newest frame per camera and stream: `rates.camera_hz` caps what goes on the network, whatever
+        # rate the backend captures at (older frames from the same tick would only arrive in bursts).
+        newest = {(img.camera, img.stream): img for img in self.backend.poll_images()}
+        for key, img in newest.items():
             pub = self._cam_pubs.get(key)
             if pub is None:
                 pub = self._cam_pubs[key] = self.node.publisher(keys.CAMERA, camera=img.camera, stream=img.stream)

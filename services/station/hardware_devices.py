@@ -11,7 +11,11 @@ forwards an operator model's targets (the scripted operator, the dashboard) to
 the simulated foot and hands.
 
 The leaders run in MIT mode (low gains plus the reflected feed-forward), never
-in the firmware's teach mode, so their feedback never stops.
+in the firmware's teach mode, so their feedback never stops. Each leader's rig
+settings for the unconfirmed items (``trust_unconfirmed_mit``,
+``enable_all_code``, ``low_speed_timeout_s``) reach its driver. The pedal
+driver writes each motor's ``can_timeout_s`` into register 9 at connect; the
+simulated motors power up with it off and obey what the driver wrote.
 """
 
 from __future__ import annotations
@@ -162,7 +166,6 @@ class SimStationOptions:
     pedal_travel_rad: tuple[float, float, float] = setting(
         (0.40, 0.40, 0.60), "Pedal stops per axis (x, y, yaw)", unit="rad"
     )
-    pedal_can_timeout_s: float = setting(0.5, "Simulated motors' CAN timeout (register 9)", min=0.0, unit="s")
     leader_q0_rad: tuple[float, ...] = setting((0.0, 0.6, -0.6, 0.0, 0.4, 0.0), "Leaders' start pose", unit="rad")
     leader_gravity: bool = setting(True, "Simulated leaders feel the Pinocchio gravity of tripilot.shared.dynamics")
 
@@ -224,7 +227,7 @@ SIM_FEEDBACK_TIMEOUT_S = 0.3
 
 
 def _leader(cfg: PiperArmConfig, ep: CanEndpoint, name: str, simulated: bool = False) -> PiperArm:
-    timeout = float(getattr(cfg, "feedback_timeout_s", 0.1))
+    timeout = cfg.feedback_timeout_s
     if simulated:
         timeout = max(timeout, SIM_FEEDBACK_TIMEOUT_S)
     return PiperArm(
@@ -235,7 +238,20 @@ def _leader(cfg: PiperArmConfig, ep: CanEndpoint, name: str, simulated: bool = F
         joint_signs=tuple(int(s) for s in cfg.joint_signs),
         joint_offsets_rad=tuple(cfg.joint_offsets_rad),
         feedback_timeout_s=timeout,
+        low_speed_timeout_s=cfg.low_speed_timeout_s,
         id_offset=cfg.id_offset,
+        trust_unconfirmed_mit=cfg.trust_unconfirmed_mit,
+        enable_all_code=cfg.enable_all_code,
+        rig_table=f"station.{name}",
+    )
+
+
+def _sim_pedal_motors(motors: Sequence[DamiaoMotorConfig]) -> tuple[DamiaoMotorConfig, ...]:
+    """The rig's pedal motors with the CAN timeout relaxed like the feedback deadline (see SIM_FEEDBACK_TIMEOUT_S):
+    the simulated motors share this process, so a starved process would otherwise trip their timeout."""
+    return tuple(
+        dataclasses.replace(m, can_timeout_s=max(m.can_timeout_s, SIM_FEEDBACK_TIMEOUT_S)) if m.can_timeout_s else m
+        for m in motors
     )
 
 
@@ -286,7 +302,6 @@ def build_station_devices(
                         limits=MotorLimits(m.p_max, m.v_max, m.t_max),
                         params=params,
                         q0_rad=float(m.offset_rad),
-                        timeout_units=round(opts.pedal_can_timeout_s / 50e-6),
                     )
                 )
             firmware.append(SimDamiaoBus(ch_pedal, motors))
@@ -309,8 +324,8 @@ def build_station_devices(
                     endpoints.append(opened[key])
                 else:
                     log.warning(
-                        "%s shares %s:%s; PiPER driver frames 0x251-0x266 are not moved by the id offset "
-                        "[UNCONFIRMED], so two arms on one bus may mix their driver feedback",
+                        "%s shares %s:%s (trust_unconfirmed_shared_bus): PiPER driver frames 0x251-0x266 and 0x4AF "
+                        "are not moved by the id offset, so two arms on one bus may mix their driver feedback",
                         name,
                         *key,
                     )
@@ -322,16 +337,18 @@ def build_station_devices(
             operator = None
         for ep in endpoints:
             ep.start()
+        pedal_kw: dict[str, Any] = {"feedback_timeout_s": SIM_FEEDBACK_TIMEOUT_S} if simulated else {}
         leaders = PiperLeaderArms(
             _leader(rig.left_leader, ep_left, "left_leader", simulated),
             _leader(rig.right_leader, ep_right, "right_leader", simulated),
         )
         pedal = DamiaoPedal(
             ep_pedal,
-            rig.pedal_motors,
+            _sim_pedal_motors(rig.pedal_motors) if simulated else rig.pedal_motors,
             name="pedal",
             rate_hz=pedal_rate_hz,
-            **({"feedback_timeout_s": SIM_FEEDBACK_TIMEOUT_S} if simulated else {}),
+            config_label="station.pedal_motors",
+            **pedal_kw,
         )
     except BaseException:
         for ep in endpoints:

@@ -155,7 +155,7 @@ SCRIPTS: dict[str, Script] = {
     "approach": _script(
         "approach",
         S("settle", 1.0, arms=POSES["home"]),
-        S("drive at the end wall", 16.0, twist=(0.4, 0.0, 0.0)),
+        S("drive at the end wall", 40.0, twist=(0.4, 0.0, 0.0)),
         S("stop", 1.0),
     ),
     # Steady driving for integration tests and benchmarks.
@@ -193,6 +193,11 @@ class OperatorConfig:
     foot_stiffness_nm_per_rad: float = setting(
         20.0, "The foot stiffness the operator's plan assumes", min=0.1, unit="N m/rad"
     )
+
+    def validate(self) -> None:
+        # A typo in the script name should fail at start-up, not once the station has reached its router.
+        if self.script not in SCRIPTS and not self.script.endswith(".toml"):
+            raise ConfigError(f"{self.script!r} is not one of {', '.join(SCRIPTS)}, nor a .toml path", field="script")
 
 
 def _min_jerk(s: float) -> float:

@@ -14,7 +14,16 @@ Three paths run here (see the README's data-flow section):
 
 Every cue input is judged fresh or stale on this host's clock; a stale input
 renders a zero cue (neutral spring centre, gravity compensation only, no
-guidance), flags it in ``station/cue/status`` and logs the transition.
+guidance), flags it in ``station/cue/status`` and logs the transition. A
+follower arm that the robot reports faulted (``RobotState.faults``, e.g. silent)
+counts as stale effort for that arm even while RobotState keeps flowing.
+
+Device faults are never ignored: while the pedal reports faults (limp, silent,
+bus-off, motor errors) the base twist is zero (``PedalCue.base_zeroed``); while a
+leader arm reports faults the command says ``teleop = False`` and the robot
+holds (``ArmCue.hold``), and once the fault clears the station asks for TELEOP
+again if it was teleoperating when the fault began. Each event is logged once
+and counted in the service stats.
 """
 
 from __future__ import annotations
@@ -36,12 +45,14 @@ from tripilot.shared.feedback import freshness as fresh_mod
 from tripilot.shared.feedback.freshness import Freshness, FreshnessConfig
 from tripilot.shared.feedback.guidance import Guidance, GuidanceConfig, fuse_base_intent
 from tripilot.shared.feedback.pedal import PedalCue, PedalCueConfig
-from tripilot.shared.feedback.reflection import ForceReflection, ReflectionConfig
+from tripilot.shared.feedback.reflection import ForceReflection, ReflectionConfig, lost_gains
+from tripilot.shared.hardware.piper import MitSent
+from tripilot.shared.hardware.piper.firmware import profile_for
 from tripilot.shared.loop import RateLoop
 from tripilot.shared.runtime import ServiceBase
 from tripilot.shared.transport import Node, Received
 
-from .devices import LeaderArms, LeaderCommand, LeaderSample, OperatorDriven, PedalCommand, PedalDevice
+from .devices import LeaderArms, LeaderCommand, LeaderSample, OperatorDriven, PedalCommand, PedalDevice, PedalSample
 from .operator import POSES, OperatorConfig, ScriptedOperator, load_script
 from .sim_devices import SimLeaderArms, SimLeaderConfig, SimPedal, SimPedalConfig
 
@@ -172,6 +183,82 @@ DEVICES: dict[str, Any] = {
 }
 
 
+# --------------------------------------------------------------------------- publish rates
+
+
+def publish_dividers(rates: StationRatesConfig) -> dict[str, int]:
+    """Each station key is published every N ticks of the loop that computes it (command or haptics)."""
+    cue = max(1, round(rates.command_hz / rates.cue_publish_hz))
+    return {
+        "command": 1,
+        "pedal_cue": cue,
+        "guidance_cue": cue,
+        "arm_cue": max(1, round(rates.haptics_hz / rates.cue_publish_hz)),
+        "cue_status": max(1, round(rates.command_hz / rates.status_hz)),
+    }
+
+
+def publish_rates_hz(rates: StationRatesConfig) -> dict[str, float]:
+    """The rate each station key is really published at: its loop's rate over its divider (docs/feedback.md §5)."""
+    loop_hz = {"arm_cue": rates.haptics_hz}
+    return {k: loop_hz.get(k, rates.command_hz) / n for k, n in publish_dividers(rates).items()}
+
+
+# --------------------------------------------------------------------------- device health
+
+
+def follower_faults(faults: tuple[str, ...], side: str) -> tuple[str, ...]:
+    """The faults of one follower arm in ``RobotState.faults`` (the hardware backend prefixes "<side> follower")."""
+    prefix = f"{side} follower"
+    return tuple(f for f in faults if f.startswith(prefix))
+
+
+def leader_firmware(leaders: LeaderArms) -> tuple[str | None, ...]:
+    """The firmware each leader arm reported (PiPER 0x4AF, or its rig override), per side; None when unknown.
+
+    :class:`~.hardware_devices.PiperLeaderArms` exposes its two :class:`~tripilot.shared.hardware.piper.PiperArm`
+    as ``left``/``right``, each with the ``firmware`` its driver works with; simulated leaders report none.
+    """
+    out: list[str | None] = []
+    for side in desc.SIDES:
+        arm = getattr(leaders, side, None)
+        fw = getattr(arm, "firmware", "") if arm is not None else ""
+        out.append(fw if isinstance(fw, str) and fw else None)
+    return tuple(out)
+
+
+def driver_tau_clamped(leaders: LeaderArms) -> np.ndarray:
+    """(12,) where the leader driver clamped the MIT torque it last sent (``PiperLeaderArms.last_sent``)."""
+    out = np.zeros(6 * len(desc.SIDES), dtype=bool)
+    sent = getattr(leaders, "last_sent", None)
+    if isinstance(sent, tuple):
+        for k, s in enumerate(sent[: len(desc.SIDES)]):
+            if isinstance(s, MitSent) and s.clamped.shape == (5, 6):
+                out[6 * k : 6 * k + 6] = s.clamped[4]
+    return out
+
+
+class _FaultLatch:
+    """Edge detector for a device's fault list: logs each fault event once and counts it."""
+
+    def __init__(self, what: str, consequence: str) -> None:
+        self.what, self.consequence = what, consequence
+        self.faults: tuple[str, ...] = ()
+        self.events = 0
+
+    def update(self, faults: tuple[str, ...]) -> bool:
+        """Record this tick's faults; True on a clean-to-faulted edge."""
+        was = bool(self.faults)
+        self.faults = faults
+        if faults and not was:
+            self.events += 1
+            log.warning("station: %s fault: %s; %s", self.what, "; ".join(faults), self.consequence)
+            return True
+        if was and not faults:
+            log.info("station: %s fault cleared", self.what)
+        return False
+
+
 # --------------------------------------------------------------------------- service
 
 
@@ -188,7 +275,19 @@ class StationService:
         self.pedal_cue = PedalCue(cfg.pedal)
         from tripilot.shared.dynamics import ArmModel
 
-        self.reflection = [ForceReflection(ArmModel(), cfg.reflection) for _ in desc.SIDES]
+        self.leader_firmware = leader_firmware(devices.leaders)
+        self._check_leader_firmware(cfg.reflection)
+        self.reflection = [
+            ForceReflection(ArmModel(), cfg.reflection, firmware=self.leader_firmware[i])
+            for i in range(len(desc.SIDES))
+        ]
+        lost = lost_gains(cfg.reflection)
+        if lost:
+            log.warning(
+                "station: leader MIT gains below the PiPER field's resolution reach the joint as 0 or flip sign: %s "
+                "(kp: 12 bits over 0-500, one code = 0.122; kd: 12 bits over -5..5; see docs/feedback.md §2)",
+                ", ".join(lost),
+            )
         self.guidance = Guidance(ArmModel(), cfg=cfg.guidance)
         self.script_operator: ScriptedOperator | None = None
         if cfg.operator_source == "script":
@@ -196,6 +295,7 @@ class StationService:
                 load_script(cfg.operator.script), cfg.operator, cfg.pedal, q_start=POSES["home"]
             )
         self._leader: LeaderSample | None = None
+        self._newest_state: Received[m.RobotState] | None = None
         self._guide_out: Any = None
         self._pedal_out: Any = None
         self._arm_outs: list[Any] = [None, None]
@@ -204,6 +304,12 @@ class StationService:
         self._engaged_source: str | None = None
         self._last_engage_try = 0.0
         self._commands_sent = 0
+        self.pedal_health = _FaultLatch("pedal", "base twist zeroed until it clears")
+        self.leader_health = _FaultLatch("leader arms", "asking the robot to hold (teleop off) until it clears")
+        self._follower_health = [
+            _FaultLatch(f"{side} follower", f"{side} leader gets gravity compensation only") for side in desc.SIDES
+        ]
+        self._resume_after_leader_fault = False
         # Network endpoints.
         self._cmd_pub = node.publisher(keys.COMMAND)
         self._pedal_pub = node.publisher(keys.PEDAL_CUE)
@@ -213,15 +319,48 @@ class StationService:
         self._channels_stamp = node.header_stamper(m.ChannelsReply)
         self._mode_stamp = node.header_stamper(m.ModeRequest)
         self._reflect_latency = node.latency("effort_to_leader_ms")
-        self._cmd_every = 1
-        self._cue_every = max(1, round(cfg.rates.command_hz / cfg.rates.cue_publish_hz))
-        self._status_every = max(1, round(cfg.rates.command_hz / cfg.rates.status_hz))
-        self._arm_cue_every = max(1, round(cfg.rates.haptics_hz / cfg.rates.cue_publish_hz))
+        div = publish_dividers(cfg.rates)
+        self._cue_every, self._arm_cue_every, self._status_every = div["pedal_cue"], div["arm_cue"], div["cue_status"]
+        self.publish_rates_hz = publish_rates_hz(cfg.rates)
+        log.info(
+            "station: publish rates %s",
+            ", ".join(f"{k} {v:.4g} Hz" for k, v in self.publish_rates_hz.items()),
+        )
         # Subscriptions last: their callbacks may fire at once and use everything above.
         self._state = node.latest(keys.ROBOT_STATE, m.RobotState, on_message=self._on_state)
         self._clearance = node.latest(keys.CLEARANCE, m.ClearanceProfile, on_message=self._on_clearance)
         self._operator_input = node.latest(keys.OPERATOR_INPUT, m.OperatorInput)
         node.queryable(keys.CHANNELS.key(node.robot_id), m.ChannelsRequest, self._on_channels)
+
+    def _check_leader_firmware(self, rcfg: ReflectionConfig) -> None:
+        """Eq. (1) is rendered with each leader's reported firmware; warn loudly where the config says otherwise."""
+        configured = profile_for(rcfg.firmware)
+        for side, fw in zip(desc.SIDES, self.leader_firmware, strict=True):
+            if fw is None or fw == rcfg.firmware:
+                continue
+            reported = profile_for(fw)
+            if reported is configured:
+                log.warning(
+                    "station: %s leader reports firmware %s but reflection.firmware is %s; same MIT torque profile "
+                    "(%s), rendering with the reported one",
+                    side,
+                    fw,
+                    rcfg.firmware,
+                    reported.name,
+                )
+            else:
+                log.warning(
+                    "station: FIRMWARE MISMATCH: %s leader reports %s (%s, MIT torque scale %s) but "
+                    "reflection.firmware is %s (%s, scale %s); rendering eq. (1) with the reported firmware. "
+                    "Fix reflection.firmware or the rig's firmware_override",
+                    side,
+                    fw,
+                    reported.name,
+                    reported.mit_torque_scale,
+                    rcfg.firmware,
+                    configured.name,
+                    configured.mit_torque_scale,
+                )
 
     # -- inputs --------------------------------------------------------------------
 
@@ -251,6 +390,19 @@ class StationService:
     def _fresh_state(self) -> Received[m.RobotState] | None:
         return self._state.fresh(self._budgets_s[fresh_mod.FOLLOWER_EFFORT])
 
+    def _leader_usable(self, sample: LeaderSample, now_ns: int) -> bool:
+        """The leader sample may feed the cues: no device fault and not older than its budget."""
+        self.freshness.update(fresh_mod.LEADER_STATE, sample.t_mono_ns)
+        return not sample.faults and self.freshness.is_fresh(fresh_mod.LEADER_STATE, now_ns)
+
+    def _pedal_faults(self, sample: PedalSample) -> tuple[str, ...]:
+        """The pedal's faults; a driver that went limp without naming a fault (a motor disabled) counts too."""
+        if sample.faults:
+            return tuple(sample.faults)
+        if bool(getattr(self.dev.pedal, "is_limp", False)):
+            return (f"{self.dev.pedal.name}: limp (a motor is not enabled)",)
+        return ()
+
     # -- haptics: follower effort -> leader torque -----------------------------------
 
     def haptics_tick(self, now_s: float) -> None:
@@ -270,14 +422,23 @@ class StationService:
     def _reflect(self, sample: LeaderSample, rec: Received[m.RobotState] | None, now_s: float, periodic: bool) -> None:
         """Eq. (1) for both arms and the leader MIT write; serialised (Zenoh thread and loop share it)."""
         with self._reflect_lock:
+            if rec is not None:
+                # The loop may hold an older state than the subscriber just reflected: never step back in time.
+                newest = self._newest_state
+                if newest is not None and rec.t_recv_ns < newest.t_recv_ns:
+                    rec = newest
+                self._newest_state = rec
             force_on = self.channels.force
+            leader_ok = self._leader_usable(sample, int(now_s * 1e9))
             cmds = []
-            for i in range(len(desc.SIDES)):
+            for i, side in enumerate(desc.SIDES):
                 sl = slice(6 * i, 6 * i + 6)
                 tau_fol = q_fol = None
                 seq = None
                 if rec is not None:
-                    tau_fol, q_fol, seq = rec.msg.arm_tau_nm[sl], rec.msg.arm_q_rad[sl], rec.msg.header.seq
+                    self._follower_health[i].update(follower_faults(rec.msg.faults, side))
+                    if leader_ok and not self._follower_health[i].faults:
+                        tau_fol, q_fol, seq = rec.msg.arm_tau_nm[sl], rec.msg.arm_q_rad[sl], rec.msg.header.seq
                 out = self.reflection[i].step(sample.q_rad[sl], tau_fol, q_fol, now_s, sample_id=seq, enabled=force_on)
                 self._arm_outs[i] = out
                 cmds.append(out)
@@ -297,16 +458,23 @@ class StationService:
             self._haptic_ticks += 1
             if self._haptic_ticks % self._arm_cue_every != 0:
                 return
+            clamped = np.concatenate([c.limited for c in cmds]).astype(bool) | driver_tau_clamped(self.dev.leaders)
+        stale_arms = np.array([c.stale for c in cmds], dtype=bool)
         self._arm_pub.put(
             m.ArmCue(
                 header=self._arm_pub.header(),
                 enabled=force_on,
-                stale=cmds[0].stale,
+                stale=bool(stale_arms.any()),
                 arm_joint_names=desc.ARM_JOINT_NAMES,
                 tau_ff_nm=m.f64(np.concatenate([c.tau_ff_nm for c in cmds])),
                 tau_residual_nm=m.f64(np.concatenate([c.tau_residual_nm for c in cmds])),
                 gravity_leader_nm=m.f64(np.concatenate([c.gravity_leader_nm for c in cmds])),
-                clamped=np.concatenate([c.limited for c in cmds]).astype(bool),
+                clamped=clamped,
+                tau_requested_nm=m.f64(np.concatenate([c.tau_eq1_nm for c in cmds])),
+                tau_filtered_nm=m.f64(np.concatenate([c.tau_filtered_nm for c in cmds])),
+                stale_arms=stale_arms,
+                leader_faults=tuple(sample.faults),
+                hold=bool(sample.faults),
             )
         )
 
@@ -330,6 +498,17 @@ class StationService:
                     np.asarray(op.pedal_target_rad), np.asarray(op.arm_q_target_rad), np.asarray(op.gripper_m)
                 )
 
+    def _update_leader_health(self, leader: LeaderSample) -> bool:
+        """Track leader faults; True while the robot must hold. Arranges the re-engage once they clear."""
+        was = bool(self.leader_health.faults)
+        if self.leader_health.update(tuple(leader.faults)):
+            rec = self._state.get()
+            self._resume_after_leader_fault = rec is not None and rec.msg.mode == "TELEOP"
+        elif was and not leader.faults and self._resume_after_leader_fault:
+            self._resume_after_leader_fault = False
+            self._engaged_source = None  # our own hold: ask for TELEOP again (the robot checks the start deviation)
+        return bool(leader.faults)
+
     def command_tick(self, now_s: float) -> None:
         pedal = self.dev.pedal.read()
         self._drive_operator(now_s, pedal.q_rad)
@@ -339,45 +518,61 @@ class StationService:
         if leader is None:
             leader = self.dev.leaders.read()
         now_ns = int(now_s * 1e9)
-        self._fresh_state()
+        pedal_faults = self._pedal_faults(pedal)
+        self.pedal_health.update(pedal_faults)
+        hold = self._update_leader_health(leader)
+        leader_ok = self._leader_usable(leader, now_ns)
         # Guidance runs on the leader's joints (local, no round trip), but only while the follower's joint
-        # state is fresh: the robot must be following for a reachability cue to mean anything.
-        joint_fresh = self.freshness.is_fresh(fresh_mod.JOINT_STATE, now_ns)
-        q_l, q_r = (leader.q_rad[:6], leader.q_rad[6:]) if joint_fresh else (None, None)
-        guide = self.guidance.step(q_l, q_r, now_s, enabled=ch.guidance)
+        # state is fresh and that follower arm is not faulted: the robot must be following for a
+        # reachability cue to mean anything. A stale or faulted leader sample switches it off too.
+        joint_fresh = self.freshness.is_fresh(fresh_mod.JOINT_STATE, now_ns) and leader_ok
+        state = self._state.get() if joint_fresh else None
+        qs: list[np.ndarray | None] = []
+        for i, side in enumerate(desc.SIDES):
+            ok = state is not None and not follower_faults(state.msg.faults, side)
+            qs.append(leader.q_rad[6 * i : 6 * i + 6] if ok else None)
+        guide = self.guidance.step(qs[0], qs[1], now_s, enabled=ch.guidance)
         self._guide_out = guide
         clear_rec = self._clearance.fresh(self._budgets_s[fresh_mod.CLEARANCE])
         clearance = np.asarray(clear_rec.msg.clearance_m) if clear_rec is not None and ch.pedal else None
-        cue = self.pedal_cue.step(pedal.q_rad, clearance, now_s, guidance_nm=guide.pedal_guidance_nm, enabled=ch.pedal)
+        if pedal_faults:
+            # The pedal's reading cannot be trusted (and the driver holds it limp): no cue, no base motion.
+            cue = self.pedal_cue.step(pedal.q_rad, None, now_s, enabled=ch.pedal)
+            u_pedal = u_b = intent = m.Twist2D()
+        else:
+            cue = self.pedal_cue.step(
+                pedal.q_rad, clearance, now_s, guidance_nm=guide.pedal_guidance_nm, enabled=ch.pedal
+            )
+            u_pedal, intent = cue.twist, guide.base_twist_intent
+            u_b = fuse_base_intent(u_pedal, intent)
         self._pedal_out = cue
         self.dev.pedal.write(
             PedalCommand(centre_rad=cue.spring_centre_rad, kp=cue.kp, kd=cue.kd, tau_ff_nm=cue.tau_ff_nm)
         )
-        u_b = fuse_base_intent(cue.twist, guide.base_twist_intent)
         self._cmd_pub.put(
             m.WholeBodyCommand(
                 header=self._cmd_pub.header(),
                 base_twist=u_b,
-                base_twist_pedal=cue.twist,
-                base_twist_intent=guide.base_twist_intent,
+                base_twist_pedal=u_pedal,
+                base_twist_intent=intent,
                 arm_joint_names=desc.ARM_JOINT_NAMES,
                 arm_q_rad=m.f64(leader.q_rad),
                 arm_dq_radps=m.f64(leader.dq_radps),
                 gripper_names=desc.GRIPPER_NAMES,
                 gripper_m=m.f64(leader.gripper_m),
-                teleop=True,
+                teleop=not hold,
             )
         )
         self._commands_sent += 1
         self._ticks += 1
         if self._ticks % self._cue_every == 0:
-            self._publish_cues(cue, guide, ch)
+            self._publish_cues(cue, guide, ch, pedal_faults)
         if self._ticks % self._status_every == 0:
             self._publish_status(now_ns, ch)
-        if self.cfg.auto_engage:
+        if self.cfg.auto_engage and not hold:
             self._maybe_engage(now_s)
 
-    def _publish_cues(self, cue: Any, guide: Any, ch: ChannelsConfig) -> None:
+    def _publish_cues(self, cue: Any, guide: Any, ch: ChannelsConfig, pedal_faults: tuple[str, ...]) -> None:
         self._pedal_pub.put(
             m.PedalCue(
                 header=self._pedal_pub.header(),
@@ -392,6 +587,8 @@ class StationService:
                 resistance_nm=m.f64(cue.resistance_nm),
                 guidance_nm=m.f64(cue.guidance_nm),
                 pedal_q_rad=m.f64(cue.pedal_q_rad),
+                device_faults=pedal_faults,
+                base_zeroed=bool(pedal_faults),
             )
         )
         self._guide_pub.put(
@@ -407,6 +604,7 @@ class StationService:
                 active=np.asarray(guide.active, dtype=bool),
                 v_guide=m.f64(guide.v_guide),
                 base_twist_intent=guide.base_twist_intent,
+                stale_arms=np.asarray(guide.stale, dtype=bool),
             )
         )
 
@@ -428,6 +626,11 @@ class StationService:
         c["commands_sent"] = self._commands_sent
         for name, events in zip(snap.inputs, snap.stale_events, strict=False):
             c[f"stale_events_{name}"] = float(events)
+        c["pedal_fault_events"] = float(self.pedal_health.events)
+        c["pedal_faulted"] = float(bool(self.pedal_health.faults))
+        c["leader_fault_events"] = float(self.leader_health.events)
+        c["leader_faulted"] = float(bool(self.leader_health.faults))
+        c["follower_fault_events"] = float(sum(h.events for h in self._follower_health))
 
     def _maybe_engage(self, now_s: float) -> None:
         """Request TELEOP once per robot instance (a restarted robot starts in HOLD)."""

@@ -11,7 +11,10 @@ Both obey the same MIT law as the real motors, tau = kp(q* - q) + kd(dq* - dq)
 * :class:`SimLeaderArms` - two PiPER arms simulated in MuJoCo from the shared
   description (gravity included), driven by the leader MIT command (low gains
   plus the reflected feed-forward) and by the operator's hands, modelled as
-  joint-space spring-dampers toward the operator's intended pose.
+  joint-space spring-dampers toward the operator's intended pose. The gains
+  pass through the PiPER MIT frame's 12-bit kp/kd fields first, as on the real
+  arm (and the simulated firmware of ``--hardware sim-can``): the paper's
+  leader kp of 0.05-0.1 is below one code and acts as 0.
 
 The simulations advance lazily: every ``read``/``write`` first integrates up
 to the current monotonic time in fixed 1 ms steps, so there is no extra
@@ -30,6 +33,8 @@ import numpy as np
 
 from tripilot.shared import description as desc
 from tripilot.shared.config import setting
+from tripilot.shared.hardware.piper.firmware import V183_TO_V187
+from tripilot.shared.hardware.piper.protocol import encode_mit_batch
 
 from .devices import LeaderCommand, LeaderSample, PedalCommand, PedalSample
 
@@ -140,6 +145,18 @@ class SimPedal:
         self._t += n * _DT_S
 
 
+def _wire_gains(values: np.ndarray, row: int = 2) -> np.ndarray:
+    """kp (row 2) or kd (row 3) of both arms as the PiPER MIT frame carries them (12 bits over 0-500 / -5..5)."""
+    v = np.asarray(values, dtype=np.float64)
+    z = np.zeros(6)
+    out = []
+    for k in range(v.shape[0] // 6):
+        part = v[6 * k : 6 * k + 6]
+        kp, kd = (part, z) if row == 2 else (z, part)
+        out.append(encode_mit_batch(z, z, kp, kd, z, V183_TO_V187).sent[row])
+    return np.concatenate(out)
+
+
 @dataclass(frozen=True)
 class SimLeaderConfig:
     hand_stiffness_nm_per_rad: tuple[float, float, float, float, float, float] = setting(
@@ -183,6 +200,8 @@ class SimLeaderArms:
         self._k_hand = np.tile(np.asarray(self.cfg.hand_stiffness_nm_per_rad), 2)
         self._d_hand = np.tile(np.asarray(self.cfg.hand_damping_nms), 2)
         self._tau_max = np.tile(desc.PIPER.tau_max_nm, 2)
+        self._gains_in: tuple[bytes, bytes] | None = None
+        self._gains = (np.zeros(12), np.zeros(12))
         self._t: float | None = None
 
     def connect(self) -> None:
@@ -196,9 +215,13 @@ class SimLeaderArms:
             )
 
     def write(self, cmd: LeaderCommand) -> None:
+        gains_in = (cmd.kp.tobytes(), cmd.kd.tobytes())
+        if gains_in != self._gains_in:  # the gains rarely change: quantise them once
+            self._gains_in, self._gains = gains_in, (_wire_gains(cmd.kp), _wire_gains(cmd.kd, row=3))
+        kp, kd = self._gains
         with self._lock:
             self._advance()
-            self._cmd = cmd
+            self._cmd = LeaderCommand(q_rad=cmd.q_rad, dq_radps=cmd.dq_radps, kp=kp, kd=kd, tau_ff_nm=cmd.tau_ff_nm)
 
     def read(self) -> LeaderSample:
         with self._lock:

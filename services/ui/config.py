@@ -40,6 +40,16 @@ class UiRates:
     operator_hz: float = setting(
         30.0, "Virtual operator: OperatorInput publish rate while it drives", min=5.0, max=100.0, unit="Hz"
     )
+    ping_hz: float = setting(
+        4.0,
+        "Raw pings to the robot and the station (their round trip gives the cross-host command latency estimate)",
+        min=0.2,
+        max=50.0,
+        unit="Hz",
+    )
+    camera_follow_hz: float = setting(
+        10.0, "How often the browsers' cameras are moved along with the base (when they follow it)", min=1.0, unit="Hz"
+    )
 
 
 @dataclass(frozen=True)
@@ -66,10 +76,20 @@ class CameraPanelConfig:
     )
     pair_window_ms: float = setting(
         50.0,
-        "Use a depth frame for a colour frame only within this time (header clock of the robot)",
+        "Fallback pairing: a colour frame whose own depth frame never came takes the nearest earlier depth frame "
+        "within this time (the robot's header clock; tab:app_timing's camera/depth window)",
         min=1.0,
         unit="ms",
     )
+    pair_wait_ms: float = setting(
+        60.0,
+        "How long a colour frame waits for its own depth frame (same capture) before the fallback is used; "
+        "at 10 Hz the next tick retries once",
+        min=0.0,
+        max=1000.0,
+        unit="ms",
+    )
+    depth_buffer: int = setting(8, "Depth frames kept per camera for pairing", min=2, max=64)
     jpeg_quality: int = setting(70, "JPEG quality of the images sent to the browser", min=10, max=95)
 
 
@@ -79,6 +99,11 @@ class SceneConfig:
         "",
         "Draw this simulation scene's static geometry (e.g. room, corridor; empty: "
         "none, as on the real robot, where only the lidar shows the world)",
+    )
+    follow_robot: bool = setting(
+        True,
+        "Browsers' view targets stay on the base as it drives (orbit and zoom stay the user's; the view does not "
+        "turn with the robot); a View toggle",
     )
     trail_s: float = setting(20.0, "Length of the odometry trail", min=0.0, max=600.0, unit="s")
     trail_step_m: float = setting(0.02, "Add a trail point after the base moved this far", min=0.001, unit="m")
@@ -106,6 +131,24 @@ class OperatorConfig:
     """The virtual operator: drive the simulated station from the browser."""
 
     ik_iters: int = setting(60, "IK iterations per gizmo update", min=5, max=500)
+    joint_margin_rad: float = setting(
+        0.03,
+        "Hand targets keep the joints this far inside the description's limits (more than the robot's "
+        "safety.joint_margin_rad, so the robot never has to clamp what the browser asked for)",
+        min=0.0,
+        max=0.3,
+        unit="rad",
+    )
+    reach_tol_m: float = setting(
+        0.005, "A hand target is reported out of reach when IK misses it by more than this", min=0.0001, unit="m"
+    )
+    reach_tol_deg: float = setting(
+        3.0,
+        "A hand target is reported out of reach when IK misses its orientation by more than this",
+        min=0.01,
+        max=180.0,
+        unit="deg",
+    )
     gripper_open_m: float = setting(0.07, "Gripper slider maximum (PiPER stroke)", min=0.0, max=0.1, unit="m")
 
 

@@ -1,8 +1,9 @@
 """What the dashboard can make happen: e-stop, mode, feedback channels, recording, the virtual operator.
 
-Every control request passes :func:`authorize` first, with the id of the browser
-that asked. Today it allows everything (the dashboard binds to loopback by
-default); access control plugs in there and nowhere else.
+Every control that moves the robot passes :func:`authorize` first, with the id
+of the browser that asked. Today's policy allows everything (the dashboard binds
+to loopback by default); access control installs its policy with
+:func:`set_authorizer` and plugs in nowhere else.
 
 :class:`Commander` talks to the robot and station queryables and is free of
 viser, so tests drive it directly. :class:`VirtualOperator` turns end-effector
@@ -13,6 +14,7 @@ into :class:`~tripilot.shared.messages.OperatorInput` for a simulated station.
 from __future__ import annotations
 
 import logging
+import math
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -21,7 +23,15 @@ import numpy as np
 
 from tripilot.shared import keys
 from tripilot.shared import messages as m
-from tripilot.shared.description import ARM_JOINT_NAMES, GRIPPER_NAMES, SIDES, T_base_armbase
+from tripilot.shared.description import (
+    ARM_JOINT_NAMES,
+    ARM_JOINTS,
+    GRIPPER_NAMES,
+    PIPER,
+    SIDES,
+    T_base_armbase,
+    prefixed,
+)
 from tripilot.shared.dynamics import ArmModel
 from tripilot.shared.errors import TransportError
 from tripilot.shared.feedback.pedal import PedalCueConfig, twist_to_pedal
@@ -34,20 +44,53 @@ log = logging.getLogger(__name__)
 
 # --------------------------------------------------------------------------- access control
 
+#: An access policy: (browser client id or None for the service itself, action) -> allowed.
+Authorizer = Callable[[int | None, str], bool]
+
+
+def allow_all(client_id: int | None, action: str) -> bool:
+    """Today's policy: the dashboard binds to loopback by default, so whoever reaches it may act."""
+    del client_id, action
+    return True
+
+
+_policy: list[Authorizer] = [allow_all]
+
+
+def set_authorizer(policy: Authorizer | None) -> Authorizer:
+    """Install the access policy that :func:`authorize` asks (None: :func:`allow_all`); returns the previous one.
+
+    A login or role check plugs in here and nowhere else.
+    """
+    previous = _policy[0]
+    _policy[0] = policy if policy is not None else allow_all
+    log.info("access policy now %s", getattr(_policy[0], "__name__", repr(_policy[0])))
+    return previous
+
 
 def authorize(client_id: int | None, action: str) -> bool:
     """The one place a control request is allowed or refused.
 
     ``client_id`` is viser's id of the browser connection (None: the service
-    itself). Everything is allowed for now; a login/role check goes here.
-    E-stop never asks: whoever can see the dashboard may stop the robot.
+    itself). Every control that moves the robot asks here: mode, channels,
+    recording, and each input of the virtual operator (drive, hand gizmos,
+    base and gripper sliders, hands to the robot's pose). E-stop and
+    "Stop base" never ask: whoever can see the dashboard may stop the robot.
     """
-    log.debug("authorize client %s: %s (allowed)", client_id, action)
-    return True
+    allowed = bool(_policy[0](client_id, action))
+    log.debug("authorize client %s: %s (%s)", client_id, action, "allowed" if allowed else "refused")
+    return allowed
 
 
 class NotAuthorizedError(Exception):
     """A control request was refused by :func:`authorize`."""
+
+
+def require(client_id: int | None, action: str) -> None:
+    """Raise :class:`NotAuthorizedError` unless :func:`authorize` allows ``action``."""
+    if not authorize(client_id, action):
+        log.warning("refused %s for client %s", action, client_id)
+        raise NotAuthorizedError(f"{action}: not allowed for this browser")
 
 
 # --------------------------------------------------------------------------- registries
@@ -118,9 +161,7 @@ class Commander:
         self.last_channels: m.ChannelsReply | None = None
 
     def _check(self, client_id: int | None, action: str) -> None:
-        if not authorize(client_id, action):
-            log.warning("refused %s for client %s", action, client_id)
-            raise NotAuthorizedError(f"{action} not allowed for this browser")
+        require(client_id, action)
 
     def send_estop(self, client_id: int | None, reason: str = "dashboard e-stop") -> None:
         """The fire-and-forget EStop (event QoS: real-time, never dropped). Never refused."""
@@ -212,27 +253,74 @@ def _onoff(on: bool) -> str:
 
 @dataclass(frozen=True)
 class ArmTarget:
-    """An end-effector target in the robot base frame and the joints IK found for it."""
+    """An end-effector target in the robot base frame, the joints IK found for it, and how close they get.
+
+    ``pos_err_m`` and ``rot_err_rad`` are what forward kinematics of ``q_rad`` misses the target by;
+    ``reachable`` is whether both are within the operator's tolerances. ``at_limit`` names the joints
+    the solution had to stop at their (margin-shrunk) limits.
+    """
 
     pos_m: np.ndarray
     R: np.ndarray
     q_rad: np.ndarray
     reachable: bool
+    pos_err_m: float = 0.0
+    rot_err_rad: float = 0.0
+    at_limit: tuple[str, ...] = ()
+
+    def describe(self) -> str:
+        """What the operator panel says about this hand."""
+        if self.reachable:
+            return "ok" + (f" (at limit: {', '.join(self.at_limit)})" if self.at_limit else "")
+        why = f" at limit: {', '.join(self.at_limit)}" if self.at_limit else ""
+        return f"**out of reach** by {self.pos_err_m * 1e3:.0f} mm, {math.degrees(self.rot_err_rad):.0f}°" + (
+            f" ({why.strip()})" if why else ""
+        )
+
+
+def _rotation_angle_rad(R_a: np.ndarray, R_b: np.ndarray) -> float:
+    """Angle of the rotation between two rotation matrices."""
+    c = (float(np.trace(R_a.T @ R_b)) - 1.0) / 2.0
+    return math.acos(max(-1.0, min(1.0, c)))
 
 
 class VirtualOperator:
     """A simulated operator driven from the browser: hands by IK, foot by the inverse pedal map.
+
+    Joint targets always stay ``joint_margin_rad`` inside the description's joint limits
+    (the robot clamps anything closer than its own ``safety.joint_margin_rad``, 0.01 rad,
+    and a simulated leader pulled onto a limit sags past it), so what the browser asks
+    for is what the robot is told. A target IK cannot meet within ``reach_tol_m`` and
+    ``reach_tol_rad`` is reported out of reach, with by how much and at which limits.
 
     Thread-safety: setters run in viser's callback threads, :meth:`input` in the
     publishing loop; one lock guards the state, and each arm has its own
     :class:`ArmModel` (not thread-safe) used only under that lock.
     """
 
-    def __init__(self, pedal_cfg: PedalCueConfig | None = None, ik_iters: int = 60) -> None:
+    def __init__(
+        self,
+        pedal_cfg: PedalCueConfig | None = None,
+        ik_iters: int = 60,
+        *,
+        joint_margin_rad: float = 0.03,
+        reach_tol_m: float = 0.005,
+        reach_tol_rad: float = 0.05,
+    ) -> None:
         self._lock = threading.Lock()
         self._pedal_cfg = pedal_cfg or PedalCueConfig()
         self._ik_iters = ik_iters
+        self.reach_tol_m = reach_tol_m
+        self.reach_tol_rad = reach_tol_rad
+        self.q_min_rad = np.asarray(PIPER.q_min_rad, dtype=np.float64) + joint_margin_rad
+        self.q_max_rad = np.asarray(PIPER.q_max_rad, dtype=np.float64) - joint_margin_rad
+        if np.any(self.q_min_rad >= self.q_max_rad):
+            raise ValueError(f"joint margin {joint_margin_rad} rad leaves no joint range")
         self._models = {side: ArmModel() for side in SIDES}
+        for model in self._models.values():
+            # IK keeps every iterate inside these bounds: the margin-shrunk range is the one it searches.
+            model.q_min_rad = self.q_min_rad.copy()
+            model.q_max_rad = self.q_max_rad.copy()
         self._T_base_arm = {side: np.asarray(T_base_armbase(side), dtype=np.float64) for side in SIDES}
         self._T_arm_base = {side: invert_transform(T) for side, T in self._T_base_arm.items()}
         self._targets: dict[str, ArmTarget] = {}
@@ -242,37 +330,62 @@ class VirtualOperator:
 
     # -- hands --------------------------------------------------------------------
 
+    def clamp_joints(self, q_rad: np.ndarray) -> np.ndarray:
+        """One arm's joints (6,) moved inside the margin-shrunk limits."""
+        out: np.ndarray = np.clip(np.asarray(q_rad, dtype=np.float64), self.q_min_rad, self.q_max_rad)
+        return out
+
+    def _at_limit(self, side: str, q: np.ndarray) -> tuple[str, ...]:
+        on = (q <= self.q_min_rad + 1e-9) | (q >= self.q_max_rad - 1e-9)
+        return tuple(prefixed(side, ARM_JOINTS[j]) for j in np.nonzero(on)[0])
+
+    def _judge(self, side: str, q: np.ndarray, pos_m: np.ndarray, R: np.ndarray) -> ArmTarget:
+        """The target as FK of ``q`` really meets it (base frame)."""
+        pos_a, R_a = self._models[side].fk(q)
+        T = self._T_base_arm[side]
+        pos_err = float(np.linalg.norm(T[:3, :3] @ pos_a + T[:3, 3] - pos_m))
+        rot_err = _rotation_angle_rad(T[:3, :3] @ R_a, R)
+        return ArmTarget(
+            pos_m=np.asarray(pos_m, dtype=np.float64),
+            R=np.asarray(R, dtype=np.float64),
+            q_rad=q,
+            reachable=pos_err <= self.reach_tol_m and rot_err <= self.reach_tol_rad,
+            pos_err_m=pos_err,
+            rot_err_rad=rot_err,
+            at_limit=self._at_limit(side, q),
+        )
+
     def seed_from_joints(self, arm_q_rad: np.ndarray, gripper_m: np.ndarray | None = None) -> dict[str, ArmTarget]:
-        """Start from where the robot is: targets = FK of its joints (nothing jumps when driving starts)."""
+        """Start from where the robot is: targets = FK of its joints, moved inside the margin if need be.
+
+        A follower resting on a limit (PiPER's folded rest pose has J2 and J3 on theirs) is seeded a
+        margin away from it, so the first input already lies in the range the robot accepts unclamped.
+        """
         q_all = np.asarray(arm_q_rad, dtype=np.float64).reshape(len(SIDES), -1)
         with self._lock:
             for i, side in enumerate(SIDES):
-                pos_a, R_a = self._models[side].fk(q_all[i])
+                q = self.clamp_joints(q_all[i])
+                pos_a, R_a = self._models[side].fk(q)
                 T = self._T_base_arm[side]
-                self._targets[side] = ArmTarget(
-                    pos_m=T[:3, :3] @ pos_a + T[:3, 3], R=T[:3, :3] @ R_a, q_rad=q_all[i].copy(), reachable=True
-                )
+                self._targets[side] = self._judge(side, q, T[:3, :3] @ pos_a + T[:3, 3], T[:3, :3] @ R_a)
             if gripper_m is not None:
-                self._gripper_m = np.asarray(gripper_m, dtype=np.float64).copy()
+                self._gripper_m = np.clip(np.asarray(gripper_m, dtype=np.float64), 0.0, PIPER.gripper_max_m)
             return dict(self._targets)
 
     def set_ee_target(self, side: str, pos_m: np.ndarray, R: np.ndarray) -> ArmTarget:
         """Move one hand's target (base frame); IK from the previous solution keeps the arm's branch."""
         if side not in self._T_base_arm:
             raise ValueError(f"unknown arm {side!r}; arms are {', '.join(SIDES)}")
+        pos_m = np.asarray(pos_m, dtype=np.float64)
+        R = np.asarray(R, dtype=np.float64)
         with self._lock:
             prev = self._targets.get(side)
-            q0 = prev.q_rad if prev is not None else np.zeros(6)
+            q0 = prev.q_rad if prev is not None else self.clamp_joints(np.zeros(6))
             T = self._T_arm_base[side]
-            pos_a = T[:3, :3] @ np.asarray(pos_m, dtype=np.float64) + T[:3, 3]
-            R_a = T[:3, :3] @ np.asarray(R, dtype=np.float64)
-            q, ok = self._models[side].ik(pos_a, R_a, q0, iters=self._ik_iters)
-            target = ArmTarget(
-                pos_m=np.asarray(pos_m, dtype=np.float64),
-                R=np.asarray(R, dtype=np.float64),
-                q_rad=np.asarray(q, dtype=np.float64),
-                reachable=bool(ok),
-            )
+            pos_a = T[:3, :3] @ pos_m + T[:3, 3]
+            R_a = T[:3, :3] @ R
+            q, _ = self._models[side].ik(pos_a, R_a, q0, iters=self._ik_iters)
+            target = self._judge(side, self.clamp_joints(q), pos_m, R)
             self._targets[side] = target
             return target
 
@@ -289,7 +402,11 @@ class VirtualOperator:
 
     def set_gripper(self, index: int, opening_m: float) -> None:
         with self._lock:
-            self._gripper_m[index] = float(opening_m)
+            self._gripper_m[index] = min(max(float(opening_m), PIPER.gripper_min_m), PIPER.gripper_max_m)
+
+    def gripper(self, index: int) -> float:
+        with self._lock:
+            return float(self._gripper_m[index])
 
     # -- foot ---------------------------------------------------------------------
 

@@ -9,8 +9,11 @@ Threads:
 * ``ui-camera`` (``rates.camera_hz``): decode, overlay, push images.
 * ``ui-operator`` (``rates.operator_hz``): the virtual operator's OperatorInput,
   only while a browser drives.
+* ``ui-stats`` and ``ui-ping``: service stats, and raw pings to the robot and
+  the station (the status panel's command latency estimate across hosts).
 * viser's callback threads: control requests (blocking queryable round trips
-  are fine there; they never hold up the loops).
+  are fine there; they never hold up the loops). Each one that moves the robot
+  asks :func:`~tripilot.services.ui.controls.authorize` first.
 
 Every browser sees the same scene and the same GUI state (server-level
 handles), so a second browser costs viser one more websocket, not more work here.
@@ -19,9 +22,10 @@ handles), so a second browser costs viser one more websocket, not more work here
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import mujoco
@@ -48,8 +52,10 @@ from .controls import (
     NotAuthorizedError,
     RecordingAction,
     VirtualOperator,
+    authorize,
+    require,
 )
-from .feeds import Feeds, Presence, StatsPoller
+from .feeds import Feeds, Pinger, Presence, StatsPoller
 from .geometry import RobotKinematics
 from .overlay import ArmField, FieldFn, FieldGrid, ReachColours
 from .panels import CameraPanels, StatusSnapshot, status_html
@@ -97,6 +103,72 @@ class Every:
         return False
 
 
+class CameraFollow:
+    """Keeps each browser's camera target at a fixed offset from the base as it drives.
+
+    The target (look-at point) is put back at ``base + offset`` and the camera moves with it, so
+    the view's direction and distance (the user's orbit and zoom) are kept; turning the view with
+    the robot's yaw would spin the world under the user. The offset is taken from the browser's
+    own view when following starts (connect, or the toggle turned on), so nothing jumps; panning
+    while following is undone, so pan with following off. Every move is computed from the camera
+    state the browser last reported, as an absolute target: a report that crosses one of our
+    moves in flight costs one tick, never an accumulating drift.
+
+    The dashboard calls :meth:`update` on viser's event loop: a client's camera setter queues a
+    message on that client's buffer, which is not safe from another thread (viser 1.1 pulses an
+    asyncio event from the calling thread; from the scene thread that raced the loop and raised
+    "deque mutated during iteration").
+    """
+
+    def __init__(self, min_step_m: float = 0.005) -> None:
+        self.min_step_m = min_step_m
+        self._lock = threading.Lock()
+        self._offset: dict[int, tuple[float, float]] = {}
+        self.moves = 0
+
+    def anchor(self, client_id: int, offset_xy: tuple[float, float]) -> None:
+        """Follow this browser with its target ``offset_xy`` from the base."""
+        with self._lock:
+            self._offset[client_id] = offset_xy
+
+    def reset(self) -> None:
+        """Take every browser's offset afresh from its view at the next update."""
+        with self._lock:
+            self._offset.clear()
+
+    def offsets(self) -> dict[int, tuple[float, float]]:
+        with self._lock:
+            return dict(self._offset)
+
+    def update(self, base_xy: tuple[float, float], clients: Mapping[int, Any]) -> int:
+        """Move every camera whose target is off its place by more than ``min_step_m``; returns how many."""
+        with self._lock:
+            return self._update(base_xy, clients)
+
+    def _update(self, base_xy: tuple[float, float], clients: Mapping[int, Any]) -> int:
+        moved = 0
+        for cid, client in clients.items():
+            cam = client.camera
+            try:
+                look = np.array(cam.look_at, dtype=np.float64)
+                pos = np.array(cam.position, dtype=np.float64)
+            except AssertionError:  # viser: this browser has not reported its camera yet
+                continue
+            off = self._offset.get(cid)
+            if off is None:
+                self._offset[cid] = (float(look[0] - base_xy[0]), float(look[1] - base_xy[1]))
+                continue
+            shift = np.array([base_xy[0] + off[0] - look[0], base_xy[1] + off[1] - look[1], 0.0])
+            if math.hypot(shift[0], shift[1]) < self.min_step_m:
+                continue
+            cam.position = pos + shift  # viser moves look_at with position: the view direction is kept
+            moved += 1
+        for cid in set(self._offset) - set(clients):
+            del self._offset[cid]
+        self.moves += moved
+        return moved
+
+
 class Dashboard:
     """Builds the GUI on a viser server and runs the loops until ``stop`` is set."""
 
@@ -109,8 +181,19 @@ class Dashboard:
         self.presence = Presence(node, cfg.expected_services)
         self.stats = StatsPoller(node, self.presence, cfg.rates.stats_period_s, cfg.request_timeout_s)
         self.commander = Commander(node, cfg.request_timeout_s)
+        self.pinger = Pinger(node, cfg.expected_services, cfg.rates.ping_hz)
         self.pedal_cfg = cfg.pedal
-        self.operator = VirtualOperator(self.pedal_cfg, cfg.operator.ik_iters)
+        op = cfg.operator
+        self.operator = VirtualOperator(
+            self.pedal_cfg,
+            op.ik_iters,
+            joint_margin_rad=op.joint_margin_rad,
+            reach_tol_m=op.reach_tol_m,
+            reach_tol_rad=math.radians(op.reach_tol_deg),
+        )
+        self.follow = CameraFollow()
+        self._follow_due = Every(1.0 / cfg.rates.camera_follow_hz, 0.5 / cfg.rates.scene_hz)
+        self._base_xy = (0.0, 0.0)
         self._operator_pub = node.publisher(keys.OPERATOR_INPUT)
         self._arm_model = ArmModel()  # scene thread only (not thread-safe)
         self._T_base_arm = {side: np.asarray(desc.T_base_armbase(side), dtype=np.float64) for side in desc.SIDES}
@@ -189,6 +272,12 @@ class Dashboard:
                 self.show_clearance = gui.add_checkbox("Clearance ring", True)
                 self.show_arrows = gui.add_checkbox("Command and cue arrows", True)
                 self.show_trail = gui.add_checkbox("Odometry trail", True)
+                self.follow_box = gui.add_checkbox(
+                    "Follow the robot",
+                    cfg.scene.follow_robot,
+                    hint="Keep the view's target on the base (orbit and zoom stay yours; pan with this off)",
+                )
+                self.follow_box.on_update(lambda _e: self.follow.reset())
                 self.field_view = gui.add_dropdown(
                     "Reachability 3D",
                     FIELD_VIEWS,
@@ -260,7 +349,7 @@ class Dashboard:
         self.vy = gui.add_slider("v_y [m/s]", -float(lim.v_max[1]), float(lim.v_max[1]), 0.05, 0.0)
         self.wz = gui.add_slider("ω [rad/s]", -float(lim.v_max[2]), float(lim.v_max[2]), 0.05, 0.0)
         for s in (self.vx, self.vy, self.wz):
-            s.on_update(lambda _e: self._sync_twist())
+            s.on_update(self._on_twist_slider)
         stop = gui.add_button("Stop base", icon=viser.Icon.PLAYER_STOP)
         stop.on_click(lambda _e: self._zero_twist())
         self.grip = [
@@ -268,11 +357,21 @@ class Dashboard:
         ]
         for i, s in enumerate(self.grip):
             s.on_update(self._gripper_callback(i))
-        reseed = gui.add_button("Hands to the robot's pose", hint="Put the hand targets where the arms are now")
-        reseed.on_click(self._on_reseed)
+        self.reseed_button = gui.add_button(
+            "Hands to the robot's pose", hint="Put the hand targets where the arms are now"
+        )
+        self.reseed_button.on_click(self._on_reseed)
         self.operator_text = gui.add_markdown("*not driving*")
 
     # ------------------------------------------------------------------ callbacks (viser threads)
+
+    @staticmethod
+    def _notify(event: Any, ok: bool, text: str) -> None:
+        client = getattr(event, "client", None)
+        if client is not None:
+            client.add_notification(
+                "Done" if ok else "Not done", text, auto_close_seconds=4.0, color="green" if ok else "red"
+            )
 
     def _run_control(self, event: Any, action: Callable[[int | None], ControlResult]) -> ControlResult:
         cid = event.client_id if event is not None else None
@@ -280,15 +379,21 @@ class Dashboard:
             result = action(cid)
         except NotAuthorizedError as exc:
             result = ControlResult(False, str(exc))
-        client = getattr(event, "client", None)
-        if client is not None:
-            client.add_notification(
-                "Done" if result.ok else "Not done",
-                result.text,
-                auto_close_seconds=4.0,
-                color="green" if result.ok else "red",
-            )
+        self._notify(event, result.ok, result.text)
         return result
+
+    def _allowed(self, event: Any, action: str) -> bool:
+        """Ask :func:`authorize` for a browser's operator input; tell that browser when it is refused.
+
+        Events without a client are the dashboard's own updates (a refused value put back, e-stop
+        zeroing the sliders, seeding the hands) and are not asked again.
+        """
+        cid = getattr(event, "client_id", None)
+        if cid is None or authorize(cid, action):
+            return True
+        log.warning("refused %s for client %s", action, cid)
+        self._notify(event, False, f"{action}: not allowed for this browser")
+        return False
 
     def _on_estop(self, event: Any) -> None:
         cid = event.client_id if event is not None else None
@@ -305,8 +410,12 @@ class Dashboard:
         self._run_control(event, lambda cid: self.commander.set_mode(cid, choice.request))
 
     def _recording_callback(self, action: RecordingAction) -> Callable[[Any], None]:
+        def run(cid: int | None) -> ControlResult:
+            require(cid, f"recording: {action.label}")
+            return ControlResult(True, action.run(cid))
+
         def cb(event: Any) -> None:
-            self._run_control(event, lambda cid: ControlResult(True, action.run(cid)))
+            self._run_control(event, run)
 
         return cb
 
@@ -346,25 +455,28 @@ class Dashboard:
     def _gizmo_callback(self, side: str) -> Callable[[Any], None]:
         def cb(event: Any) -> None:
             giz = self.gizmos[side]
+            if not self._allowed(event, f"move the {side} hand target"):
+                prev = self.operator.target(side)
+                if prev is not None:  # put the gizmo back where the hand target is
+                    giz.position = prev.pos_m
+                    giz.wxyz = _mat_to_wxyz(prev.R)
+                return
             R = _wxyz_to_mat(np.asarray(giz.wxyz, dtype=np.float64))
             target = self.operator.set_ee_target(side, np.asarray(giz.position, dtype=np.float64), R)
             self._operator_note()
             if not target.reachable:
-                log.debug("%s hand target out of reach", side)
+                log.debug("%s hand target %s", side, target.describe())
 
         return cb
 
     def _on_drive(self, event: Any) -> None:
         on = bool(event.target.value)
+        if on and not self._allowed(event, "drive from the browser"):
+            self.drive_box.value = False  # type: ignore[misc]  # viser's generic setter is invisible to mypy
+            return
         if on and event.client_id is not None and not self._seed_operator():
             self.drive_box.value = False  # type: ignore[misc]  # viser's generic setter is invisible to mypy
-            if event.client is not None:
-                event.client.add_notification(
-                    "Cannot drive",
-                    "No robot state yet: the hands need a start pose.",
-                    auto_close_seconds=4.0,
-                    color="red",
-                )
+            self._notify(event, False, "Cannot drive: no robot state yet, the hands need a start pose.")
             return
         if not on:
             self._zero_twist()
@@ -374,14 +486,28 @@ class Dashboard:
         log.info("virtual operator %s (client %s)", "driving" if self.operator.enabled else "off", event.client_id)
         self._operator_note()
 
+    def _on_twist_slider(self, event: Any) -> None:
+        if not self._allowed(event, "drive the base"):
+            tw = self.operator.twist  # put the sliders back to what the operator does
+            for s, v in ((self.vx, tw.vx_mps), (self.vy, tw.vy_mps), (self.wz, tw.wz_radps)):
+                s.value = v  # type: ignore[misc]  # viser's generic setter is invisible to mypy
+            return
+        self._sync_twist()
+
     def _gripper_callback(self, index: int) -> Callable[[Any], None]:
         def cb(event: Any) -> None:
+            if not self._allowed(event, f"move gripper {desc.GRIPPER_NAMES[index]}"):
+                self.grip[index].value = self.operator.gripper(index)  # type: ignore[misc]  # viser's generic setter
+                return
             self.operator.set_gripper(index, float(event.target.value))
 
         return cb
 
-    def _on_reseed(self, _event: Any) -> None:
+    def _on_reseed(self, event: Any) -> None:
+        if not self._allowed(event, "put the hands to the robot's pose"):
+            return
         self._seed_operator()
+        self._operator_note()
 
     def _seed_operator(self) -> bool:
         rec = self.feeds.robot_state.get()
@@ -402,6 +528,7 @@ class Dashboard:
         self._operator_note()
 
     def _zero_twist(self) -> None:
+        self.operator.set_twist(m.Twist2D())  # at once, whatever the sliders' own updates below do
         for s in (self.vx, self.vy, self.wz):
             s.value = 0.0  # type: ignore[misc]  # viser's generic setter is invisible to mypy
         self.operator.set_twist(m.Twist2D())
@@ -414,7 +541,7 @@ class Dashboard:
         for side in desc.SIDES:
             t = self.operator.target(side)
             if t is not None:
-                parts.append(f"{side}: {'ok' if t.reachable else '**out of reach**'}")
+                parts.append(f"{side}: {t.describe()}")
         pedal = self.operator.pedal_target()
         tw = pedal_to_twist(pedal, self.pedal_cfg)
         parts.append(
@@ -423,12 +550,33 @@ class Dashboard:
         )
         self.operator_text.content = "Driving · " + " · ".join(parts)
 
+    def _in_viser_loop(self, fn: Callable[[], None]) -> None:
+        """Run ``fn`` on viser's event loop: where a client's own messages (its camera) may be queued safely."""
+
+        def guarded() -> None:
+            try:
+                fn()
+            except Exception:  # a view update must never take the dashboard down
+                log.exception("camera update failed")
+
+        self.server.get_event_loop().call_soon_threadsafe(guarded)
+
+    def _follow_now(self) -> None:
+        self.follow.update(self._base_xy, self.server.get_clients())
+
     def _on_connect(self, client: viser.ClientHandle) -> None:
         with self._busy_lock:
             self._client_count += 1
-        cam = client.camera
-        cam.position = (-2.2, -1.6, 1.8)
-        cam.look_at = (0.3, 0.0, 0.6)
+            bx, by = self._base_xy
+        self.follow.anchor(client.client_id, (0.3, 0.0))
+
+        def initial_view() -> None:
+            # Behind and to the right of where the base is now (the odometry frame's origin before any state).
+            cam = client.camera
+            cam.position = (bx - 2.2, by - 1.6, 1.8)
+            cam.look_at = (bx + 0.3, by, 0.6)
+
+        self._in_viser_loop(initial_view)
         log.info("browser %d connected (%d open)", client.client_id, self._client_count)
 
     def _on_disconnect(self, client: viser.ClientHandle) -> None:
@@ -454,6 +602,9 @@ class Dashboard:
         with self._busy_lock, self.server.atomic():
             if rs is not None:
                 self.scene.update_robot(rs.msg, now_s)
+                self._base_xy = (rs.msg.base_pose.x_m, rs.msg.base_pose.y_m)
+                if self.follow_box.value and self._follow_due(now_s):
+                    self._in_viser_loop(self._follow_now)
                 self._hands = self._hand_states(rs.msg)
                 self.scene.update_hands(self._hands)
                 if self.field_view.value == "slice":
@@ -512,6 +663,8 @@ class Dashboard:
             c[f"scene_{name}_updates"] = float(n)
         c["lidar_scans_received"] = float(self.feeds.lidar.received)
         c["camera_frames_shown"] = float(self.cameras.frames_shown)
+        for how, n in self.cameras.pairings.items():  # how colour frames found their depth
+            c[f"camera_pairing_{how.replace(' ', '_')}"] = float(n)
         c["browsers"] = float(self._client_count)
         rs = self.feeds.robot_state.get()
         cs = self.feeds.cue_status.get()
@@ -527,6 +680,7 @@ class Dashboard:
             expected=self.cfg.expected_services,
             now_s=now_ns * 1e-9,
             notes=tuple(self.notes),
+            ping_one_way_ms={s: self.pinger.one_way_ms(s) for s in self.pinger.services},
         )
         self.status_html.content = status_html(snap)
         if rs is not None:
@@ -562,6 +716,7 @@ class Dashboard:
             threads.append(t)
             t.start()
         self.stats.start()
+        self.pinger.start()
         self.stop.wait()
         for t in threads:
             t.join(timeout=2.0)
@@ -575,6 +730,7 @@ class Dashboard:
             self.stop.set()
 
     def close(self) -> None:
+        self.pinger.close()
         self.stats.close()
         self.presence.close()
         self.commander.close()

@@ -48,6 +48,8 @@ class StatusSnapshot:
     expected: tuple[str, ...]
     now_s: float
     notes: tuple[str, ...] = field(default=())
+    #: Half the ping round trip to each service: (p50, p99, round trips), None before the first echo.
+    ping_one_way_ms: dict[str, tuple[float, float, int] | None] = field(default_factory=dict)
 
 
 def _span(text: str, colour: str, bold: bool = False) -> str:
@@ -67,6 +69,35 @@ def _section(title: str) -> str:
     return f'<div style="font-weight:600;margin:6px 0 2px 0;font-size:0.85em">{html.escape(title)}</div>'
 
 
+def command_latency_html(s: StatusSnapshot) -> str:
+    """The "command latency" row: the robot's own measurement when it has one, and the ping estimate.
+
+    The robot times station publish -> command applied only when the station runs on its host
+    (one monotonic clock; ``command_apply_ms``). Across hosts the ui's own ping round trips to the
+    robot and the station stand in: half of one is a one-way estimate, and is labelled so.
+    """
+    parts = []
+    robot = s.stats.get("robot")
+    measured = robot[1].latencies_ms.get("command_apply_ms") if robot is not None else None
+    if measured is not None and measured[3] > 0:
+        p50, p99, _mx, n = measured
+        parts.append(
+            _span(f"p50 {p50:.2f} / p99 {p99:.2f} ms", _GREEN, True)
+            + f" station publish → robot applied (measured on the robot's clock, {n} commands)"
+        )
+    else:
+        parts.append(_span("not measured", _GREY, True) + " (the robot times it only with the station on its host)")
+    est = []
+    for service, one_way in sorted(s.ping_one_way_ms.items()):
+        if one_way is None:
+            est.append(f"{html.escape(service)} no echo yet")
+        else:
+            est.append(f"{html.escape(service)} ≈ {one_way[0]:.2f} ms (p99 {one_way[1]:.2f})")
+    if est:
+        parts.append("one-way estimate, half the ui's ping round trip: " + ", ".join(est))
+    return "<br>".join(parts)
+
+
 def status_html(s: StatusSnapshot) -> str:
     """The status panel's HTML: stale streams and missing services in red."""
     parts: list[str] = ['<div style="font-family:sans-serif">']
@@ -74,6 +105,7 @@ def status_html(s: StatusSnapshot) -> str:
     parts.append(_section("Robot"))
     if s.robot is None:
         parts.append(_span("no robot state received", _RED, True))
+        parts.append(_table(("", ""), [["command latency", command_latency_html(s)]]))
     else:
         st = s.robot.msg
         mode_col = {"TELEOP": _GREEN, "POLICY": _GREEN, "HOLD": _AMBER, "ESTOP": _RED, "DISABLED": _GREY}
@@ -98,6 +130,7 @@ def status_html(s: StatusSnapshot) -> str:
                 _span(f"{st.command_age_ms:.1f} ms", _RED if st.watchdog_tripped else _GREEN)
                 + f" (seq {st.last_command_seq})",
             ],
+            ["command latency", command_latency_html(s)],
             ["backend", html.escape(st.backend)],
         ]
         if st.faults:
@@ -194,17 +227,44 @@ def status_html(s: StatusSnapshot) -> str:
 # --------------------------------------------------------------------------- cameras
 
 
+#: How a colour frame found its depth: the same capture's, the nearest earlier one (fallback), or none.
+PAIRINGS = ("matched", "nearest earlier", "too old", "no depth", "overlay off", "waited")
+
+
+@dataclass(frozen=True)
+class ShownFrame:
+    """What a camera panel shows now: the colour frame, the depth frame blended over it, how they were paired."""
+
+    frame: m.CameraFrame
+    depth: m.CameraFrame | None
+    pairing: str
+    image: np.ndarray
+    caption: str
+
+
 @dataclass
 class _CameraView:
     name: str
     image: viser.GuiImageHandle
     caption: viser.GuiMarkdownHandle
-    last_seq: int = -1
+    last_key: tuple[str, int] | None = None
     last_caption: str = ""
+    #: When the newest colour frame first had to wait for its depth (ui clock); None while nothing waits.
+    waiting_since_ns: int | None = None
+    #: Replaced as a whole after each new image, so a reader in another thread sees one consistent frame.
+    shown: ShownFrame | None = None
 
 
 class CameraPanels:
-    """Head and wrist images with the per-pixel reachability overlay."""
+    """Head and wrist images with the per-pixel reachability overlay.
+
+    Each colour frame is blended with the depth frame of its own capture (same source and
+    sequence, see :class:`~tripilot.services.ui.feeds.DepthBuffer`). That depth frame is larger
+    and published after the colour frame, so a tick can fall between the two: the colour frame
+    then stays unconsumed and the next tick tries again, for up to ``pair_wait_ms``; after that
+    it takes the nearest earlier depth frame within ``pair_window_ms``, and only without one is
+    it shown bare ("depth too old for this frame").
+    """
 
     def __init__(
         self,
@@ -224,6 +284,7 @@ class CameraPanels:
         self.alpha = cfg.overlay_alpha
         self.frames_shown = 0
         self.overlays_done = 0
+        self.pairings = dict.fromkeys(PAIRINGS, 0)
         blank = np.full((120, 160, 3), 40, dtype=np.uint8)
         self.views: dict[str, _CameraView] = {}
         for name in cfg.names:
@@ -237,44 +298,76 @@ class CameraPanels:
             if rec is None:
                 continue
             frame = rec.msg
-            if frame.header.seq == view.last_seq:
+            key = (frame.header.source, frame.header.seq)
+            if key == view.last_key:
                 continue
-            view.last_seq = frame.header.seq
+            depth, pairing = self._pair(view, frame, now_ns)
+            if pairing == "waited":
+                self.pairings["waited"] += 1
+                continue  # not consumed: the next tick looks again
+            view.last_key = key
+            view.waiting_since_ns = None
+            self.pairings[pairing] += 1
             try:
-                self._show(view, frame, now_ns, rec.t_recv_ns)
+                self._show(view, frame, depth, pairing, now_ns, rec.t_recv_ns)
             except ValueError as exc:  # a frame that decodes badly is skipped, never fatal
                 log.warning("camera %s: frame %d not shown: %s", name, frame.header.seq, exc)
 
-    def _show(self, view: _CameraView, frame: m.CameraFrame, now_ns: int, t_recv_ns: int) -> None:
+    def _pair(self, view: _CameraView, frame: m.CameraFrame, now_ns: int) -> tuple[m.CameraFrame | None, str]:
+        """The depth frame to blend ``frame`` with, and how it was found ("waited": try again next tick)."""
+        if not (self.overlay_on and self.arms):
+            return None, "overlay off"
+        buf = self.feeds.depth[view.name]
+        window_ns = int(self.cfg.pair_window_ms * 1e6)
+        own = buf.matching(frame, window_ns)
+        if own is not None:
+            return own.msg, "matched"
+        if buf.received == 0:
+            return None, "no depth"  # this camera sends no depth at all: nothing to wait for
+        if view.waiting_since_ns is None:
+            view.waiting_since_ns = now_ns
+        if now_ns - view.waiting_since_ns < self.cfg.pair_wait_ms * 1e6:
+            return None, "waited"
+        earlier = buf.nearest_earlier(frame, window_ns)
+        if earlier is not None:
+            return earlier.msg, "nearest earlier"
+        return None, "too old"
+
+    def _show(
+        self,
+        view: _CameraView,
+        frame: m.CameraFrame,
+        depth: m.CameraFrame | None,
+        pairing: str,
+        now_ns: int,
+        t_recv_ns: int,
+    ) -> None:
         rgb = decode_color(frame)
-        note = ""
-        depth_rec = self.feeds.cameras[(view.name, "depth")].get()
-        if self.overlay_on and self.arms:
-            if depth_rec is None:
-                note = "no depth"
-            elif abs(depth_rec.msg.header.t_mono_ns - frame.header.t_mono_ns) > self.cfg.pair_window_ms * 1e6:
-                note = "depth too old for this frame"
-            else:
-                t0 = time.perf_counter()
-                d = depth_rec.msg
-                depth_m = decode_depth_mm(d).astype(np.float32) * np.float32(1e-3)
-                res = reach_overlay(
-                    rgb,
-                    Intrinsics.of(frame),
-                    np.asarray(frame.T_base_camera),
-                    depth_m,
-                    Intrinsics.of(d),
-                    np.asarray(d.T_base_camera),
-                    self.arms,
-                    alpha=self.alpha,
-                    stride=self.cfg.overlay_stride,
-                    colours=self.colours,
-                )
-                rgb = res.image
-                self.timing.add((time.perf_counter() - t0) * 1e3)
-                self.overlays_done += 1
-                reach = res.arm >= 0
-                note = f"m̂ max {float(res.m_hat[reach].max()):.2f}" if reach.any() else "nothing in reach"
+        notes = {"too old": "depth too old for this frame", "no depth": "no depth"}
+        note = notes.get(pairing, "")
+        if depth is not None:
+            t0 = time.perf_counter()
+            depth_m = decode_depth_mm(depth).astype(np.float32) * np.float32(1e-3)
+            res = reach_overlay(
+                rgb,
+                Intrinsics.of(frame),
+                np.asarray(frame.T_base_camera),
+                depth_m,
+                Intrinsics.of(depth),
+                np.asarray(depth.T_base_camera),
+                self.arms,
+                alpha=self.alpha,
+                stride=self.cfg.overlay_stride,
+                colours=self.colours,
+            )
+            rgb = res.image
+            self.timing.add((time.perf_counter() - t0) * 1e3)
+            self.overlays_done += 1
+            reach = res.arm >= 0
+            note = f"m̂ max {float(res.m_hat[reach].max()):.2f}" if reach.any() else "nothing in reach"
+            if pairing == "nearest earlier":
+                lag_ms = (frame.header.t_mono_ns - depth.header.t_mono_ns) * 1e-6
+                note += f" (depth {lag_ms:.0f} ms older)"
         view.image.image = rgb
         self.frames_shown += 1
         age_ms = (now_ns - t_recv_ns) * 1e-6
@@ -282,4 +375,5 @@ class CameraPanels:
         if caption != view.last_caption:
             view.caption.content = caption
             view.last_caption = caption
-        log.debug("camera %s frame %d shown (%.0f ms old)", view.name, frame.header.seq, age_ms)
+        view.shown = ShownFrame(frame, depth, pairing, rgb, caption)
+        log.debug("camera %s frame %d shown (%s, %.0f ms old)", view.name, frame.header.seq, pairing, age_ms)

@@ -17,6 +17,8 @@ import numpy as np
 import viser
 from viser import uplot
 
+from tripilot.shared.transport import Received
+
 from .feeds import Feeds
 
 JOINT_COLOURS = ("#e6194b", "#3cb44b", "#4363d8", "#f58231", "#911eb4", "#42d4f4")
@@ -75,54 +77,54 @@ class PlotSpec:
     labels: tuple[str, ...]
     colours: tuple[str, ...]
     unit: str
-    sample: Callable[[Feeds], tuple[int, np.ndarray] | None]
+    sample: Callable[[Feeds], tuple[Received[Any], np.ndarray] | None]
     dashed: tuple[bool, ...] = ()
 
 
-def _state_tau(side: int) -> Callable[[Feeds], tuple[int, np.ndarray] | None]:
-    def sample(feeds: Feeds) -> tuple[int, np.ndarray] | None:
+def _state_tau(side: int) -> Callable[[Feeds], tuple[Received[Any], np.ndarray] | None]:
+    def sample(feeds: Feeds) -> tuple[Received[Any], np.ndarray] | None:
         rec = feeds.robot_state.get()
         if rec is None:
             return None
-        return rec.t_recv_ns, rec.msg.arm_tau_nm[6 * side : 6 * side + 6]
+        return rec, rec.msg.arm_tau_nm[6 * side : 6 * side + 6]
 
     return sample
 
 
-def _cue_tau(side: int) -> Callable[[Feeds], tuple[int, np.ndarray] | None]:
-    def sample(feeds: Feeds) -> tuple[int, np.ndarray] | None:
+def _cue_tau(side: int) -> Callable[[Feeds], tuple[Received[Any], np.ndarray] | None]:
+    def sample(feeds: Feeds) -> tuple[Received[Any], np.ndarray] | None:
         rec = feeds.arm_cue.get()
         if rec is None:
             return None
-        return rec.t_recv_ns, rec.msg.tau_ff_nm[6 * side : 6 * side + 6]
+        return rec, rec.msg.tau_ff_nm[6 * side : 6 * side + 6]
 
     return sample
 
 
-def _pedal(feeds: Feeds) -> tuple[int, np.ndarray] | None:
+def _pedal(feeds: Feeds) -> tuple[Received[Any], np.ndarray] | None:
     rec = feeds.pedal_cue.get()
     if rec is None:
         return None
     c = rec.msg
-    return rec.t_recv_ns, np.concatenate([c.pedal_q_rad[:3], c.spring_centre_rad[:3]])
+    return rec, np.concatenate([c.pedal_q_rad[:3], c.spring_centre_rad[:3]])
 
 
-def _clearance(feeds: Feeds) -> tuple[int, np.ndarray] | None:
+def _clearance(feeds: Feeds) -> tuple[Received[Any], np.ndarray] | None:
     rec = feeds.pedal_cue.get()
     if rec is None:
         return None
-    return rec.t_recv_ns, np.array([rec.msg.clearance_m, rec.msg.weight_filtered])
+    return rec, np.array([rec.msg.clearance_m, rec.msg.weight_filtered])
 
 
-def _manip(m_min: float) -> Callable[[Feeds], tuple[int, np.ndarray] | None]:
-    def sample(feeds: Feeds) -> tuple[int, np.ndarray] | None:
+def _manip(m_min: float) -> Callable[[Feeds], tuple[Received[Any], np.ndarray] | None]:
+    def sample(feeds: Feeds) -> tuple[Received[Any], np.ndarray] | None:
         rec = feeds.guidance_cue.get()
         if rec is None:
             return None
         mh = np.asarray(rec.msg.m_hat, dtype=np.float64).reshape(-1)[:2]
         if mh.size < 2:
             mh = np.pad(mh, (0, 2 - mh.size), constant_values=np.nan)
-        return rec.t_recv_ns, np.array([mh[0], mh[1], m_min])
+        return rec, np.array([mh[0], mh[1], m_min])
 
     return sample
 
@@ -172,6 +174,7 @@ class Plots:
         cap = int(window_s * sample_hz * 1.5) + 8
         self.buffers = [RollingBuffer(len(s.labels), cap) for s in self.specs]
         self._last_src_ns = [0 for _ in self.specs]
+        self._last_src: list[Received[Any] | None] = [None for _ in self.specs]
         self.handles: list[viser.GuiUplotHandle] = []
         for spec in self.specs:
             series: list[uplot.Series] = [{"label": "t [s]"}]
@@ -197,21 +200,29 @@ class Plots:
             got = spec.sample(feeds)
             if got is None:
                 continue
-            t_ns, values = got
+            rec, values = got
+            t_ns = rec.t_recv_ns
             if t_ns == self._last_src_ns[i] or now_ns - self._last_src_ns[i] < self._min_dt_ns:
                 continue
             if self._last_src_ns[i] and t_ns - self._last_src_ns[i] > 4 * self._min_dt_ns + 200_000_000:
                 self.buffers[i].gap(self._last_src_ns[i] * 1e-9 + 1e-3)
             self._last_src_ns[i] = t_ns
+            self._last_src[i] = rec
             self.buffers[i].add(t_ns * 1e-9, values)
 
     def redraw(self, now_ns: int) -> None:
-        now_s = now_ns * 1e-9
         for buf, handle in zip(self.buffers, self.handles, strict=True):
-            if len(buf) == 0:
+            newest = buf.last()
+            if newest is None:
                 continue
+            # A message that arrived after the tick began is "now", not in the future (x stays <= 0).
+            now_s = max(now_ns * 1e-9, newest[0])
             t, v = buf.window(now_s, self.window_s)
             handle.data = (t, *(v[:, j] for j in range(v.shape[1])))
+
+    def sampled(self, index: int) -> Received[Any] | None:
+        """The message the newest sample of one plot was taken from (its time is that message's arrival)."""
+        return self._last_src[index]
 
     def latest(self, index: int) -> np.ndarray | None:
         """The newest sample of one plot (for tests and the status line)."""

@@ -200,6 +200,7 @@ class DashboardScene:
         self._last_scan_seq = -1
         self._last_clear_seq = -1
         self._label_text: dict[str, str] = {}
+        self._hand_colour: dict[str, tuple[int, int, int]] = {}
         self.updates = {"robot": 0, "base": 0, "lidar": 0, "clearance": 0, "arrows": 0}
 
     # -- construction helpers --------------------------------------------------------
@@ -410,9 +411,11 @@ class DashboardScene:
             if self._label_text.get(name) != text:
                 self.hand_labels[name].text = text
                 self._label_text[name] = text
-                if hand.m_hat is not None:
-                    r, g, b = (int(c) for c in colour_m_hat(np.array([hand.m_hat]), self.colours)[0])
+            if hand.m_hat is not None:
+                r, g, b = (int(c) for c in colour_m_hat(np.array([hand.m_hat]), self.colours)[0])
+                if self._hand_colour.get(name) != (r, g, b):  # only a change costs a message
                     sphere.color = (r, g, b)
+                    self._hand_colour[name] = (r, g, b)
 
     def set_field_mode(self, mode: str, hands: dict[str, HandState] | None = None) -> None:
         """Reachability view: "off", "volume" (every grid point) or "slice" (the layer at hand height)."""

@@ -16,7 +16,15 @@ Parameters default to the paper's tab:app_control and tab:app_timing.
 
 from .clearance import ClearanceConfig, bin_angles_rad, clearance_from_points, clearance_profile, scan_points_base
 from .field import BatchKinematics, ManipulabilityField, kinematics_fingerprint
-from .freshness import CLEARANCE, FOLLOWER_EFFORT, JOINT_STATE, Freshness, FreshnessConfig, InputState
+from .freshness import (
+    CLEARANCE,
+    FOLLOWER_EFFORT,
+    JOINT_STATE,
+    LEADER_STATE,
+    Freshness,
+    FreshnessConfig,
+    InputState,
+)
 from .guidance import Guidance, GuidanceConfig, GuidanceOutput, fuse_base_intent, guide_direction
 from .pedal import (
     PedalCue,
@@ -35,6 +43,7 @@ __all__ = [
     "CLEARANCE",
     "FOLLOWER_EFFORT",
     "JOINT_STATE",
+    "LEADER_STATE",
     "BatchKinematics",
     "ClearanceConfig",
     "ForceReflection",

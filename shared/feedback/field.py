@@ -45,7 +45,9 @@ show "out of reach" exactly (:meth:`ManipulabilityField.value_masked`).
 Approximation. A 3-64-64-1 tanh MLP (smooth, cheap to differentiate) is fitted
 with torch (Adam, cosine schedule) on 90 % of the voxels and scored on the
 held-out 10 % (MAE, RMSE,
-max error, R^2, stored in the artifact's metadata). At run time it is evaluated
+max error, R^2, stored in the artifact's metadata), and on the same held-out
+points for what guidance makes of it: how often m-hat takes the gate decision
+(stretched |x| > r_stretch and m < m_min) as m does (:func:`gate_agreement`). At run time it is evaluated
 in numpy only (no torch import): about 10-20 us per value + gradient.
 
 Artifact. ``data/manipulability_field.npz`` (weights) beside
@@ -384,7 +386,42 @@ def accuracy(m_true: np.ndarray, m_pred: np.ndarray) -> dict[str, float]:
     }
 
 
+def gate_agreement(
+    x_m: np.ndarray, m_true: np.ndarray, m_pred: np.ndarray, *, r_stretch_m: float, m_min: float
+) -> dict[str, float]:
+    """How often m-hat takes guidance's gate decision as m would: active iff |x| > r_stretch and m < m_min.
+
+    ``x_m`` (N, 3) in the arm base frame, as guidance measures |x|. ``agreement`` is over all N points,
+    ``agreement_stretched`` over the stretched ones (the only ones where m matters); ``missed``: m says
+    active, m-hat not; ``false_active``: m-hat says active, m not.
+    """
+    stretched = np.linalg.norm(np.atleast_2d(x_m), axis=1) > r_stretch_m
+    on_true = stretched & (np.asarray(m_true) < m_min)
+    on_pred = stretched & (np.asarray(m_pred) < m_min)
+    same = on_true == on_pred
+    n_st = int(stretched.sum())
+    return {
+        "r_stretch_m": float(r_stretch_m),
+        "m_min": float(m_min),
+        "count": int(same.shape[0]),
+        "stretched": n_st,
+        "agreement": float(same.mean()) if same.size else float("nan"),
+        "agreement_stretched": float(same[stretched].mean()) if n_st else float("nan"),
+        "active_m": int(on_true.sum()),
+        "active_m_hat": int(on_pred.sum()),
+        "missed": int((on_true & ~on_pred).sum()),
+        "false_active": int((on_pred & ~on_true).sum()),
+    }
+
+
 # --------------------------------------------------------------------------- training (torch, offline only)
+
+
+def holdout_indices(n: int, fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """(held-out, train) indices of :func:`train_mlp`'s split; the same seed gives the same split again."""
+    perm = np.random.default_rng(seed).permutation(n)
+    n_hold = max(1, round(fraction * n))
+    return perm[:n_hold], perm[n_hold:]
 
 
 @dataclass(frozen=True)
@@ -417,11 +454,8 @@ def train_mlp(
 
     torch.manual_seed(cfg.seed)
     torch.set_num_threads(cfg.threads)
-    rng = np.random.default_rng(cfg.seed)
     n = x.shape[0]
-    perm = rng.permutation(n)
-    n_hold = max(1, round(cfg.holdout_fraction * n))
-    hold, train = perm[:n_hold], perm[n_hold:]
+    hold, train = holdout_indices(n, cfg.holdout_fraction, cfg.seed)
     lo, hi = x.min(axis=0), x.max(axis=0)
     centre = 0.5 * (lo + hi)
     scale = 0.5 * (hi - lo)

@@ -11,7 +11,18 @@ input                  rate     slack      floor       budget
 clearance (lidar)      10 Hz    3 periods  50 ms       300 ms
 follower_effort        100 Hz   3 periods  50 ms       50 ms
 joint_state            100 Hz   3 periods  50 ms       50 ms
+leader_state           200 Hz   3 periods  100 ms      100 ms
 =====================  =======  =========  ==========  ===========
+
+``leader_state`` is the age of the leader arms' newest joint sample (the
+PiPER's 0x2A5-0x2A7 feedback, about 200 Hz as the simulated firmware sends it;
+the vendor does not document the real rate; the station's own device, stamped
+on its own clock): reflection renders g(q_lead) and guidance evaluates q_lead, so a
+frozen leader sample gates both off as well (gravity compensation only, no
+guidance), at the latest when the driver's own silence deadline (100 ms on the
+rig) flags it as a fault; its 100 ms floor keeps a busy host's scheduling gaps
+(the simulated firmware of ``--hardware sim-can`` shares the station's cores)
+from flickering the force channel.
 
 Ages are judged only on the receiver's own monotonic clock: :meth:`Freshness.update`
 takes the *arrival* time stamped locally (``time.monotonic_ns()`` in the
@@ -39,6 +50,8 @@ log = logging.getLogger(__name__)
 CLEARANCE = "clearance"
 FOLLOWER_EFFORT = "follower_effort"
 JOINT_STATE = "joint_state"
+LEADER_STATE = "leader_state"
+INPUTS = (CLEARANCE, FOLLOWER_EFFORT, JOINT_STATE, LEADER_STATE)
 
 
 @dataclass(frozen=True)
@@ -58,11 +71,18 @@ class FreshnessConfig:
     joint_state_min_budget_ms: float = setting(
         50.0, "Never judge joint state stale sooner than this", min=1.0, unit="ms"
     )
+    leader_state_rate_hz: float = setting(
+        200.0, "Leader arms' joint feedback rate (PiPER 0x2A5-0x2A7)", min=0.1, unit="Hz"
+    )
+    leader_state_slack_periods: float = setting(3.0, "The leader sample is stale after this many periods", min=1.0)
+    leader_state_min_budget_ms: float = setting(
+        100.0, "Never judge the leader sample stale sooner than this", min=1.0, unit="ms"
+    )
 
     def budgets_ms(self) -> dict[str, float]:
         """Budget per input: max(slack x period, floor)."""
         out: dict[str, float] = {}
-        for name in (CLEARANCE, FOLLOWER_EFFORT, JOINT_STATE):
+        for name in INPUTS:
             rate = float(getattr(self, f"{name}_rate_hz"))
             slack = float(getattr(self, f"{name}_slack_periods"))
             floor = float(getattr(self, f"{name}_min_budget_ms"))

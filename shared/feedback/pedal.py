@@ -75,9 +75,9 @@ class PedalCueConfig:
     delta_m: float = setting(0.01, "Smoothstep width delta of the weight's two corners", min=0.0, unit="m")
     alpha: float = setting(0.1, "Cue filter: w_f += alpha (w - w_f) per render tick", min=0.0, max=1.0)
     alpha_ref_hz: float = setting(
-        0.0,
-        "0: alpha applies per render tick (paper). >0: alpha is per tick at this rate and is rescaled to the real "
-        "tick interval, keeping the filter's time constant (20 = the paper's pedal render rate)",
+        20.0,
+        "alpha is per tick at this rate (20 = the paper's pedal render rate, tab:app_timing) and is rescaled to the "
+        "real tick interval, so the filter keeps the paper's time constant; 0 = apply alpha per tick as is",
         min=0.0,
         unit="Hz",
     )

@@ -27,6 +27,23 @@ without it and stays right on every firmware.
 When the follower effort is stale (None) or the channel is off, the leader
 gets gravity compensation only, ``tau_ff = g(q_lead)``: "stale inputs render
 zero cue". The filter restarts from the first fresh sample afterwards.
+
+The leader's MIT target. The leader is commanded with q* = q_lead (its own
+current joints) and dq* = 0, so its MIT law reduces to
+``tau = -K_d dq + tau_ff`` plus a spring ``K_p (q_lead(t_cmd) - q)`` that spans
+only one loop period: low-gain damping for feel, with the contact cue carried
+by eq. (1) alone. Pulling the leader toward the follower's measured pose
+(q* = q_fol) would add a second, position-error reflection of the same contact
+(already in tau_fol - g(q_fol)), drag the operator's hand with the follower's
+free-space tracking lag and close a position-position loop over the network,
+which the paper does not claim (it renders bounded cues, no transparency
+theorem). And on the PiPER the paper's leader K_p (0.05 / 0.1) is below the MIT
+kp field's resolution (12 bits over 0-500, one code = 0.122) and reaches the
+joint as 0 anyway (:func:`leader_wire_gains`): the authors' leaders cannot have
+had a position spring, whatever target they sent.
+
+The follower's gains are the robot's (``gains.kp`` / ``gains.kd`` of the robot
+service); this module only renders the leader side.
 """
 
 from __future__ import annotations
@@ -39,6 +56,7 @@ import numpy as np
 
 from ..config import setting
 from ..hardware.piper.firmware import FirmwareProfile, joint_tau_limits_nm, profile_for, quantize_mit_torque
+from ..hardware.piper.protocol import encode_mit_batch
 
 log = logging.getLogger(__name__)
 
@@ -55,8 +73,6 @@ class GravityModel(Protocol):
 class ReflectionConfig:
     """tab:app_control's arm-reflection parameters (defaults are the paper's values)."""
 
-    follower_kp: float = setting(7.0, "Follower MIT kp, the value sent in the wire field", min=0.0, max=500.0)
-    follower_kd: float = setting(0.8, "Follower MIT kd, the value sent in the wire field", min=-5.0, max=5.0)
     leader_kp: tuple[float, float, float, float, float, float] = setting(
         (0.05, 0.1, 0.1, 0.05, 0.1, 0.1), "Leader MIT kp per joint (low: easy to move)", min=0.0, max=500.0
     )
@@ -70,7 +86,11 @@ class ReflectionConfig:
         (0.5, 0.15, 0.6, 0.5, 0.15, 0.6), "Reflection strength s_i per joint", min=0.0, max=1.0
     )
     tau_max_nm: float = setting(18.0, "Leader torque limit: clip the final feed-forward", min=0.0, unit="N·m")
-    firmware: str = setting("S-V1.8-7", "Leader arms' firmware version (decides the MIT torque field's range)")
+    firmware: str = setting(
+        "S-V1.8-7",
+        "Leader arms' firmware (decides the MIT torque field's range and scale) for leaders that do not report "
+        "one; PiPER leaders report theirs over 0x4AF and the station uses that, warning on a mismatch",
+    )
 
     def validate(self) -> None:
         profile_for(self.firmware)
@@ -81,12 +101,14 @@ class ReflectionOutput:
     """One leader tick for one arm. Torques in joint N·m, per joint 1-6.
 
     ``tau_ff_nm`` is what to send (representable on the firmware);
-    ``tau_requested_nm`` eq. (1) after the 18 N·m clip, before the field's
-    limits. ``clipped``: the 18 N·m clip acted; ``clamped``: the MIT field's
-    range acted (either means the operator feels less than eq. (1) asks).
+    ``tau_eq1_nm`` eq. (1) as computed, before any limit; ``tau_requested_nm``
+    the same after the 18 N·m clip, before the field's limits. ``clipped``: the
+    18 N·m clip acted; ``clamped``: the MIT field's range acted (either means
+    the operator feels less than eq. (1) asks).
     """
 
     tau_ff_nm: np.ndarray
+    tau_eq1_nm: np.ndarray
     tau_requested_nm: np.ndarray
     tau_residual_nm: np.ndarray
     tau_filtered_nm: np.ndarray
@@ -110,9 +132,13 @@ class ReflectionOutput:
 class ForceReflection:
     """Eq. (1) for one leader arm, with the effort filter's state. One instance per arm, one thread."""
 
-    def __init__(self, model: GravityModel, cfg: ReflectionConfig | None = None) -> None:
+    def __init__(
+        self, model: GravityModel, cfg: ReflectionConfig | None = None, *, firmware: str | None = None
+    ) -> None:
+        """``firmware``: the version the leader reported (0x4AF); None uses ``cfg.firmware``."""
         self.cfg = cfg or ReflectionConfig()
-        self.profile: FirmwareProfile = profile_for(self.cfg.firmware)
+        self.firmware = firmware or self.cfg.firmware
+        self.profile: FirmwareProfile = profile_for(self.firmware)
         self.model = model
         self._s = np.asarray(self.cfg.scale, dtype=np.float64)
         self._kp = np.asarray(self.cfg.leader_kp, dtype=np.float64)
@@ -127,7 +153,7 @@ class ForceReflection:
         self._was_stale: bool | None = None
         log.info(
             "force reflection on firmware %s (%s): MIT field up to %s N·m per joint",
-            self.cfg.firmware,
+            self.firmware,
             self.profile.name,
             np.array2string(self._field_limit, precision=1),
         )
@@ -192,8 +218,9 @@ class ForceReflection:
             residual = tau_r - g_fol
             requested = g_lead - residual * self._s
         if enabled and stale != self._was_stale and self._was_stale is not None:
-            log.info("force reflection %s", "gravity only: follower effort stale" if stale else "reflecting again")
+            log.info("force reflection %s", "gravity only: an input is stale" if stale else "reflecting again")
         self._was_stale = stale if enabled else None
+        eq1 = np.asarray(requested, dtype=np.float64).copy()
         lim = self.cfg.tau_max_nm
         clipped = np.abs(requested) > lim
         requested = np.clip(requested, -lim, lim)
@@ -206,6 +233,7 @@ class ForceReflection:
             tau_ff = np.where(over, back, tau_ff)
         return ReflectionOutput(
             tau_ff_nm=tau_ff,
+            tau_eq1_nm=eq1,
             tau_requested_nm=requested,
             tau_residual_nm=residual.copy(),
             tau_filtered_nm=tau_r.copy(),
@@ -219,3 +247,32 @@ class ForceReflection:
             kp=self._kp.copy(),
             kd=self._kd.copy(),
         )
+
+
+def leader_wire_gains(cfg: ReflectionConfig, profile: FirmwareProfile | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(kp, kd) per joint as the PiPER MIT frame really carries them (12-bit fields over 0-500 and -5..5).
+
+    The paper's leader kp (0.05, 0.1) lies below one kp code (500 / 4095 = 0.122) and decodes to 0: the
+    leader's spring term vanishes on the wire, only its damping and tau_ff reach the joint.
+    """
+    zeros = np.zeros(_J)
+    batch = encode_mit_batch(
+        zeros,
+        zeros,
+        np.asarray(cfg.leader_kp, dtype=np.float64),
+        np.asarray(cfg.leader_kd, dtype=np.float64),
+        zeros,
+        profile or profile_for(cfg.firmware),
+    )
+    return batch.sent[2].copy(), batch.sent[3].copy()
+
+
+def lost_gains(cfg: ReflectionConfig) -> list[str]:
+    """The configured non-zero leader gains that the wire turns into 0 or into the opposite sign, e.g. ``kp[J1]``."""
+    kp, kd = leader_wire_gains(cfg)
+    out: list[str] = []
+    for name, want, got in (("kp", cfg.leader_kp, kp), ("kd", cfg.leader_kd, kd)):
+        for j, (w, g) in enumerate(zip(want, got, strict=True)):
+            if w != 0.0 and (g == 0.0 or (g > 0.0) != (w > 0.0)):
+                out.append(f"{name}[J{j + 1}] {w:g} -> {g:.4g}")
+    return out

@@ -10,9 +10,16 @@ cameras ride on the gripper, so their pose in the base frame is the parent's
 pose at capture time (``parent_pose``) times the configured mount.
 
 A capture thread per camera waits for frames with a timeout, so a camera that
-stops delivering is a fault, never a hang. A missing camera (or a missing
-pyrealsense2) is a clear :class:`DeviceError` if ``required``; otherwise that
-camera is left out and logged once (degraded mode).
+stops delivering is a fault, never a hang. After ``reopen_after_s`` without a
+frame (an unplugged cable: librealsense's pipeline does not come back by itself
+on the old device handle) the thread stops the pipeline and reopens the camera
+by serial, with backoff (0.25 s doubling to 5 s), until it delivers again; the
+fault stays listed meanwhile. A missing camera (or a missing pyrealsense2) is a
+clear :class:`DeviceError` if ``required``; otherwise that camera is left out
+and logged once (degraded mode).
+
+``RealSenseCameras(..., rs=module)`` injects the pyrealsense2 module (tests use a
+fake with the same pipeline API where no camera or library exists).
 
 Depth units: librealsense reports raw z16 values times the sensor's depth
 scale. The D435 defaults to 1 mm per unit, the D405 to 0.1 mm, so the raw value
@@ -39,6 +46,8 @@ from .rig import CameraConfig
 log = logging.getLogger(__name__)
 
 INSTALL_HINT = "pip install 'tripilot-ff[realsense]' (pyrealsense2; on ARM build librealsense with its Python binding)"
+#: Backoff between attempts to reopen a camera that stopped delivering (doubling from the first to the second).
+REOPEN_BACKOFF_S = (0.25, 5.0)
 
 
 # --------------------------------------------------------------------------- pure helpers
@@ -213,7 +222,7 @@ ParentPose = Callable[[str], np.ndarray]
 
 
 class _Camera:
-    """One opened camera: pipeline, align, intrinsics, depth scale, capture thread, latest capture."""
+    """One opened camera: pipeline, align, intrinsics, depth scale, capture thread (with reopen), latest capture."""
 
     def __init__(self, rs: Any, cfg: CameraConfig, serial: str, parent_pose: ParentPose | None) -> None:
         self.cfg = cfg
@@ -221,14 +230,33 @@ class _Camera:
         self._rs = rs
         self._parent_pose = parent_pose
         self._mount = mount_transform(cfg)
-        self.pipeline = rs.pipeline()
+        self.pipeline: Any = None
+        self.align: Any = None
+        self.intrinsics = Intrinsics(0.0, 0.0, 0.0, 0.0, cfg.width, cfg.height)
+        self.depth_scale_m = 0.001
+        self._start()
+        self.latest: list[CameraImage] = []
+        self.fault = ""
+        self.frames = 0
+        self.timeouts = 0
+        self.reopens = 0
+        self.reopen_attempts = 0
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._capture, name=f"rs-{cfg.name}", daemon=True)
+        self._thread.start()
+
+    def _start(self) -> None:
+        """Start a pipeline on this serial (colour, and depth if configured); read intrinsics and depth scale."""
+        rs, cfg, serial = self._rs, self.cfg, self.serial
+        pipeline = rs.pipeline()
         config = rs.config()
         config.enable_device(serial)
         config.enable_stream(rs.stream.color, cfg.width, cfg.height, rs.format.rgb8, cfg.fps)
         if cfg.depth:
             config.enable_stream(rs.stream.depth, cfg.width, cfg.height, rs.format.z16, cfg.fps)
         try:
-            profile = self.pipeline.start(config)
+            profile = pipeline.start(config)
         except RuntimeError as exc:
             raise DeviceError(
                 f"camera {cfg.name} ({serial}): cannot start {cfg.width}x{cfg.height} at {cfg.fps} Hz "
@@ -242,14 +270,7 @@ class _Camera:
         if cfg.depth:
             self.depth_scale_m = float(profile.get_device().first_depth_sensor().get_depth_scale())
         self.align = rs.align(rs.stream.color) if cfg.depth else None
-        self.latest: list[CameraImage] = []
-        self.fault = ""
-        self.frames = 0
-        self.timeouts = 0
-        self._lock = threading.Lock()
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._capture, name=f"rs-{cfg.name}", daemon=True)
-        self._thread.start()
+        self.pipeline = pipeline
 
     def _T_base_camera(self) -> np.ndarray:  # noqa: N802 (frame notation)
         if self.cfg.parent == "base" or self._parent_pose is None:
@@ -257,17 +278,66 @@ class _Camera:
         out: np.ndarray = self._parent_pose(self.cfg.parent) @ self._mount
         return out
 
+    def _set_fault(self, text: str) -> None:
+        if text != self.fault:
+            log.warning("%s", text)
+        self.fault = text
+
+    def _drop_pipeline(self) -> None:
+        pipeline, self.pipeline = self.pipeline, None
+        if pipeline is not None:
+            with contextlib.suppress(RuntimeError):
+                pipeline.stop()
+
+    def _reopen(self) -> bool:
+        """One attempt to get the camera back; True when it streams again."""
+        self.reopen_attempts += 1
+        name = self.cfg.name
+        try:
+            if self.serial not in connected_serials(self._rs):
+                raise DeviceError("not connected")
+            self._start()
+        except (DeviceError, RuntimeError) as exc:
+            self._drop_pipeline()
+            self._set_fault(f"camera {name}: not delivering; reopening {self.serial} with backoff ({exc})")
+            return False
+        self.reopens += 1
+        log.info("camera %s: reopened %s (reopen %d)", name, self.serial, self.reopens)
+        return True
+
     def _capture(self) -> None:
+        last_frame_s = time.monotonic()
+        backoff = REOPEN_BACKOFF_S[0]
+        next_reopen_s = 0.0
         while not self._stop.is_set():
+            if self.pipeline is None:
+                now = time.monotonic()
+                if now < next_reopen_s:
+                    self._stop.wait(min(next_reopen_s - now, 0.05))
+                    continue
+                if self._reopen():
+                    backoff = REOPEN_BACKOFF_S[0]
+                    last_frame_s = time.monotonic()
+                else:
+                    next_reopen_s = time.monotonic() + backoff
+                    backoff = min(2.0 * backoff, REOPEN_BACKOFF_S[1])
+                continue
             try:
                 frames = self.pipeline.wait_for_frames(self.cfg.frame_timeout_ms)
             except RuntimeError as exc:
                 self.timeouts += 1
-                text = f"camera {self.cfg.name}: no frames within {self.cfg.frame_timeout_ms} ms ({exc})"
-                if text != self.fault:
-                    log.warning("%s", text)
-                self.fault = text
+                self._set_fault(f"camera {self.cfg.name}: no frames within {self.cfg.frame_timeout_ms} ms ({exc})")
+                silent_s = time.monotonic() - last_frame_s
+                if silent_s >= self.cfg.reopen_after_s:
+                    log.warning(
+                        "camera %s: no frames for %.1f s (unplugged?): closing its pipeline to reopen it",
+                        self.cfg.name,
+                        silent_s,
+                    )
+                    self._drop_pipeline()
+                    next_reopen_s = time.monotonic()
                 continue
+            last_frame_s = time.monotonic()
             t_ns = time.monotonic_ns()
             if self.align is not None:
                 frames = self.align.process(frames)
@@ -302,8 +372,7 @@ class _Camera:
     def close(self) -> None:
         self._stop.set()
         self._thread.join(timeout=2.0 + self.cfg.frame_timeout_ms / 1000.0)
-        with contextlib.suppress(RuntimeError):
-            self.pipeline.stop()
+        self._drop_pipeline()
 
 
 class RealSenseCameras:
@@ -313,7 +382,9 @@ class RealSenseCameras:
     in the base frame now; it is required when a camera's parent is not ``base``.
     """
 
-    def __init__(self, configs: Sequence[CameraConfig], *, parent_pose: ParentPose | None = None) -> None:
+    def __init__(
+        self, configs: Sequence[CameraConfig], *, parent_pose: ParentPose | None = None, rs: Any = None
+    ) -> None:
         names = [c.name for c in configs]
         if len(set(names)) != len(names):
             raise ConfigError(f"cameras: names must be unique, got {names}")
@@ -322,6 +393,7 @@ class RealSenseCameras:
                 raise ConfigError(f"camera {c.name}: parent {c.parent!r} moves; a parent_pose provider is needed")
         self.configs = tuple(configs)
         self._parent_pose = parent_pose
+        self._rs = rs
         self._cams: dict[str, _Camera] = {}
         self.absent: tuple[str, ...] = ()
         self.camera_names: tuple[str, ...] = ()
@@ -331,7 +403,7 @@ class RealSenseCameras:
         if not self.configs:
             return
         try:
-            rs = import_pyrealsense2()
+            rs = self._rs if self._rs is not None else import_pyrealsense2()
         except DeviceError as exc:
             required = [c.name for c in self.configs if c.required]
             if required:
@@ -386,6 +458,10 @@ class RealSenseCameras:
     @property
     def faults(self) -> tuple[str, ...]:
         return tuple(c.fault for c in self._cams.values() if c.fault)
+
+    def camera(self, name: str) -> _Camera:
+        """One opened camera (its counters: frames, timeouts, reopens, reopen_attempts)."""
+        return self._cams[name]
 
     def close(self) -> None:
         cams, self._cams = self._cams, {}

@@ -10,19 +10,31 @@ Items the protocol reference marks [UNCONFIRMED] or [NOT FOUND] are settings
 here, never constants, so a lab can correct them without code changes:
 ``RangerConfig.base_timeout_s`` (the base's own 0x111 receive timeout),
 ``LidarConfig.angle_direction`` (the C1's angular direction),
-``LidarConfig.scan_mode`` (whether DenseBoost exists on the C1) and
-``LidarConfig.motor_control`` (DTR line or SET_MOTOR_PWM).
+``LidarConfig.scan_mode`` (whether DenseBoost exists on the C1),
+``LidarConfig.motor_control`` (DTR line or SET_MOTOR_PWM),
+``PiperArmConfig.enable_all_code`` (0x471's "all motors" code),
+``PiperArmConfig.trust_unconfirmed_mit`` (the MIT layout of firmware >= S-V1.8-8),
+``PiperArmConfig.trust_unconfirmed_shared_bus`` (two arms on one bus: 0x251-0x266 and
+0x4AF are not moved by the 0x470 id offset, and whether the MIT ids move is unconfirmed),
+``PiperArmConfig.low_speed_timeout_s`` (the 0x261-0x266 rate) and
+``DamiaoMotorConfig.can_timeout_s`` (register 9; its factory default is not known).
 
 A table missing from the file keeps the field's default (e.g. the left follower
 on ``can_left``, the base on ``can_base`` at 500 kbit/s). Validation refuses two
-devices that would collide on one bus (same interface and CAN ids, or the same
-interface at two bitrates), with the fix in the message.
+devices that would collide on one bus (same interface and CAN ids, the same
+interface at two bitrates, or two PiPERs on one bus without the explicit opt-in),
+with the fix in the message.
+
+:func:`example_rig_text` is the example rig shipped inside the package (the same
+file as the repository's ``deploy/rig.toml``), so ``tripilot doctor --example-rig``
+works outside a checkout.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from importlib import resources
 from typing import Literal
 
 import numpy as np
@@ -40,6 +52,17 @@ C1_BAUDRATE = 460_800
 PIPER_ID_OFFSETS = (0x00, 0x10, 0x20)
 #: Where a camera can be rigidly mounted; wrist cameras ride on the gripper (TCP) frame.
 CAMERA_PARENTS = ("base", "left_gripper", "right_gripper")
+#: 0x471 "all motors" codes in use: 7 (piper_sdk EnablePiper) and 0xFF (pyAgxArm); hardware-protocols §1.8.
+PIPER_ENABLE_ALL_CODES = (7, 0xFF)
+#: Register 9 (TIMEOUT) counts in 50 us units (hardware-protocols §2.7).
+DAMIAO_TIMEOUT_UNIT_S = 50e-6
+#: The example rig inside the package (identical to the repository's deploy/rig.toml).
+EXAMPLE_RIG_RESOURCE = "rig_example.toml"
+
+
+def example_rig_text() -> str:
+    """The example rig file shipped in the package: ``tripilot doctor --example-rig > rig.toml``."""
+    return resources.files(__package__).joinpath(EXAMPLE_RIG_RESOURCE).read_text(encoding="utf-8")
 
 
 def _check_unit_signs(path: str, signs: tuple[float, ...]) -> None:
@@ -87,7 +110,39 @@ class PiperArmConfig:
         "mit", "Follower tracking: 'mit' (wire kp/kd from the robot service) or 'position' (firmware MOVE J)"
     )
     position_speed_pct: int = setting(100, "Speed percent for position mode (0x151 byte 2)", min=1, max=100)
-    feedback_timeout_s: float = setting(0.1, "No feedback for this long is a fault", min=0.01, max=2.0, unit="s")
+    feedback_timeout_s: float = setting(
+        0.08,
+        "No joint (0x2A5-0x2A7) or driver (0x251-0x256) feedback for this long is a fault; with the 5 ms "
+        "supervisor poll a silent arm is reported within 100 ms",
+        min=0.01,
+        max=2.0,
+        unit="s",
+    )
+    low_speed_timeout_s: float = setting(
+        0.5,
+        "A joint whose 0x261-0x266 frame (enable bit6, driver status) is older than this reads as disabled "
+        "[their rate is NOT FOUND; the simulator sends 50-200 Hz]",
+        min=0.02,
+        max=5.0,
+        unit="s",
+    )
+    enable_all_code: int = setting(
+        7,
+        "0x471 'all motors' code: 7 (piper_sdk EnablePiper) or 255 (0xFF, pyAgxArm) [UNCONFIRMED which one the "
+        "firmware wants; if enable never confirms, try the other]",
+        min=7,
+        max=255,
+    )
+    trust_unconfirmed_mit: bool = setting(
+        False,
+        "Allow MIT control on firmware >= S-V1.8-8, whose 12-bit torque frame layout is [UNCONFIRMED] "
+        "(the documented guess is used)",
+    )
+    trust_unconfirmed_shared_bus: bool = setting(
+        False,
+        "Allow this arm on a bus shared with another PiPER (distinct id_offset): 0x251-0x266 and 0x4AF are not "
+        "moved by the id offset and whether the MIT ids 0x15A-0x15F move is [UNCONFIRMED]; set it on both arms",
+    )
     command_rate_hz: float = setting(
         200.0, "Follower command rate (0x151 + six MIT frames, or 0x151 + 0x155-0x157)", min=20.0, max=1000.0, unit="Hz"
     )
@@ -116,6 +171,8 @@ class PiperArmConfig:
         _check_unit_signs("joint_signs", self.joint_signs)
         if self.id_offset not in PIPER_ID_OFFSETS:
             raise ConfigError(f"id_offset: {self.id_offset} must be one of 0, 16 (0x10) or 32 (0x20)")
+        if self.enable_all_code not in PIPER_ENABLE_ALL_CODES:
+            raise ConfigError(f"enable_all_code: {self.enable_all_code} must be 7 (piper_sdk) or 255 (0xFF, pyAgxArm)")
 
     @property
     def firmware(self) -> str | None:
@@ -133,9 +190,33 @@ class DamiaoMotorConfig:
     p_max: float = setting(12.5, "MIT position range +-p_max (register 21, PMAX) [rad]", min=0.1, max=100.0)
     v_max: float = setting(30.0, "MIT velocity range +-v_max (register 22, VMAX) [rad/s]", min=0.1, max=200.0)
     t_max: float = setting(10.0, "MIT torque range +-t_max (register 23, TMAX) [N·m]", min=0.1, max=200.0)
+    can_timeout_s: float = setting(
+        0.1,
+        "The motor's own CAN timeout, written to register 9 (50 us units) at connect and read back: with no "
+        "command for this long the motor disables itself (limp, error 0xD), also while the host or its bus is "
+        "down; 0 = off [factory default NOT FOUND]",
+        min=0.0,
+        max=10.0,
+        unit="s",
+    )
+    travel_rad: float = setting(
+        1.0,
+        "Pedal axis travel from its zero (+-, after sign and offset): feedback beyond it (plus 0.05 rad) is "
+        "rejected as corrupt; 0 = only the +-p_max wire range",
+        min=0.0,
+        max=100.0,
+        unit="rad",
+    )
 
     def validate(self) -> None:
         _check_unit_signs("sign", (self.sign,))
+        if 0.0 < self.can_timeout_s < DAMIAO_TIMEOUT_UNIT_S:
+            raise ConfigError(f"can_timeout_s: {self.can_timeout_s} s rounds to 0 (off) in 50 us units; use 0 for off")
+
+    @property
+    def can_timeout_units(self) -> int:
+        """``can_timeout_s`` in register 9's 50 us units."""
+        return round(self.can_timeout_s / DAMIAO_TIMEOUT_UNIT_S)
 
 
 @dataclass(frozen=True)
@@ -146,13 +227,24 @@ class RangerConfig:
     bus: CanBusConfig = setting(
         CanBusConfig(channel="can_base", bitrate=RANGER_BITRATE), "The base's CAN interface (500 kbit/s)"
     )
-    command_rate_hz: float = setting(50.0, "0x111 send rate; ugv_sdk: must be >= 50 Hz", min=50.0, max=200.0, unit="Hz")
+    command_rate_hz: float = setting(
+        100.0,
+        "0x111 send rate; ugv_sdk: must be >= 50 Hz, so 100 Hz leaves room for a late tick (60 Hz at least)",
+        min=60.0,
+        max=200.0,
+        unit="Hz",
+    )
     timeout_s: float = setting(
-        0.2, "Upstream deadline: set_twist not called for this long sends zero velocity", min=0.02, max=2.0, unit="s"
+        0.2,
+        "Upstream deadline: set_twist not called for this long sends zero velocity; must be below base_timeout_s",
+        min=0.02,
+        max=2.0,
+        unit="s",
     )
     base_timeout_s: float = setting(
         0.5,
-        "The base's own 0x111 receive timeout [UNCONFIRMED for V3: 500 ms on its V2 siblings]",
+        "The base's own 0x111 receive timeout [UNCONFIRMED for V3: 500 ms on its V2 siblings]; the simulated "
+        "base uses it, and timeout_s must be below it so the driver's zero always comes first",
         min=0.05,
         max=5.0,
         unit="s",
@@ -197,6 +289,17 @@ class RangerConfig:
     mode_switch_timeout_s: float = setting(
         3.0, "Stop, 0x141 and 0x291 confirmation must finish within this time", min=0.2, max=30.0, unit="s"
     )
+
+    def validate(self) -> None:
+        if self.timeout_s >= self.base_timeout_s:
+            raise ConfigError(
+                f"timeout_s {self.timeout_s:g} s must be below base_timeout_s {self.base_timeout_s:g} s (the base's "
+                "own 0x111 receive timeout): the driver's staleness stop has to come first; lower timeout_s"
+            )
+        if 2.0 / self.command_rate_hz >= self.base_timeout_s:
+            raise ConfigError(
+                f"command_rate_hz {self.command_rate_hz:g} Hz is too slow for base_timeout_s {self.base_timeout_s:g} s"
+            )
 
 
 @dataclass(frozen=True)
@@ -251,6 +354,13 @@ class CameraConfig:
     frame_timeout_ms: int = setting(
         200, "wait_for_frames timeout; a late frame is a fault, never a hang", min=10, max=5000, unit="ms"
     )
+    reopen_after_s: float = setting(
+        1.0,
+        "No frames for this long (an unplug): stop the pipeline and reopen the camera, with backoff, until it is back",
+        min=0.05,
+        max=60.0,
+        unit="s",
+    )
     parent: str = setting("base", "Frame the extrinsics are given in: base, left_gripper or right_gripper")
     xyz_m: tuple[float, float, float] = setting((0.0, 0.0, 0.0), "Camera origin in the parent frame", unit="m")
     rpy_rad: tuple[float, float, float] = setting(
@@ -289,25 +399,36 @@ def _default_cameras() -> tuple[CameraConfig, ...]:
     return tuple(_camera_default(n, "") for n in ("head", "left_wrist", "right_wrist"))
 
 
-def _check_can_sharing(devices: dict[str, tuple[CanBusConfig, int]]) -> None:
-    """Two devices on one interface must agree on the bitrate and must not share CAN ids."""
-    seen: dict[tuple[str, str], tuple[str, CanBusConfig, int]] = {}
-    for name, (bus, id_space) in devices.items():
+def _check_can_sharing(devices: dict[str, tuple[CanBusConfig, int, PiperArmConfig | None]], table: str) -> None:
+    """Two devices on one interface must agree on the bitrate and must not share CAN ids.
+
+    Two PiPERs with distinct id offsets also need ``trust_unconfirmed_shared_bus`` on both: the 0x470 offset
+    does not move the driver frames 0x251-0x266 or the firmware read 0x4AF, so their frames would mix.
+    """
+    seen: dict[tuple[str, str], tuple[str, CanBusConfig, int, PiperArmConfig | None]] = {}
+    for name, (bus, id_space, arm) in devices.items():
         key = (bus.interface, bus.channel)
-        if key in seen:
-            other, other_bus, other_space = seen[key]
-            if other_bus.bitrate != bus.bitrate:
+        if key not in seen:
+            seen[key] = (name, bus, id_space, arm)
+            continue
+        other, other_bus, other_space, other_arm = seen[key]
+        where = f"{name}.bus and {other}.bus are both {bus.interface}:{bus.channel}"
+        if other_bus.bitrate != bus.bitrate:
+            raise ConfigError(f"{where} but at {bus.bitrate} vs {other_bus.bitrate} bit/s: give each its own interface")
+        if other_space == id_space:
+            raise ConfigError(
+                f"{where} with the same CAN ids: give each its own interface (or a distinct PiPER id_offset)"
+            )
+        if arm is not None and other_arm is not None:
+            missing = [n for n, a in ((other, other_arm), (name, arm)) if not a.trust_unconfirmed_shared_bus]
+            if missing:
                 raise ConfigError(
-                    f"{name}.bus and {other}.bus are both {bus.interface}:{bus.channel} but at "
-                    f"{bus.bitrate} vs {other_bus.bitrate} bit/s: give each its own interface"
+                    f"{where}: two PiPERs on one bus are refused because the 0x470 id offset does not move the "
+                    "driver feedback 0x251-0x266 or the firmware read 0x4AF (and whether it moves the MIT ids "
+                    "0x15A-0x15F is [UNCONFIRMED]), so their frames would mix; give each arm its own interface, "
+                    "or accept that with trust_unconfirmed_shared_bus = true in "
+                    + " and ".join(f"[{table}.{n}]" for n in missing)
                 )
-            if other_space == id_space:
-                raise ConfigError(
-                    f"{name}.bus and {other}.bus are both {bus.interface}:{bus.channel} with the same CAN ids: "
-                    "give each its own interface (or a distinct PiPER id_offset)"
-                )
-        else:
-            seen[key] = (name, bus, id_space)
 
 
 @dataclass(frozen=True)
@@ -323,13 +444,13 @@ class RobotRigConfig:
     cameras: tuple[CameraConfig, ...] = setting(_default_cameras(), "RealSense cameras ([[robot.cameras]] tables)")
 
     def validate(self) -> None:
-        devices: dict[str, tuple[CanBusConfig, int]] = {
-            "left_follower": (self.left_follower.bus, self.left_follower.id_offset),
-            "right_follower": (self.right_follower.bus, self.right_follower.id_offset),
+        devices: dict[str, tuple[CanBusConfig, int, PiperArmConfig | None]] = {
+            "left_follower": (self.left_follower.bus, self.left_follower.id_offset, self.left_follower),
+            "right_follower": (self.right_follower.bus, self.right_follower.id_offset, self.right_follower),
         }
         if self.base.enabled:
-            devices["base"] = (self.base.bus, -1)
-        _check_can_sharing(devices)
+            devices["base"] = (self.base.bus, -1, None)
+        _check_can_sharing(devices, "robot")
         names = [c.name for c in self.cameras]
         dupes = sorted({n for n in names if names.count(n) > 1})
         if dupes:
@@ -371,10 +492,11 @@ class StationRigConfig:
             raise ConfigError(f"pedal_motors: id {clash[0]:#x} is both a motor_id and a feedback_id")
         _check_can_sharing(
             {
-                "left_leader": (self.left_leader.bus, self.left_leader.id_offset),
-                "right_leader": (self.right_leader.bus, self.right_leader.id_offset),
-                "pedal": (self.pedal_bus, -1),
-            }
+                "left_leader": (self.left_leader.bus, self.left_leader.id_offset, self.left_leader),
+                "right_leader": (self.right_leader.bus, self.right_leader.id_offset, self.right_leader),
+                "pedal": (self.pedal_bus, -1, None),
+            },
+            "station",
         )
 
 

@@ -16,9 +16,27 @@ communication-lost 0xD first) and ramps the gains back in over
 over-voltage and over-temperature errors are latched: they keep the pedal limp
 until :meth:`DamiaoPedal.clear_errors`.
 
-Set each motor's CAN timeout (register 9, 50 µs units; :meth:`DamiaoMotor.set_can_timeout`)
-so a motor goes limp by itself if this process or the bus dies; its factory
-default is [NOT FOUND].
+At connect the pedal checks each motor's registers against the rig
+(:meth:`DamiaoMotor.verify_config`): CTRL_MODE (10) must be MIT, PMAX/VMAX/TMAX
+(21-23) must equal ``p_max``/``v_max``/``t_max`` (the MIT fields scale with
+them), and it writes the motor's own CAN timeout (register 9, 50 µs units,
+``can_timeout_s``; factory default [NOT FOUND]) and reads it back. That timeout
+is what makes the motors limp while the bus or this process is down: the host
+cannot send a limp frame through a bus-off controller or an unplugged adapter,
+so the motors hold their last MIT spring until their own timeout disables them
+(error 0xD). When the bus comes back the pedal sends a limp frame (kp = kd =
+tau = 0) to every motor once they are enabled, waits for the replies to it,
+and only then ramps the spring back in, so a motor whose timeout did not fire
+never resumes at its old stiffness.
+
+Feedback has no CRC, so implausible frames are rejected (and counted in
+:attr:`DamiaoMotor.implausible_frames`): an undocumented status nibble, a
+position beyond the configured travel (or at the ±PMAX end), a velocity at
+the ±VMAX end, a position jump larger than ``v_max·dt + 0.05 rad`` since the
+last accepted frame, or a temperature jump of more than 5 °C. Three
+consecutive frames that agree with each other re-anchor the check (a real
+move, a set-zero), so one bad first frame cannot lock the motor out. Only
+accepted frames are ever published.
 """
 
 from __future__ import annotations
@@ -43,6 +61,11 @@ from . import protocol as dp
 log = logging.getLogger(__name__)
 
 PEDAL_AXES = ("x", "y", "yaw")
+#: Plausibility margins for feedback (the frame has no CRC; see the module docstring).
+JUMP_MARGIN_RAD = 0.05
+TRAVEL_MARGIN_RAD = 0.05
+TEMP_JUMP_C = 5
+REANCHOR_FRAMES = 3
 
 
 @dataclass(frozen=True)
@@ -92,6 +115,8 @@ class DamiaoMotor:
         sign: float = 1,
         offset_rad: float = 0.0,
         feedback_timeout_s: float = 0.05,
+        travel_rad: float = 0.0,
+        config_label: str = "",
     ) -> None:
         if sign not in (1, -1):
             raise ValueError(f"motor {name}: sign must be +1 or -1, got {sign}")
@@ -104,6 +129,8 @@ class DamiaoMotor:
         self.sign = int(sign)
         self.offset_rad = float(offset_rad)
         self.feedback_timeout_s = feedback_timeout_s
+        self.travel_rad = float(travel_rad)
+        self.config_label = config_label or name
         self._ep = endpoint
         self._lock = threading.Lock()
         self._fb: dp.DmFeedback | None = None
@@ -112,7 +139,14 @@ class DamiaoMotor:
         self._reg_wait: tuple[int, threading.Event] | None = None
         self._reg_reply: dp.RegisterFrame | None = None
         self.bad_frames = 0
+        self.implausible_frames = 0
+        self.last_rejected = ""
         self.feedback_frames = 0
+        self._stamp = 0.0  # receive stamp (seconds) of the last accepted frame
+        self._reanchor = True  # accept the next in-range frame without the jump check
+        self._cand: dp.DmFeedback | None = None  # frames rejected as jumps that agree with each other
+        self._cand_stamp = 0.0
+        self._cand_n = 0
         self._unanswered_since_s: float | None = None  # first command sent after the last reply
         self._watch: Watch = endpoint.watch(f"{name} feedback", [feedback_id], feedback_timeout_s)
         endpoint.subscribe(feedback_id, self._on_frame)
@@ -136,6 +170,19 @@ class DamiaoMotor:
             if self.feedback_id != 0:
                 self.bad_frames += 1
             return
+        now = time.monotonic()
+        stamp = float(msg.timestamp) if msg.timestamp else now
+        why = self._out_of_range(fb)
+        if why is None and not self._reanchor and self._fb is not None:
+            why = self._jump(self._fb, self._stamp, fb, stamp)
+            if why is not None and self._agrees_with_candidate(fb, stamp):
+                why = None  # a consistent run of frames: the motor really is there (a fast move, a set-zero)
+        if why is not None:
+            self.implausible_frames += 1
+            if why != self.last_rejected:
+                log.debug("motor %s: rejected feedback: %s", self.name, why)
+            self.last_rejected = why
+            return
         with self._lock:
             prev = self._fb
             if prev is not None and fb.err_code != prev.err_code and fb.err_code != self._pending_err:
@@ -148,8 +195,52 @@ class DamiaoMotor:
                 self._pending_err = -1
             self._fb = fb
             self._t_ns = time.monotonic_ns()
+            self._stamp = stamp
+            self._reanchor = False
+            self._cand = None
             self._unanswered_since_s = None
         self.feedback_frames += 1
+
+    def _out_of_range(self, fb: dp.DmFeedback) -> str | None:
+        """Why a frame cannot be real on its own (status nibble, travel, the wire range's saturated ends)."""
+        if not dp.is_known_status(fb.err_code):
+            return f"undocumented status nibble 0x{fb.err_code:X}"
+        lim = self.limits
+        if abs(fb.q_rad) >= lim.p_max * (1.0 - 1e-4):
+            return f"position at the ±PMAX end ({fb.q_rad:+.3f} rad)"
+        q_axis = self.sign * (fb.q_rad - self.offset_rad)
+        if self.travel_rad > 0 and abs(q_axis) > self.travel_rad + TRAVEL_MARGIN_RAD:
+            return (
+                f"position {q_axis:+.3f} rad outside the travel ±{self.travel_rad:g} rad "
+                f"(zero the pedal, or fix {self.config_label}.offset_rad / travel_rad)"
+            )
+        if abs(fb.dq_radps) >= lim.v_max * (1.0 - 1e-3):
+            return f"velocity at the ±VMAX end ({fb.dq_radps:+.2f} rad/s)"
+        return None
+
+    def _jump(self, ref: dp.DmFeedback, ref_stamp: float, fb: dp.DmFeedback, stamp: float) -> str | None:
+        """Why ``fb`` cannot follow ``ref`` (a position or temperature jump no motor makes), or None."""
+        dt = max(0.0, stamp - ref_stamp)
+        allowed = self.limits.v_max * dt + JUMP_MARGIN_RAD
+        dq = abs(fb.q_rad - ref.q_rad)
+        if dq > allowed:
+            return f"position jumped {dq:.3f} rad in {dt * 1e3:.1f} ms (more than VMAX·dt + {JUMP_MARGIN_RAD} rad)"
+        if abs(fb.t_mos_c - ref.t_mos_c) > TEMP_JUMP_C or abs(fb.t_rotor_c - ref.t_rotor_c) > TEMP_JUMP_C:
+            return f"temperature jumped ({ref.t_mos_c}->{fb.t_mos_c} C MOS, {ref.t_rotor_c}->{fb.t_rotor_c} C rotor)"
+        return None
+
+    def _agrees_with_candidate(self, fb: dp.DmFeedback, stamp: float) -> bool:
+        """Track frames rejected as jumps; True once REANCHOR_FRAMES in a row agree with each other."""
+        cand = self._cand
+        if cand is not None and self._jump(cand, self._cand_stamp, fb, stamp) is None:
+            self._cand_n += 1
+        else:
+            self._cand_n = 1
+        self._cand, self._cand_stamp = fb, stamp
+        if self._cand_n >= REANCHOR_FRAMES:
+            log.info("motor %s: feedback re-anchored after %d consistent frames", self.name, self._cand_n)
+            return True
+        return False
 
     # ------------------------------------------------------------------ commands
 
@@ -168,7 +259,8 @@ class DamiaoMotor:
         return self._special("disable")
 
     def set_zero(self) -> bool:
-        """Make the current position the motor's zero (send while disabled)."""
+        """Make the current position the motor's zero (send while disabled); the position then jumps to 0."""
+        self._reanchor = True
         return self._special("save_zero")
 
     def clear_error(self) -> bool:
@@ -217,6 +309,43 @@ class DamiaoMotor:
         """The motor disables itself (error 0xD) after this long without a command; 0 turns it off."""
         units = round(timeout_s / dp.TIMEOUT_UNIT_S)
         return int(self.write_register(dp.REG_TIMEOUT, units))
+
+    def verify_config(self, can_timeout_s: float, timeout_s: float = 0.5) -> None:
+        """Check CTRL_MODE is MIT and PMAX/VMAX/TMAX match the config; write and read back the CAN timeout.
+
+        Raises a DeviceError that names the register, what it holds, and the fix (RAM only: the timeout is
+        written at every connect, so a power cycle never leaves the motor without it).
+        """
+        where = f"motor {self.name} (id 0x{self.motor_id:02x})"
+        mode = int(self.read_register(dp.REG_CTRL_MODE, timeout_s))
+        if mode != dp.CTRL_MODE_MIT:
+            raise DeviceError(
+                f"{where}: register 10 CTRL_MODE is {mode} ({dp.CTRL_MODES.get(mode, 'unknown')}), the pedal "
+                "needs 1 (MIT): set CTRL_MODE to MIT with Damiao's debugging tool (or write_register(10, 1) and "
+                "save to flash while disabled)"
+            )
+        lim = self.limits
+        for rid, want, key in (
+            (dp.REG_PMAX, lim.p_max, "p_max"),
+            (dp.REG_VMAX, lim.v_max, "v_max"),
+            (dp.REG_TMAX, lim.t_max, "t_max"),
+        ):
+            got = float(self.read_register(rid, timeout_s))
+            if abs(got - want) > 1e-3 * max(1.0, abs(want)):
+                raise DeviceError(
+                    f"{where}: register {rid} {dp.REGISTERS[rid]} is {got:g} but {self.config_label}.{key} is "
+                    f"{want:g}, so every MIT field would be scaled wrong: set {key} = {got:g} in the rig file "
+                    "(or change the register with Damiao's tool)"
+                )
+        units = round(can_timeout_s / dp.TIMEOUT_UNIT_S)
+        echo = int(self.write_register(dp.REG_TIMEOUT, units, timeout_s))
+        back = int(self.read_register(dp.REG_TIMEOUT, timeout_s))
+        if echo != units or back != units:
+            raise DeviceError(
+                f"{where}: wrote register 9 TIMEOUT = {units} (x 50 us = {can_timeout_s:g} s from "
+                f"{self.config_label}.can_timeout_s) but the motor echoed {echo} and reads back {back}: check the "
+                "motor firmware (register writes over 0x7FF) or power-cycle it"
+            )
 
     # ------------------------------------------------------------------ state
 
@@ -269,6 +398,11 @@ class DamiaoMotor:
         fb = self._fb
         return not self.feedback_lost and fb is not None and fb.enabled
 
+    @property
+    def status_settled(self) -> bool:
+        """No status change is waiting for its confirming second frame."""
+        return self._pending_err == -1
+
 
 _RECOVERABLE = frozenset({dp.ERR_DISABLED, dp.ERR_COMM_LOST})
 
@@ -288,12 +422,20 @@ class DamiaoPedal:
         neutral_kd: float = 2.0,
         recover_ramp_s: float = 0.5,
         enable_retry_s: float = 0.02,
+        config_label: str = "station.pedal_motors",
     ) -> None:
         if len(motors) != 3:
             raise ValueError(f"pedal {name}: needs exactly three motors (x, y, yaw), got {len(motors)}")
         if not 50.0 <= rate_hz <= 2000.0:
             raise ValueError("rate_hz must be within 50..2000 (one feedback per command: this is the sensing rate)")
+        for i, m in enumerate(motors):
+            if 0.0 < m.can_timeout_s < 3.0 / rate_hz:
+                raise ValueError(
+                    f"{config_label}[{i}].can_timeout_s {m.can_timeout_s:g} s is under three command periods at "
+                    f"{rate_hz:g} Hz: the motor would time out between commands"
+                )
         self.name = name
+        self.can_timeouts_s = tuple(float(m.can_timeout_s) for m in motors)
         if isinstance(endpoint_or_bus, CanEndpoint):
             self._ep = endpoint_or_bus
             self._owns_ep = False
@@ -310,8 +452,10 @@ class DamiaoPedal:
                 sign=m.sign,
                 offset_rad=m.offset_rad,
                 feedback_timeout_s=feedback_timeout_s,
+                travel_rad=m.travel_rad,
+                config_label=f"{config_label}[{i}]",
             )
-            for axis, m in zip(PEDAL_AXES, motors, strict=True)
+            for i, (axis, m) in enumerate(zip(PEDAL_AXES, motors, strict=True))
         )
         self.rate_hz = rate_hz
         self.feedback_timeout_s = feedback_timeout_s
@@ -326,6 +470,7 @@ class DamiaoPedal:
         self._ramp_start_s = 0.0
         self._last_enable_s = 0.0
         self._faults: tuple[str, ...] = ()
+        self._limp_ok_ns: int | None = None  # when limp frames went to three enabled motors after a fault
         self._latched: dict[int, int] = {}
         self._clear_grace_until_s = 0.0
         self._stop = threading.Event()
@@ -338,12 +483,25 @@ class DamiaoPedal:
     # ------------------------------------------------------------------ lifecycle
 
     def connect(self, timeout_s: float = 2.0) -> None:
-        """Enable the three motors (confirmed from their feedback) and start commanding a neutral spring."""
+        """Check the motors' registers, set their CAN timeout, enable them (confirmed) and start a neutral spring.
+
+        Raises DeviceTimeoutError when a motor gives no feedback, DeviceError when a register disagrees with
+        the rig (CTRL_MODE not MIT, PMAX/VMAX/TMAX, the timeout read-back); both name the fix.
+        """
         if self.connected:
             return
         if self._owns_ep or not self._ep.running:
             self._ep.start()
         deadline = time.monotonic() + timeout_s
+        t_start_ns = time.monotonic_ns()
+        self._await_feedback(t_start_ns, deadline, timeout_s)
+        for m, can_timeout_s in zip(self.motors, self.can_timeouts_s, strict=True):
+            m.verify_config(can_timeout_s, timeout_s=max(0.05, min(0.5, deadline - time.monotonic())))
+        log.info(
+            "pedal %s: registers match the rig (MIT, PMAX/VMAX/TMAX); CAN timeouts set to %s ms",
+            self.name,
+            "/".join(f"{t * 1e3:g}" for t in self.can_timeouts_s),
+        )
         t_start_ns = time.monotonic_ns()
         while True:
             for m in self.motors:
@@ -357,9 +515,8 @@ class DamiaoPedal:
             if all(s.enabled and s.t_mono_ns >= t_start_ns for s in states):  # confirmed by a fresh reply
                 break
             if time.monotonic() > deadline:
-                no_fb = "no feedback (check motor_id/feedback_id and the 1 Mbit/s bitrate)"
                 detail = "; ".join(
-                    f"{m.name}: {no_fb if s.t_mono_ns < t_start_ns else s.error or 'disabled'}"
+                    f"{m.name}: {self._silence(m) if s.t_mono_ns < t_start_ns else s.error or 'disabled'}"
                     for m, s in zip(self.motors, states, strict=True)
                     if not (s.enabled and s.t_mono_ns >= t_start_ns)
                 )
@@ -373,6 +530,25 @@ class DamiaoPedal:
         self._thread.start()
         self.connected = True
         log.info("pedal %s connected: 3 motors enabled, commanding at %.0f Hz", self.name, self.rate_hz)
+
+    @staticmethod
+    def _silence(m: DamiaoMotor) -> str:
+        if m.last_rejected:
+            return f"feedback rejected ({m.last_rejected})"
+        return "no feedback (check motor_id/feedback_id and the 1 Mbit/s bitrate)"
+
+    def _await_feedback(self, t_start_ns: int, deadline: float, timeout_s: float) -> None:
+        """Refresh (0x7FF 0xCC) every motor until each has answered, without commanding it."""
+        while True:
+            waiting = [m for m in self.motors if m.read().t_mono_ns < t_start_ns]
+            if not waiting:
+                return
+            if time.monotonic() > deadline:
+                detail = "; ".join(f"{m.name} (id 0x{m.motor_id:02x}): {self._silence(m)}" for m in waiting)
+                raise DeviceTimeoutError(f"pedal {self.name}: motors not enabled within {timeout_s:.1f} s: {detail}")
+            for m in waiting:
+                m.refresh()
+            time.sleep(0.01)
 
     def close(self) -> None:
         """Go limp, then disable the motors and release the bus."""
@@ -434,6 +610,15 @@ class DamiaoPedal:
 
     # ------------------------------------------------------------------ command thread
 
+    def _limp_confirmed(self, states: Sequence[MotorFeedback]) -> bool:
+        """Every motor answered a frame sent after the post-fault limp frames, with a settled status."""
+        stamp = self._limp_ok_ns
+        return (
+            stamp is not None
+            and all(s.t_mono_ns > stamp for s in states)
+            and all(m.status_settled for m in self.motors)
+        )
+
     def _tick(self, now: float) -> None:
         faults: list[str] = [f"{self._ep.name}: {f}" for f in self._ep.faults]
         states = [m.read() for m in self.motors]
@@ -457,7 +642,10 @@ class DamiaoPedal:
                 self.name,
                 "; ".join(faults) or f"motor(s) {', '.join(self.motors[i].name for i in not_enabled)} disabled",
             )
-        if self._fault_limp and not lost and not self._latched and not self._ep.faults:
+        bus_ok = not self._ep.faults
+        if fault_now:
+            self._limp_ok_ns = None
+        if self._fault_limp and not lost and not self._latched and bus_ok:
             if not_enabled:
                 if now - self._last_enable_s >= self.enable_retry_s:
                     self._last_enable_s = now
@@ -465,8 +653,9 @@ class DamiaoPedal:
                         if states[i].err_code == dp.ERR_COMM_LOST:
                             self.motors[i].clear_error()
                         self.motors[i].enable()
-            elif not faults:
+            elif not faults and self._limp_confirmed(states):
                 self._fault_limp = False
+                self._limp_ok_ns = None
                 self._ramp_start_s = now
                 self.recoveries += 1
                 log.info("pedal %s: motors back; ramping the spring in over %.2f s", self.name, self.recover_ramp_s)
@@ -475,8 +664,14 @@ class DamiaoPedal:
             cmd = self._cmd
             limp = self._user_limp or self._fault_limp
         if limp:
-            for m, s in zip(self.motors, states, strict=True):
-                m.send_mit(s.q_rad, 0.0, 0.0, 0.0, 0.0)
+            # After a fault, the first limp frames that reach three enabled motors over a healthy bus are the
+            # ones the recovery waits for (a motor whose own timeout did not fire still holds its old spring).
+            stamp = time.monotonic_ns() if self._fault_limp and not fault_now and bus_ok else None
+            sent = [m.send_mit(s.q_rad, 0.0, 0.0, 0.0, 0.0).sent for m, s in zip(self.motors, states, strict=True)]
+            if stamp is not None and all(sent) and self._limp_ok_ns is None:
+                self._limp_ok_ns = stamp
+            elif not all(sent):
+                self._limp_ok_ns = None
             return
         r = 1.0 if self.recover_ramp_s <= 0 else min(1.0, (now - self._ramp_start_s) / self.recover_ramp_s)
         for i, m in enumerate(self.motors):

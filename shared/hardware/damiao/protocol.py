@@ -172,12 +172,22 @@ ERROR_MESSAGES: dict[int, str] = {
 }
 
 
+#: CTRL_MODE (register 10) values (DM_CAN.py Control_Type; jia-xie registers.md). The pedal needs MIT.
+CTRL_MODES: dict[int, str] = {1: "MIT", 2: "POS_VEL", 3: "VEL", 4: "POS_FORCE"}
+CTRL_MODE_MIT = 1
+
+
 def error_message(code: int) -> str:
     return ERROR_MESSAGES.get(code, f"unknown status code 0x{code:x}")
 
 
 def is_fault(code: int) -> bool:
     return code not in (ERR_DISABLED, ERR_ENABLED)
+
+
+def is_known_status(code: int) -> bool:
+    """A status nibble the firmware documents (0x0, 0x1, 0x8-0xE); anything else is a corrupt frame."""
+    return code in ERROR_MESSAGES
 
 
 @dataclass(frozen=True)

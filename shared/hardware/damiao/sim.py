@@ -10,9 +10,13 @@ Behaviour modelled on the official drivers (hardware-protocols.md §2):
   enabled; a disabled motor is limp but still answers. MIT fields scale with
   the motor's own PMAX/VMAX/TMAX registers (21-23), as the real motor does.
 * Registers over 0x7FF: read (0x33), write (0x55), save (0xAA), refresh (0xCC).
-* CAN-timeout watchdog: register 9 (TIMEOUT, 50 µs units, 0 = off). An enabled
-  motor that gets no command for that long disables itself with error 0xD; it
-  stays in 0xD until a clear-error frame.
+* CAN-timeout watchdog: register 9 (TIMEOUT, 50 µs units, 0 = off), as the
+  driver wrote it (``timeout_units`` is only the power-up value; the real
+  factory default is [NOT FOUND]). An enabled motor that gets no command for
+  that long disables itself with error 0xD (limp); it stays in 0xD until a
+  clear-error frame. Commands count from when they were put on the wire (the
+  virtual bus's send stamp), as a real motor sees them, so a simulator thread
+  that wakes late does not invent a timeout.
 * Dynamics: rotor + pedal linkage inertia, viscous damping, end stops, and an
   operator's foot: :meth:`set_foot_target` pulls the axis toward an intended
   displacement through a compliant spring (the foot pushes; the MIT spring pushes
@@ -32,6 +36,7 @@ import math
 import random
 import threading
 import time
+from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -121,6 +126,9 @@ class SimDamiaoMotor:
         self.mit_frames = 0
         self.replies = 0
         self.ignored = 0
+        self.timeouts = 0
+        #: Every MIT frame received, decoded, with its arrival time and whether the motor was enabled.
+        self.mit_log: deque[tuple[float, bool, dp.DmMitCommand]] = deque(maxlen=4096)
         self._own_bus: SimDamiaoBus | None = None
         if start:
             self.start()
@@ -227,6 +235,7 @@ class SimDamiaoMotor:
             if to > 0 and self.enabled and now - self._last_cmd_s > to:
                 self.enabled = False
                 self.fault_code = dp.ERR_COMM_LOST
+                self.timeouts += 1
                 log.info("sim DM motor 0x%02x: CAN timeout (%.1f ms): disabled, error 0xD", self.motor_id, to * 1e3)
 
     def _step(self, h: float) -> None:
@@ -301,8 +310,10 @@ class SimDamiaoMotor:
                 return self._reply(self.feedback_frame())
             if aid == self.motor_id and mode == 1 and len(data) == 8:
                 self.mit_frames += 1
+                cmd = dp.decode_mit(data, self.limits)
+                self.mit_log.append((now, self.enabled, cmd))
                 if self.enabled:
-                    self._cmd = dp.decode_mit(data, self.limits)
+                    self._cmd = cmd
             else:
                 self.ignored += 1  # other control modes are not simulated
             return self._reply(self.feedback_frame())
@@ -400,11 +411,16 @@ class SimDamiaoBus:
             except can.CanError:
                 msg = None
             now = time.monotonic()
+            t_rx = now
+            if msg is not None and msg.timestamp:
+                # When the frame went on the wire (the virtual bus stamps time.time() at send).
+                t_rx = now - min(max(time.time() - float(msg.timestamp), 0.0), 1.0)
             out: list[tuple[int, bytes]] = []
             for m in self.motors:
-                m.advance(now)
+                m.advance(t_rx)
                 if msg is not None and not msg.is_error_frame:
-                    out += m.handle(msg.arbitration_id, bytes(msg.data), now)
+                    out += m.handle(msg.arbitration_id, bytes(msg.data), t_rx)
+                m.advance(now)
             for aid, data in out:
                 with contextlib.suppress(can.CanError):
                     bus.send(can.Message(arbitration_id=aid, data=data, dlc=len(data), is_extended_id=False))

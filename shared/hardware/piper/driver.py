@@ -10,11 +10,16 @@ Lifecycle (one log line each)::
                (a follower holds its last target in firmware; a leader is relaxed to damping only)
     RECOVERING the bus is back and feedback is fresh: re-send the mode, a hold command at the measured
                pose and 0x471 enable until bit6 confirms -> READY, with no process restart
-    ESTOPPED   estop() latched it; only resume() leaves it
+    ESTOPPED   estop() latched it; only resume() leaves it (0x150 0x02: piper_sdk says the arm
+               loses power at once, so a follower drops; see :meth:`PiperArm.resume`)
 
 Detection runs in the CAN endpoint's receive thread (a supervisor every poll, 5 ms
 by default), so every fault shows in :attr:`faults` within about
-``feedback_timeout_s`` + 5 ms of its cause; bus-off and error frames within 5 ms.
+``feedback_timeout_s`` + 5 ms of its cause (80 ms + 5 ms by default: inside
+100 ms); bus-off and error frames within 5 ms. A joint's enable state comes from
+bit6 of its 0x261-0x266 frame and counts only while that frame is younger than
+``low_speed_timeout_s`` (their rate is [NOT FOUND]): a stale frame reads as
+disabled, never as enabled.
 
 Units: the driver converts everything to true joint units with the arm's
 :class:`~.firmware.FirmwareProfile` (MIT torque divided by ``mit_torque_scale``
@@ -23,10 +28,12 @@ configured ``joint_signs`` / ``joint_offsets_rad`` (``q = sign * q_arm +
 offset``). The leader runs in MIT mode (low gain plus tau_ff), never the
 firmware's teach mode, so its feedback never goes silent.
 
-Assumptions marked [UNCONFIRMED] in the protocol notes and made configurable here:
-the "all motors" code of 0x471 (``enable_all_code``: 7 as piper_sdk's EnablePiper,
-or 0xFF as pyAgxArm), and the MIT layout of firmware >= S-V1.8-8
-(``trust_unconfirmed_mit``).
+Assumptions marked [UNCONFIRMED] in the protocol notes and made configurable here
+(and in the rig file, ``PiperArmConfig``): the "all motors" code of 0x471
+(``enable_all_code``: 7 as piper_sdk's EnablePiper, or 0xFF as pyAgxArm), the MIT
+layout of firmware >= S-V1.8-8 (``trust_unconfirmed_mit``) and the 0x261-0x266
+rate (``low_speed_timeout_s``). ``rig_table`` (e.g. ``"robot.left_follower"``)
+lets error messages name the rig-file key that fixes them.
 """
 
 from __future__ import annotations
@@ -146,10 +153,12 @@ class PiperArm:
         firmware_override: str | None = None,
         joint_signs: Sequence[int] = (1,) * N,
         joint_offsets_rad: Sequence[float] = (0.0,) * N,
-        feedback_timeout_s: float = 0.1,
+        feedback_timeout_s: float = 0.08,
+        low_speed_timeout_s: float = 0.5,
         id_offset: int = 0,
         trust_unconfirmed_mit: bool = False,
         enable_all_code: int = pp.ENABLE_ALL_SDK,
+        rig_table: str = "",
         leader_relax_kd: float = 0.1,
         hold_kp: float = 10.0,
         hold_kd: float = 0.8,
@@ -166,8 +175,8 @@ class PiperArm:
             raise ValueError("joint_offsets_rad must be six finite values")
         if enable_all_code not in (pp.ENABLE_ALL_SDK, pp.ENABLE_ALL_ALT):
             raise ValueError("enable_all_code must be 7 (piper_sdk) or 0xFF (pyAgxArm)")
-        if feedback_timeout_s <= 0:
-            raise ValueError("feedback_timeout_s must be > 0")
+        if feedback_timeout_s <= 0 or low_speed_timeout_s <= 0:
+            raise ValueError("feedback_timeout_s and low_speed_timeout_s must be > 0")
         if firmware_override is not None:
             parse_version(firmware_override)
         self.name = name
@@ -176,6 +185,8 @@ class PiperArm:
         self.signs = signs
         self.offsets_rad = offsets
         self.feedback_timeout_s = float(feedback_timeout_s)
+        self.low_speed_timeout_s = float(low_speed_timeout_s)
+        self.rig_table = rig_table
         self.ids = pp.PiperIds(id_offset)
         self.trust_unconfirmed_mit = trust_unconfirmed_mit
         self.enable_all_code = enable_all_code
@@ -316,8 +327,16 @@ class PiperArm:
 
     # ------------------------------------------------------------------ faults
 
-    def _joint_enabled(self) -> tuple[bool, ...]:
-        return tuple(ls is not None and ls.enabled for ls in self._ls)
+    def _joint_enabled(self, now: float | None = None) -> tuple[bool, ...]:
+        """bit6 of each joint's 0x261-0x266 frame, counted only while the frame is fresh (stale = disabled)."""
+        t = time.monotonic() if now is None else now
+        with self._lock:
+            pairs = list(zip(self._ls, self._ls_t, strict=True))
+        return tuple(ls is not None and ls.enabled and t - ts <= self.low_speed_timeout_s for ls, ts in pairs)
+
+    def _key(self, field: str) -> str:
+        """The rig-file key of one of this arm's settings, for fix texts."""
+        return f"{self.rig_table}.{field}" if self.rig_table else field
 
     def _device_faults(self, now: float) -> list[str]:
         out: list[str] = []
@@ -347,9 +366,17 @@ class PiperArm:
                     f" (deadline {w.deadline_s * 1e3:.0f} ms)"
                 )
         if self.state in (ArmState.READY,) and now >= self._enable_grace_until_s:
-            en = self._joint_enabled()
+            en = self._joint_enabled(now)
             if not all(en):
-                blocking.append("disabled: " + ", ".join(f"J{j + 1}" for j, e in enumerate(en) if not e))
+                with self._lock:
+                    stale = [j for j, t in enumerate(self._ls_t) if now - t > self.low_speed_timeout_s]
+                text = "disabled: " + ", ".join(f"J{j + 1}" for j, e in enumerate(en) if not e)
+                if stale:
+                    text += (
+                        f" (no 0x261-0x266 for {', '.join(f'J{j + 1}' for j in stale)} within "
+                        f"{self.low_speed_timeout_s * 1e3:.0f} ms: enable state unknown)"
+                    )
+                blocking.append(text)
         st = self._status
         if st is not None and st.arm_status == 0x01 and self.state is not ArmState.ESTOPPED:
             blocking.append("arm reports e-stop (press resume)")
@@ -407,13 +434,8 @@ class PiperArm:
             self._send_relax()
 
     def _enabled_confirmed(self) -> bool:
-        now = time.monotonic()
-        with self._lock:
-            fresh = all(
-                ls is not None and ls.enabled and now - t < max(self.feedback_timeout_s, 0.5)
-                for ls, t in zip(self._ls, self._ls_t, strict=True)
-            )
-            st = self._status
+        fresh = all(self._joint_enabled())
+        st = self._status
         ctrl_ok = st is None or st.ctrl_mode == pp.CTRL_MODE_CAN
         return fresh and ctrl_ok
 
@@ -467,7 +489,7 @@ class PiperArm:
             raise SafetyError(
                 f"PiPER {self.name}: MIT refused on firmware {self.firmware or self.firmware_override} "
                 f"({self.profile.name}): {self.profile.reason} "
-                "Set trust_unconfirmed_mit=True to use the documented guess."
+                f"Set {self._key('trust_unconfirmed_mit')} = true in the rig file to use the documented guess."
             )
 
     # ------------------------------------------------------------------ lifecycle
@@ -550,9 +572,12 @@ class PiperArm:
                 en = self._joint_enabled()
                 missing = ", ".join(f"J{j + 1}" for j, e in enumerate(en) if not e) or "none"
                 st = self._status
+                other = pp.ENABLE_ALL_ALT if self.enable_all_code == pp.ENABLE_ALL_SDK else pp.ENABLE_ALL_SDK
                 raise DeviceTimeoutError(
                     f"PiPER {self.name}: motors did not confirm enable (0x261-0x266 bit6) within {timeout_s:.1f} s; "
-                    f"still disabled: {missing}; ctrl mode {st.ctrl_mode_name if st else 'unknown'}"
+                    f"still disabled: {missing}; ctrl mode {st.ctrl_mode_name if st else 'unknown'}. The 0x471 "
+                    f"'all motors' code {self.enable_all_code} is [UNCONFIRMED]: if the arm is not e-stopped, try "
+                    f"{self._key('enable_all_code')} = {other}"
                 )
             self._drive_enable(now)
             time.sleep(0.005)
@@ -622,7 +647,7 @@ class PiperArm:
             t_ns = self._t_joint_ns
         tau_arm = cur * self._effort
         tag = "" if self.profile.trusted else " (unverified 0x2A1 layout)"
-        en = tuple(x is not None and x.enabled for x in ls)
+        en = self._joint_enabled()
         return PiperFeedback(
             q_rad=self.signs * q + self.offsets_rad,
             dq_radps=self.signs * dq,
@@ -717,7 +742,19 @@ class PiperArm:
         log.warning("PiPER %s: e-stop (%d/3 frames sent)", self.name, sent)
 
     def resume(self, timeout_s: float = 2.0) -> None:
-        """0x150 resume, then re-enable and confirm; raises if the arm does not come back."""
+        """0x150 resume (0x02), then re-enable and confirm; raises if the arm does not come back.
+
+        WARNING: piper_sdk's ``ResetPiper()`` sends this same frame and documents that the arm *loses power
+        immediately* (and clears its errors): every joint goes limp until it is re-enabled, so a follower held
+        in the air falls. Support the arm (or put it in its rest pose) before calling this on a follower;
+        a warning is logged when it is.
+        """
+        if self.role == "follower":
+            log.warning(
+                "PiPER %s: resume (0x150 0x02) cuts the arm's motor power at once (piper_sdk ResetPiper): the "
+                "follower goes limp and drops until re-enabled; support it first",
+                self.name,
+            )
         if not self._ep.send(self.ids.motion_ctrl_1, pp.encode_motion_ctrl_1(pp.MotionCtrl1(pp.ESTOP_RESUME))):
             raise BusError(f"PiPER {self.name}: could not send resume (0x150): {', '.join(self._ep.faults)}")
         log.info("PiPER %s: resume sent; re-enabling", self.name)

@@ -154,7 +154,11 @@ def joint_tau_limits_nm(profile: FirmwareProfile) -> np.ndarray:
     return out
 
 
-_CODE_EPS = 1e-9
+#: Added before truncating to a code, in every MIT quantiser (this one, protocol.encode_mit and
+#: protocol.encode_mit_batch): a value that already is a code's exact value stays on that code despite float
+#: rounding, so quantising twice (reflection, then the driver) never loses a step.
+MIT_CODE_EPS = 1e-9
+_CODE_EPS = MIT_CODE_EPS
 
 
 def _quantize_wire(x: np.ndarray, lo: float, hi: float, bits: int) -> np.ndarray:

@@ -11,11 +11,14 @@ clamps each field into its range *before* quantising (piper_sdk's
 which fields it clamped.
 
 ID offsets (0x470 ``feedback_offset`` / ``ctrl_offset``, 0x00, 0x10 or 0x20)
-move the 0x2A1-0x2A8 feedback to 0x2B1-0x2B8 / 0x2C1-0x2C8 and the 0x150-0x15F
-control frames to 0x16x / 0x17x (piper_sdk ``can_id.py`` comments). Whether the
-high/low-speed driver frames 0x251-0x266 and the MIT frames move too is
-[UNCONFIRMED]: the SDK comment names only "0x2B1~0x2B8" and "0x160~0x169", so
-:class:`PiperIds` moves only those two groups.
+move the 0x2A1-0x2A8 feedback to 0x2B1-0x2B8 / 0x2C1-0x2C8 and the 0x150-0x159
+control frames to 0x160-0x169 / 0x170-0x179 (piper_sdk ``can_id.py`` comments,
+which name only "0x2B1~0x2B8" and "0x160~0x169"). The high/low-speed driver
+frames 0x251-0x266 and the firmware read 0x4AF are *not* moved, so two arms on
+one bus mix those frames. Whether the MIT frames 0x15A-0x15F move with the
+control offset (to 0x16A-0x16F, outside the range the SDK names) is
+[UNCONFIRMED]: :class:`PiperIds` assumes they do. The rig refuses two PiPERs on
+one bus unless ``trust_unconfirmed_shared_bus`` is set for both.
 """
 
 from __future__ import annotations
@@ -28,7 +31,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ...errors import DeviceError
-from .firmware import FirmwareProfile
+from .firmware import MIT_CODE_EPS, FirmwareProfile
 
 # --------------------------------------------------------------------------- ids
 
@@ -82,10 +85,12 @@ class PiperIds:
 
     @property
     def high_speed(self) -> tuple[int, ...]:
+        """0x251-0x256: not moved by the id offset (arms sharing a bus mix them)."""
         return tuple(HIGH_SPEED_1 + j for j in range(N_JOINTS))
 
     @property
     def low_speed(self) -> tuple[int, ...]:
+        """0x261-0x266: not moved by the id offset (arms sharing a bus mix them)."""
         return tuple(LOW_SPEED_1 + j for j in range(N_JOINTS))
 
     @property
@@ -106,6 +111,7 @@ class PiperIds:
 
     @property
     def mit_ctrl(self) -> tuple[int, ...]:
+        """0x15A-0x15F plus the offset. [UNCONFIRMED]: the SDK names only 0x160~0x169 as moved control ids."""
         return tuple(MIT_CTRL_1 + self.offset + j for j in range(N_JOINTS))
 
     @property
@@ -712,7 +718,7 @@ def _quant1(x: float, lo: float, hi: float, bits: int) -> tuple[int, bool]:
         raise FrameError("MIT field is not finite")
     clamped = x < lo or x > hi
     xc = min(max(x, lo), hi)
-    u = int((xc - lo) * float((1 << bits) - 1) / (hi - lo) + 1e-9)  # as firmware._quantize_wire: idempotent
+    u = int((xc - lo) * float((1 << bits) - 1) / (hi - lo) + MIT_CODE_EPS)  # as firmware._quantize_wire: idempotent
     return min(max(u, 0), (1 << bits) - 1), clamped
 
 
@@ -806,9 +812,11 @@ def encode_mit_batch(
 ) -> MitBatch:
     """:func:`encode_mit` for all six joints at once (clamp, quantise, pack), returning numpy views of the result.
 
-    The arithmetic is element for element the SDK's ``FloatToUint`` (``(x - min) * levels / span``,
-    truncated) after clamping, so the codes equal :func:`encode_mit`'s. Plain Python floats beat numpy on
-    30 values, and this runs for every arm on every control cycle.
+    The arithmetic is element for element :func:`encode_mit`'s: the SDK's ``FloatToUint``
+    (``(x - min) * levels / span``) after clamping, plus ``MIT_CODE_EPS`` before truncating, as
+    ``firmware.quantize_mit_torque`` does, so the codes equal :func:`encode_mit`'s and quantising a
+    decoded value again gives the same code. Plain Python floats beat numpy on 30 values, and this runs
+    for every arm on every control cycle.
     """
     t = profile.mit_t_range_nm
     ranges = (
@@ -838,7 +846,9 @@ def encode_mit_batch(
                 c = False
             else:
                 raise FrameError(f"MIT field {MIT_FIELDS[row]} is not finite")
-            u = int((v - lo) * levels / span)
+            u = int((v - lo) * levels / span + MIT_CODE_EPS)
+            if u > levels:
+                u = int(levels)
             cr.append(u)
             sr.append(u * span / levels + lo)
             kr.append(c)

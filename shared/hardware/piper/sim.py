@@ -7,7 +7,9 @@ What it models (and what is an assumption, marked as such):
   disabled joint is limp; 0x261-0x266 bit6 reflects it), 0x151 control/move
   modes, 0x155-0x157 joint targets, 0x159 gripper, 0x15A-0x15F MIT (CRC checked
   on the <= S-V1.8-7 layout; frames with a bad CRC are dropped and counted),
-  0x150 e-stop/resume and 0x470 linkage config.
+  0x150 e-stop/resume and 0x470 linkage config. Which 0x471 "all motors" code the
+  firmware accepts is [UNCONFIRMED] (7 for piper_sdk, 0xFF for pyAgxArm); the sim
+  accepts both by default, or only those in ``enable_all_codes``.
 * Firmware torque scaling, from the version's :class:`FirmwareProfile`: the
   MIT feed-forward executes as ``t x mit_torque_scale`` (x4 on J1-3 for <=
   S-V1.8-2) and the reported effort is ``tau / effort_scale``. Whether the
@@ -38,7 +40,8 @@ What it models (and what is an assumption, marked as such):
 * Operator input: :meth:`set_external_target` (a hand pulling the joints toward a
   pose through a spring) and :meth:`set_external_torque`.
 
-Fault injection: :meth:`go_silent`/:meth:`resume_feedback`, :meth:`bus_off`/
+Fault injection: :meth:`go_silent`/:meth:`resume_feedback`, :meth:`silence_low_speed`
+(only 0x261-0x266 stop), :meth:`bus_off`/
 :meth:`recover_bus` (through :class:`~..canbus.FaultInjector`),
 :meth:`unplug`/:meth:`replug` (cable: silence + ACK error frames; adapter: the
 host's bus raises; optionally with a power loss), :meth:`corrupt_feedback`
@@ -151,6 +154,7 @@ class SimPiperState:
     crc_errors: int
     ignored_frames: int
     enable_frames: int
+    last_enable_motor_num: int | None = None
 
 
 @dataclass(frozen=True)
@@ -176,6 +180,7 @@ class _Joint:
 @dataclass
 class _Faults:
     silent: bool = False
+    low_speed_silent: bool = False
     deaf: bool = False
     cable_unplugged: bool = False
     corrupt_left: int = 0
@@ -199,8 +204,11 @@ class SimPiperFirmware:
         start: bool = True,
         seed: int = 0,
         gravity_model: Callable[[np.ndarray], np.ndarray] | None = None,
+        enable_all_codes: Sequence[int] = (pp.ENABLE_ALL_SDK, pp.ENABLE_ALL_ALT),
     ) -> None:
         parse_version(version)
+        self.enable_all_codes = tuple(enable_all_codes)
+        self.last_enable_motor_num: int | None = None
         self._gravity_model = gravity_model
         self.channel = channel
         self.version = version
@@ -355,6 +363,10 @@ class SimPiperFirmware:
         self._faults.silent = False
         log.info("sim PiPER %s: feedback resumed", self.channel)
 
+    def silence_low_speed(self, on: bool = True) -> None:
+        """Stop (or resume) only the 0x261-0x266 driver frames (the enable bits); the rest keeps streaming."""
+        self._faults.low_speed_silent = on
+
     def bus_off(self) -> None:
         """The host's controller goes bus-off (see FaultInjector.bus_off)."""
         fault_injector(self.channel).bus_off()
@@ -438,6 +450,7 @@ class SimPiperFirmware:
                 crc_errors=self.crc_errors,
                 ignored_frames=self.ignored_frames,
                 enable_frames=self.enable_frames,
+                last_enable_motor_num=self.last_enable_motor_num,
             )
 
     def gravity_nm(self, q_rad: np.ndarray | None = None) -> np.ndarray:
@@ -487,7 +500,8 @@ class SimPiperFirmware:
                     out += self._fast_feedback()
                     next_fb = _next_tick(next_fb, now, 1.0 / self.p.feedback_rate_hz)
                 if now >= next_ls:
-                    out += self._low_speed_feedback()
+                    if not self._faults.low_speed_silent:
+                        out += self._low_speed_feedback()
                     next_ls = _next_tick(next_ls, now, 1.0 / self.p.low_speed_rate_hz)
             if out and not self._faults.silent:
                 self._send_all(bus, out)
@@ -708,10 +722,12 @@ class SimPiperFirmware:
 
     def _on_enable(self, c: pp.MotorEnable) -> None:
         self.enable_frames += 1
-        if self.estopped:
+        self.last_enable_motor_num = c.motor_num
+        all_codes = (pp.ENABLE_ALL_SDK, pp.ENABLE_ALL_ALT)
+        if self.estopped or (c.motor_num in all_codes and c.motor_num not in self.enable_all_codes):
             self.ignored_frames += 1
             return
-        joints = range(N) if c.motor_num in (pp.ENABLE_ALL_SDK, pp.ENABLE_ALL_ALT) else [c.motor_num - 1]
+        joints = range(N) if c.motor_num in all_codes else [c.motor_num - 1]
         for j in joints:
             if j >= N:
                 continue
@@ -720,7 +736,7 @@ class SimPiperFirmware:
                 self._q_sp[j] = self._q[j]
                 self._joints[j].fresh = False
             self._enabled[j] = c.enable
-        if c.motor_num in (pp.ENABLE_ALL_SDK, pp.ENABLE_ALL_ALT):
+        if c.motor_num in all_codes:
             self._grip_enabled = c.enable
 
     def _on_ctrl1(self, c: pp.MotionCtrl1) -> None:

@@ -19,9 +19,13 @@ plan realises. :class:`RangerBase` sends 0x111 from its own thread at
 ``command_rate_hz`` (>= 50 Hz, ugv_sdk's minimum). A mode change ramps the sent
 speed to zero, waits for 0x221 to report standstill, sends 0x141, waits for
 0x291 to confirm, then ramps up. If ``set_twist`` is not called for
-``timeout_s`` it sends zero (on top of the base's own receive timeout, 500 ms on
-its V2 siblings and [UNCONFIRMED] for the V3). Any fault (feedback silent, bus
-fault, e-stop, error code, not in CAN mode) sends zero until it clears.
+``timeout_s`` it sends zero, on top of the base's own receive timeout
+(``base_timeout_s``: 500 ms on its V2 siblings, [UNCONFIRMED] for the V3); the
+config is refused unless ``timeout_s`` is below it, so the driver's zero always
+comes first. Any fault (feedback silent, bus fault, e-stop, error code, not in
+CAN mode) sends zero until it clears. While the bus itself is down (bus-off, an
+unplugged adapter) nothing reaches the base, so the base's own timeout is what
+stops it; the endpoint reopens the bus in the process and the driver resumes.
 
 Odometry integrates 0x221 with the mode reported on 0x291, as ranger_ros2
 does; the raw 0x311 wheel counters are exposed too.
@@ -153,6 +157,7 @@ class RangerBase:
     """The Ranger Mini V3 on its CAN bus. ``endpoint``: share an open one, else the driver opens ``cfg.bus``."""
 
     def __init__(self, cfg: RangerConfig, *, endpoint: CanEndpoint | None = None, name: str = "base") -> None:
+        cfg.validate()
         self.cfg = cfg
         self.name = name
         self.geometry = rp.Geometry(cfg.track_m, cfg.wheelbase_m)

@@ -9,7 +9,8 @@ and where that is not documented the way its V2-family siblings are documented:
 * 0x111 drives first-order dynamics per mode (speed time constant, acceleration
   and steering-rate limits); the lateral field is ignored, as on V2/V3;
 * no 0x111 for ``receive_timeout_s`` (500 ms on its siblings, [UNCONFIRMED] for
-  the V3) stops the base;
+  the V3; :meth:`SimRangerConfig.for_rig` takes it from the rig's
+  ``base_timeout_s``) stops the base;
 * streams 0x211, 0x221, 0x271, 0x281, 0x291 and 0x311 every 20 ms;
 * 0x441 clears latched error codes.
 
@@ -26,15 +27,18 @@ Wheel numbering for 0x271/0x281 is an assumption (1 front-left, 2 front-right,
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import logging
 import math
 import threading
 import time
 from dataclasses import dataclass
+from typing import Any
 
 import can
 
 from ..canbus import FaultInjector, fault_injector, open_device_side
+from ..rig import RangerConfig
 from . import protocol as rp
 from .protocol import MotionCommand, MotionMode, RangerId
 
@@ -56,6 +60,12 @@ class SimRangerConfig:
     start_mode: int = MotionMode.DUAL_ACKERMANN
     track_m: float = 0.364
     wheelbase_m: float = 0.494
+
+    @classmethod
+    def for_rig(cls, rig: RangerConfig, **overrides: Any) -> SimRangerConfig:
+        """The simulated base the rig describes: its receive timeout (``base_timeout_s``) and geometry."""
+        base = cls(receive_timeout_s=rig.base_timeout_s, track_m=rig.track_m, wheelbase_m=rig.wheelbase_m)
+        return dataclasses.replace(base, **overrides)
 
 
 class SimRanger:

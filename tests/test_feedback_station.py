@@ -1,0 +1,422 @@
+"""The station's loops ticked by hand: device faults, follower faults, stale leader samples, firmware, cue data.
+
+The station runs in this process on a peer Zenoh node; a second node plays the robot (it publishes
+RobotState). Devices are the simulated ones, or the real drivers on simulated buses (``sim-can``) where a fault
+has to come from the firmware: silence, bus-off.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import time
+import uuid
+from collections.abc import Callable, Iterator
+from typing import Any
+
+import numpy as np
+import pytest
+
+from tests.conftest import free_port
+from tripilot.services.cli import COMMANDS, build_parser, load_service_config
+from tripilot.services.station.hardware_devices import SimStationOptions, StationDevices, build_station_devices
+from tripilot.services.station.operator import POSES
+from tripilot.services.station.service import (
+    StationDeviceSet,
+    StationRatesConfig,
+    StationService,
+    StationServiceConfig,
+    driver_tau_clamped,
+    follower_faults,
+    publish_rates_hz,
+)
+from tripilot.services.station.sim_devices import SimLeaderArms, SimPedal
+from tripilot.shared import description as desc
+from tripilot.shared import keys
+from tripilot.shared import messages as m
+from tripilot.shared.config import load
+from tripilot.shared.devices import LeaderCommand, LeaderSample
+from tripilot.shared.hardware.canbus import fault_injector
+from tripilot.shared.hardware.damiao import SimDamiaoBus
+from tripilot.shared.hardware.piper import MitSent, SimPiperFirmware
+from tripilot.shared.hardware.piper.firmware import LEGACY_X4, V183_TO_V187
+from tripilot.shared.hardware.rig import StationRigConfig
+from tripilot.shared.transport import Node, Received, ZenohConfig
+
+HOME = np.asarray(POSES["home"], dtype=np.float64)
+
+
+class Harness:
+    """A StationService on a peer node, a 'robot' node beside it, and every station output captured."""
+
+    def __init__(self, cfg: StationServiceConfig, devices: StationDeviceSet) -> None:
+        port = free_port()
+        rid = f"st{uuid.uuid4().hex[:8]}"
+        self.node = Node("station", rid, ZenohConfig(mode="peer", connect=(), listen=(f"tcp/127.0.0.1:{port}",)))
+        self.robot = Node("robot", rid, ZenohConfig(mode="peer", connect=(f"tcp/127.0.0.1:{port}",)))
+        self.state_pub = self.robot.publisher(keys.ROBOT_STATE)
+        self.svc = StationService(cfg, devices, self.node)
+        self.out: dict[str, list[Any]] = {"command": [], "pedal": [], "arm": [], "guidance": [], "status": []}
+        for name, pub in (
+            ("command", self.svc._cmd_pub),
+            ("pedal", self.svc._pedal_pub),
+            ("arm", self.svc._arm_pub),
+            ("guidance", self.svc._guide_pub),
+            ("status", self.svc._status_pub),
+        ):
+            self._capture(name, pub)
+        self.robot_faults: tuple[str, ...] = ()
+        self.publish_state = False
+
+    def _capture(self, name: str, pub: Any) -> None:
+        put = pub.put
+
+        def capture(msg: Any) -> None:
+            self.out[name].append(msg)
+            put(msg)
+
+        pub.put = capture
+
+    def state(self) -> m.RobotState:
+        """A robot that follows the leaders exactly and measures 3 N·m on every joint (contact)."""
+        leader = self.svc.dev.leaders.read()
+        z12 = m.f64(np.zeros(12))
+        return m.RobotState(
+            header=self.state_pub.header(),
+            backend="hardware",
+            mode="TELEOP",
+            hold_reason="",
+            watchdog_tripped=False,
+            watchdog_events=0,
+            watchdog_trip_age_ms=-1.0,
+            command_age_ms=5.0,
+            last_command_seq=1,
+            arm_joint_names=desc.ARM_JOINT_NAMES,
+            arm_q_rad=m.f64(leader.q_rad),
+            arm_dq_radps=z12,
+            arm_tau_nm=m.f64(np.full(12, 3.0)),
+            arm_q_target_rad=m.f64(leader.q_rad),
+            gripper_names=desc.GRIPPER_NAMES,
+            gripper_m=m.f64([0.05, 0.05]),
+            gripper_effort_nm=m.f64([0.0, 0.0]),
+            base_pose=m.Pose2D(),
+            base_twist=m.Twist2D(),
+            base_twist_applied=m.Twist2D(),
+            clamps=m.ClampCounters(),
+            faults=self.robot_faults,
+        )
+
+    def run(self, seconds: float, until: Callable[[], bool] | None = None) -> bool:
+        """Tick haptics and command (and the robot's state) at ~100 Hz; stop early once ``until`` holds."""
+        t_end = time.monotonic() + seconds
+        while time.monotonic() < t_end:
+            if self.publish_state:
+                self.state_pub.put(self.state())
+            now = time.monotonic()
+            self.svc.haptics_tick(now)
+            self.svc.command_tick(now)
+            if until is not None and until():
+                return True
+            time.sleep(0.01)
+        return until is None
+
+    def last(self, name: str) -> Any:
+        return self.out[name][-1]
+
+    def close(self) -> None:
+        self.robot.close()
+        self.node.close()
+
+
+def _cfg(**overrides: Any) -> StationServiceConfig:
+    # Generous robot-state budgets: this host is shared and the hand-ticked loop is no real-time loop;
+    # the budgets themselves are tested in test_feedback_freshness.py.
+    base = {
+        "operator_source": "none",
+        "auto_engage": False,
+        "freshness.follower_effort_min_budget_ms": 400.0,
+        "freshness.joint_state_min_budget_ms": 400.0,
+    }
+    return load(StationServiceConfig, overrides={**base, **overrides})
+
+
+@pytest.fixture(scope="module")
+def sim_can() -> Iterator[tuple[Harness, StationDevices]]:
+    dev = build_station_devices(StationRigConfig(), simulated=True)
+    dev.pedal.connect()
+    dev.leaders.connect()
+    assert dev.operator is not None
+    dev.operator.set_operator_target(None, HOME, None)  # hands on the leaders, or they sag into a joint limit
+    h = Harness(_cfg(devices="sim-can"), StationDeviceSet(dev.pedal, dev.leaders, dev.operator, [dev]))
+    yield h, dev
+    h.close()
+    dev.close()
+
+
+@pytest.fixture
+def sim() -> Iterator[Harness]:
+    leaders = SimLeaderArms(q0=HOME)
+    pedal = SimPedal()
+    pedal.connect()
+    leaders.connect()
+    h = Harness(_cfg(), StationDeviceSet(pedal, leaders))
+    yield h
+    h.close()
+
+
+def _pedal_bus(dev: StationDevices) -> SimDamiaoBus:
+    return next(f for f in dev.firmware if isinstance(f, SimDamiaoBus))
+
+
+def _count(caplog: pytest.LogCaptureFixture, text: str) -> int:
+    return sum(text in r.getMessage() for r in caplog.records)
+
+
+# --------------------------------------------------------------------------- device faults
+
+
+def test_a_faulted_pedal_sends_zero_base_twist_until_it_clears(sim_can, caplog) -> None:
+    h, dev = sim_can
+    caplog.set_level(logging.INFO, logger="tripilot.services.station.service")
+    assert dev.operator is not None
+    dev.operator.set_operator_target(np.array([0.2, 0.0, 0.0]), HOME, None)  # the foot pushes forward
+    driving = lambda: h.out["command"] and h.last("command").base_twist.vx_mps > 0.1  # noqa: E731
+    assert h.run(3.0, driving), "the pedal never commanded forward motion"
+    events0 = h.svc.pedal_health.events
+    motor = _pedal_bus(dev).motors[0]
+    for fault, clear in (
+        (motor.go_silent, lambda: motor.go_silent(False)),
+        (fault_injector(_pedal_bus(dev).channel).bus_off, fault_injector(_pedal_bus(dev).channel).recover),
+    ):
+        fault()
+        try:
+            assert h.run(3.0, lambda: bool(dev.pedal.read().faults)), "the pedal driver never reported the fault"
+            n0 = len(h.out["command"])
+            h.run(0.5)
+            for cmd in h.out["command"][n0:]:
+                assert cmd.base_twist == m.Twist2D() and cmd.base_twist_pedal == m.Twist2D(), cmd.base_twist
+                assert cmd.teleop  # the arms go on; only the base stops
+            cue = h.last("pedal")
+            assert cue.base_zeroed and cue.device_faults and np.allclose(cue.spring_centre_rad, 0.0)
+        finally:
+            clear()
+        assert h.run(5.0, driving), "base commands never resumed after the pedal came back"
+        assert h.run(1.0, lambda: not h.last("pedal").base_zeroed)
+    assert h.svc.pedal_health.events == events0 + 2
+    assert _count(caplog, "station: pedal fault:") == 2  # once per event, not per tick
+    assert _count(caplog, "station: pedal fault cleared") == 2
+    dev.operator.set_operator_target(np.zeros(3), HOME, None)
+
+
+def test_a_faulted_leader_makes_the_robot_hold_until_it_clears(sim_can, caplog) -> None:
+    h, dev = sim_can
+    caplog.set_level(logging.INFO, logger="tripilot.services.station.service")
+    assert h.run(2.0, lambda: not h.svc.leader_health.faults and h.out["command"] and h.last("command").teleop)
+    arm = next(f for f in dev.firmware if isinstance(f, SimPiperFirmware))
+    arm.go_silent()
+    try:
+        assert h.run(3.0, lambda: bool(h.svc.leader_health.faults)), "the leader driver never reported silence"
+        n0 = len(h.out["command"])
+        h.run(0.3)
+        assert all(not c.teleop for c in h.out["command"][n0:])
+        cue = h.last("arm")
+        assert cue.hold and any("silent" in f for f in cue.leader_faults)
+        assert cue.stale and cue.stale_arms.tolist() == [True, True]
+        np.testing.assert_allclose(cue.tau_ff_nm, cue.gravity_leader_nm, atol=0.1)  # gravity compensation only
+    finally:
+        arm.resume_feedback()
+    assert h.run(5.0, lambda: h.last("command").teleop), "teleop never came back after the leader recovered"
+    assert h.run(1.0, lambda: not h.last("arm").hold)
+    assert _count(caplog, "station: leader arms fault: left_leader: silent") == 1  # once per event
+
+
+def test_the_station_asks_for_teleop_again_after_its_own_fault_hold(sim) -> None:
+    svc = sim.svc
+    state = sim.state()
+    svc._state = type("Fixed", (), {"get": lambda self: Received(state, time.monotonic_ns())})()  # robot in TELEOP
+    svc._engaged_source = state.header.source  # engaged before the fault
+    faulty = dataclasses.replace(svc.dev.leaders.read(), faults=("left_leader: silent",))
+    assert svc._update_leader_health(faulty)
+    assert svc._engaged_source == state.header.source  # no new request while the leader is faulted
+    assert not svc._update_leader_health(dataclasses.replace(faulty, faults=()))
+    assert svc._engaged_source is None  # _maybe_engage will ask for TELEOP again
+
+
+# --------------------------------------------------------------------------- stale and faulted inputs
+
+
+def test_a_faulted_follower_arm_counts_as_stale_effort_for_that_arm(sim, caplog) -> None:
+    caplog.set_level(logging.INFO, logger="tripilot.services.station.service")
+    sim.publish_state = True
+    assert sim.run(3.0, lambda: bool(sim.out["arm"]) and not sim.last("arm").stale), "never reflecting"
+    cue = sim.last("arm")
+    assert cue.tau_requested_nm is not None and cue.tau_filtered_nm is not None
+    np.testing.assert_allclose(cue.tau_filtered_nm, 3.0)  # the filtered follower effort tau^r
+    assert not np.allclose(cue.tau_ff_nm, cue.gravity_leader_nm, atol=0.1)  # contact is reflected
+    assert follower_faults(("left follower: silent: no joint feedback", "lidar: stalled"), "left") == (
+        "left follower: silent: no joint feedback",
+    )
+    sim.robot_faults = ("left follower: silent: no left joint feedback for 150 ms",)
+    assert sim.run(2.0, lambda: sim.last("arm").stale_arms.tolist() == [True, False])
+    sim.run(0.3)
+    cue = sim.last("arm")
+    assert cue.stale and cue.stale_arms.tolist() == [True, False]
+    np.testing.assert_allclose(cue.tau_ff_nm[:6], cue.gravity_leader_nm[:6], atol=0.1)  # left: gravity only
+    assert np.allclose(cue.tau_filtered_nm[:6], 0.0) and np.allclose(cue.tau_residual_nm[:6], 0.0)
+    assert not np.allclose(cue.tau_ff_nm[6:], cue.gravity_leader_nm[6:], atol=0.1)  # right: still reflecting
+    g = sim.last("guidance")
+    assert g.stale_arms.tolist() == [True, False] and not g.active[0]
+    sim.robot_faults = ()
+    assert sim.run(2.0, lambda: not sim.last("arm").stale), "the left arm never reflected again"
+    assert _count(caplog, "station: left follower fault:") == 1
+
+
+class _FreezableLeaders(SimLeaderArms):
+    """Simulated leaders whose sample can stop updating (a driver thread that hangs), with no fault raised."""
+
+    frozen: LeaderSample | None = None
+
+    def read(self) -> LeaderSample:
+        return self.frozen if self.frozen is not None else super().read()
+
+
+def test_a_stale_leader_sample_gates_reflection_and_guidance() -> None:
+    leaders = _FreezableLeaders(q0=HOME)
+    pedal = SimPedal()
+    pedal.connect()
+    leaders.connect()
+    h = Harness(_cfg(), StationDeviceSet(pedal, leaders))
+    try:
+        h.publish_state = True
+        assert h.run(3.0, lambda: bool(h.out["arm"]) and not h.last("arm").stale)
+        assert not h.last("guidance").stale
+        leaders.frozen = leaders.read()
+        assert h.run(2.0, lambda: h.last("arm").stale), "a frozen leader sample was never judged stale"
+        cue = h.last("arm")
+        assert cue.stale_arms.tolist() == [True, True] and not cue.hold
+        np.testing.assert_allclose(cue.tau_ff_nm, cue.gravity_leader_nm, atol=0.1)
+        assert h.run(1.0, lambda: bool(h.last("guidance").stale_arms.all()))
+        leader_stale = lambda: bool(h.last("status").stale[h.last("status").inputs.index("leader_state")])  # noqa: E731
+        assert h.run(1.0, leader_stale), "cue/status never flagged the leader sample"
+        leaders.frozen = None
+        assert h.run(2.0, lambda: not h.last("arm").stale and not h.last("guidance").stale)
+    finally:
+        h.close()
+
+
+# --------------------------------------------------------------------------- firmware and clamps
+
+
+def test_reflection_uses_the_firmware_the_leaders_report(caplog) -> None:
+    caplog.set_level(logging.WARNING, logger="tripilot.services.station.service")
+    dev = build_station_devices(StationRigConfig(), simulated=True, sim=SimStationOptions(leader_firmware="S-V1.8-2"))
+    h: Harness | None = None
+    try:
+        dev.pedal.connect()
+        dev.leaders.connect()
+        h = Harness(_cfg(devices="sim-can"), StationDeviceSet(dev.pedal, dev.leaders, dev.operator, [dev]))
+        assert h.svc.leader_firmware == ("S-V1.8-2", "S-V1.8-2")
+        assert all(r.profile is LEGACY_X4 for r in h.svc.reflection)  # not the configured S-V1.8-7
+        assert _count(caplog, "FIRMWARE MISMATCH") == 2
+    finally:
+        if h is not None:
+            h.close()
+        dev.close()
+
+
+def test_simulated_leaders_keep_the_configured_firmware(sim, caplog) -> None:
+    assert sim.svc.leader_firmware == (None, None)
+    assert all(r.profile is V183_TO_V187 for r in sim.svc.reflection)
+
+
+def test_the_drivers_own_torque_clamp_shows_in_the_arm_cue(sim) -> None:
+    def sent(clamped_joint: int | None) -> MitSent:
+        c = np.zeros((5, 6), dtype=bool)
+        if clamped_joint is not None:
+            c[4, clamped_joint] = True
+        z = np.zeros(6)
+        return MitSent(sent=True, q_rad=z, dq_radps=z, kp=z, kd=z, tau_ff_nm=z, clamped=c)
+
+    leaders = sim.svc.dev.leaders
+    leaders.last_sent = (sent(None), sent(2))  # type: ignore[attr-defined]  # as PiperLeaderArms keeps it
+    assert driver_tau_clamped(leaders).tolist() == [False] * 8 + [True] + [False] * 3
+    n0 = len(sim.out["arm"])
+    assert sim.run(3.0, lambda: len(sim.out["arm"]) > n0)
+    cue = sim.last("arm")
+    assert cue.clamped[8] and not cue.clamped[:8].any()
+
+
+def test_a_leader_gain_below_the_wire_resolution_is_warned_once_at_start(sim, caplog) -> None:
+    caplog.set_level(logging.WARNING, logger="tripilot.services.station.service")
+    h = Harness(_cfg(), sim.svc.dev)
+    try:
+        assert _count(caplog, "reach the joint as 0") == 1
+        assert _count(caplog, "kp[J1] 0.05 -> 0") == 1
+    finally:
+        h.close()
+    caplog.clear()
+    h = Harness(_cfg(**{"reflection.leader_kp": (0.25,) * 6}), sim.svc.dev)
+    try:
+        assert _count(caplog, "reach the joint as 0") == 0
+    finally:
+        h.close()
+
+
+# --------------------------------------------------------------------------- cue data and CLI
+
+
+def test_publish_rates_are_what_the_dividers_give(sim) -> None:
+    assert publish_rates_hz(StationRatesConfig()) == {
+        "command": 100.0,
+        "pedal_cue": 50.0,
+        "guidance_cue": 50.0,
+        "arm_cue": 50.0,
+        "cue_status": 10.0,
+    }
+    odd = publish_rates_hz(StationRatesConfig(cue_publish_hz=40.0, haptics_hz=300.0))
+    assert odd["pedal_cue"] == 50.0 and odd["arm_cue"] == 300.0 / 8
+    n = 50
+    now = time.monotonic()
+    for k in range(n):
+        sim.svc.haptics_tick(now + k * 0.004)
+    assert len(sim.out["arm"]) == n // 5  # 250 Hz loop, one ArmCue per 5 ticks
+    for k in range(n):
+        sim.svc.command_tick(now + k * 0.01)
+    assert len(sim.out["command"]) == n and len(sim.out["pedal"]) == n // 2 and len(sim.out["guidance"]) == n // 2
+    assert len(sim.out["status"]) == n // 10
+
+
+@pytest.mark.parametrize(
+    ("argv", "expected"),
+    [
+        ([], (True, True, True)),
+        (["--no-feedback"], (False, False, False)),
+        (["--no-pedal-feedback"], (False, True, True)),
+        (["--no-force-feedback"], (True, False, True)),
+        (["--no-guidance"], (True, True, False)),
+        (["--set", "channels.pedal=true", "--no-pedal-feedback"], (False, True, True)),  # the flag wins
+        (["--no-pedal-feedback", "--set", "channels.pedal=true"], (False, True, True)),  # whatever the order
+        (["--set", "channels.guidance=false"], (True, True, False)),  # no flag leaves --set alone
+        (["--set", "channels.force=true", "--no-feedback"], (False, False, False)),
+    ],
+)
+def test_station_ablation_flags_through_the_real_cli_parser(argv: list[str], expected: tuple[bool, ...]) -> None:
+    full = ["station", *argv]
+    args = build_parser(full).parse_args(full)
+    cfg = load_service_config(COMMANDS["station"], args)
+    assert (cfg.channels.pedal, cfg.channels.force, cfg.channels.guidance) == expected
+
+
+def test_simulated_leaders_see_the_gains_the_wire_carries() -> None:
+    """As on the PiPER: kp 0.1 is below one code of the 12-bit field, so no spring pulls toward q*; 0.25 does."""
+    leaders = SimLeaderArms(q0=HOME)
+    leaders.connect()
+    z = np.zeros(12)
+    for kp, spring in ((0.1, False), (0.25, True)):
+        leaders.write(LeaderCommand(q_rad=HOME + 0.5, dq_radps=z, kp=np.full(12, kp), kd=z, tau_ff_nm=z))
+        time.sleep(0.01)
+        tau = leaders.read().tau_nm
+        if spring:
+            assert (np.abs(tau) > 1.0).all(), tau  # >= 0.244 x mit_kp_scale (15-200 N·m/rad) x 0.5 rad
+        else:
+            assert np.allclose(tau, 0.0, atol=0.1), tau  # kp -> 0 (only kd 0 -> -0.0012 is left)
