@@ -60,10 +60,30 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="feedback channels on, comma-separated from pedal,force,guidance, or 'none'",
     )
     p.add_argument("--no-cameras", action="store_true", help="do not render or stream the cameras")
+    p.add_argument(
+        "--camera-hz",
+        type=float,
+        metavar="HZ",
+        help="camera rate (default: the paper's 30 Hz, or 10 Hz on a host with 2 cores or fewer, where software "
+        "rendering of three cameras would starve the control loops)",
+    )
     p.add_argument("--robot-id", default="demo", help="robot id (default: demo)")
     p.add_argument("--router-port", type=int, default=0, help="router TCP port on 127.0.0.1 (default: a free one)")
     p.add_argument("--ui-port", type=int, default=8080, help="dashboard port on 127.0.0.1 (default: 8080)")
     p.add_argument("--log-dir", type=Path, help="write each service's log here (default: a temporary folder)")
+
+
+def camera_rate_hz(requested: float | None, cores: int | None = None) -> float:
+    """The demo's camera rate: as asked, else 30 Hz (the paper's), or 10 Hz where there are <= 2 cores."""
+    if requested is not None:
+        if not 0.5 <= requested <= 60.0:
+            raise ConfigError(f"--camera-hz must be between 0.5 and 60, got {requested:g}")
+        return requested
+    n = cores if cores is not None else (os.cpu_count() or 1)
+    if n <= 2:
+        log.info("demo: %d CPU cores: cameras at 10 Hz so the control loops keep their rates (--camera-hz 30)", n)
+        return 10.0
+    return 30.0
 
 
 def _port_free(port: int) -> bool:
@@ -174,6 +194,9 @@ class Demo:
         robot = ["robot", *net, "--scene", a.scene]
         if a.no_cameras:
             robot += ["--set", "mujoco.cameras_enabled=false"]
+        else:
+            hz = camera_rate_hz(a.camera_hz)
+            robot += ["--set", f"mujoco.camera_rate_hz={hz:g}", "--set", f"rates.camera_hz={hz:g}"]
         self._spawn("robot", robot)
         station = ["station", *net, "--set", f"operator.script={a.script}", "--set", f"operator_source={a.operator}"]
         for ch in CHANNELS:
@@ -255,6 +278,8 @@ def run(args: argparse.Namespace) -> int:
     setup_logging("INFO")
     stop = threading.Event()
     install_stop_signals(stop)
+    if not args.no_cameras:
+        args.camera_hz = camera_rate_hz(args.camera_hz)  # checked before anything starts
     if args.duration is not None and args.duration <= 0:
         raise ConfigError(f"--duration must be a positive number of seconds, got {args.duration:g}")
     if not args.headless and not _port_free(args.ui_port):
