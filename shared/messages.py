@@ -493,6 +493,14 @@ class PedalCue(Message, frozen=True):
     device_faults: tuple[str, ...] = ()
     #: True while the station sends a zero base twist because the pedal is faulted.
     base_zeroed: bool = False
+    #: (3,) bool per axis: the pedal driver clamped an MIT field of the frame it last sent (spring centre to
+    #: ±PMAX, torque to ±TMAX, kp/kd to their ranges), as ``ArmCue.clamped`` per joint; None: not reported.
+    clamped: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.clamped is not None and self.clamped.shape != (3,):
+            raise ValueError(f"clamped has shape {self.clamped.shape}, expected (3,): one flag per axis (x, y, yaw)")
 
 
 @register

@@ -28,6 +28,7 @@ from tripilot.services.station.service import (
     StationServiceConfig,
     driver_tau_clamped,
     follower_faults,
+    pedal_driver_clamps,
     publish_rates_hz,
 )
 from tripilot.services.station.sim_devices import SimLeaderArms, SimPedal
@@ -35,7 +36,7 @@ from tripilot.shared import description as desc
 from tripilot.shared import keys
 from tripilot.shared import messages as m
 from tripilot.shared.config import load
-from tripilot.shared.devices import LeaderCommand, LeaderSample
+from tripilot.shared.devices import LeaderCommand, LeaderSample, PedalCommand
 from tripilot.shared.hardware.canbus import fault_injector
 from tripilot.shared.hardware.damiao import SimDamiaoBus
 from tripilot.shared.hardware.piper import MitSent, SimPiperFirmware
@@ -344,6 +345,76 @@ def test_the_drivers_own_torque_clamp_shows_in_the_arm_cue(sim) -> None:
     assert sim.run(3.0, lambda: len(sim.out["arm"]) > n0)
     cue = sim.last("arm")
     assert cue.clamped[8] and not cue.clamped[:8].any()
+
+
+def _cue_asks(monkeypatch: pytest.MonkeyPatch, svc: StationService, **fields: list[float]) -> None:
+    """The pedal cue asks for more than the pedal motors carry (e.g. ``tau_ff_nm=[15, 0, 0]``, over T_MAX)."""
+    step = svc.pedal_cue.step
+
+    def asks(*args: Any, **kw: Any) -> Any:
+        return dataclasses.replace(step(*args, **kw), **{k: np.asarray(v, dtype=np.float64) for k, v in fields.items()})
+
+    monkeypatch.setattr(svc.pedal_cue, "step", asks)
+
+
+def test_the_simulated_pedal_renders_and_reports_the_clamped_mit_fields() -> None:
+    pedal = SimPedal()
+    pedal.connect()
+    z = np.zeros(3)
+    # x: a soft spring centred beyond PMAX (12.5 rad); y: a torque beyond T_MAX; the foot holds the pedal near 0.
+    pedal.write(
+        PedalCommand(
+            centre_rad=np.array([20.0, 0.0, 0.0]), kp=np.array([0.5, 0, 0]), kd=z, tau_ff_nm=np.array([0.0, -15.0, 0.0])
+        )
+    )
+    x, y, yaw = pedal.last_sent
+    assert x is not None and y is not None and yaw is not None
+    assert (x.clamped_fields, y.clamped_fields, yaw.clamped_fields) == (("q",), ("tau",), ())
+    assert x.q_rad == pytest.approx(12.5) and y.tau_nm == pytest.approx(-10.0)
+    assert x.kp == pytest.approx(4 * 500 / 4095)  # 0.5 quantised (12 bits over 0-500, truncating)
+    time.sleep(0.3)
+    s = pedal.read()
+    # The motor renders the clamped centre: kp (12.5 - q) ~ 6 N·m, not kp (20 - q) ~ 10 N·m.
+    assert s.tau_nm[0] == pytest.approx(x.kp * (12.5 - s.q_rad[0]), abs=0.05) and s.tau_nm[0] < 8.0
+    assert s.tau_nm[1] == pytest.approx(-10.0, abs=0.01)
+    pedal.limp()
+    assert not any(p is not None and p.clamped.any() for p in pedal.last_sent)
+
+
+def test_a_cue_beyond_the_pedal_motors_ranges_shows_in_the_pedal_cue(sim, caplog, monkeypatch) -> None:
+    caplog.set_level(logging.INFO, logger="tripilot.services.station.service")
+    assert sim.run(1.0, lambda: len(sim.out["pedal"]) > 2)
+    assert sim.last("pedal").clamped.tolist() == [False, False, False]
+    _cue_asks(monkeypatch, sim.svc, tau_ff_nm=[15.0, 0.0, 0.0], spring_centre_rad=[0.0, 20.0, 0.0])
+    assert sim.run(2.0, lambda: sim.last("pedal").clamped.tolist() == [True, True, False])
+    sim.run(0.3)
+    assert sim.last("pedal").clamped.tolist() == [True, True, False]  # held while the cue asks too much
+    mask, clamps = pedal_driver_clamps(sim.svc.dev.pedal)
+    assert mask.tolist() == [True, True, False] and clamps == (("x.tau", 10.0), ("y.q", 12.5))
+    counters = sim.svc.node.counters
+    assert counters["pedal_clamp_events"] == 1 and counters["pedal_clamped"] == 1
+    assert _count(caplog, "station: pedal clamp: x.tau sent +10.000, y.q sent +12.500") == 1  # once, not per tick
+    monkeypatch.undo()
+    assert sim.run(2.0, lambda: not sim.last("pedal").clamped.any() and counters["pedal_clamped"] == 0)
+    assert counters["pedal_clamp_events"] == 1
+    assert _count(caplog, "station: pedal clamp cleared") == 1
+
+
+def test_the_pedal_drivers_own_clamp_reaches_the_firmware_and_the_pedal_cue(sim_can, monkeypatch) -> None:
+    h, dev = sim_can
+    assert dev.operator is not None
+    dev.operator.set_operator_target(np.zeros(3), HOME, None)  # the foot holds the pedal against the torque
+    assert h.run(3.0, lambda: bool(h.out["pedal"]) and not h.last("pedal").device_faults)
+    _cue_asks(monkeypatch, h.svc, tau_ff_nm=[15.0, 0.0, 0.0])
+    try:
+        assert h.run(3.0, lambda: h.last("pedal").clamped.tolist() == [True, False, False])
+        motor = _pedal_bus(dev).motors[0]
+        sign = StationRigConfig().pedal_motors[0].sign
+        assert motor.last_command.tau_nm == pytest.approx(10.0 * sign)  # the firmware got T_MAX, not 15
+        assert not h.last("pedal").device_faults
+    finally:
+        monkeypatch.undo()
+    assert h.run(3.0, lambda: not h.last("pedal").clamped.any())
 
 
 def test_a_leader_gain_below_the_wire_resolution_is_warned_once_at_start(sim, caplog) -> None:

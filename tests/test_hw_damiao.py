@@ -166,7 +166,7 @@ def test_motor_enable_mit_zero_and_registers(motor_rig: Callable[..., tuple[SimD
     m.set_zero()
     wait_for(lambda: abs(sim.position_rad) < 1e-3)
     sent = m.send_mit(20.0, 0.0, 1.0, 0.1, 0.0)
-    assert "q" in sent.clamped
+    assert sent.clamped_fields == ("q",) and m.last_sent is sent
 
 
 def test_motor_watchdog_loss_of_feedback_and_errors(
@@ -320,6 +320,59 @@ def test_pedal_limp_now_and_bad_frames(pedal_rig: Callable[..., tuple[list[SimDa
     assert pedal.motors[0].bad_frames > 0
     pedal.write(_spring([0.0, 0.0, 0.0]))
     wait_for(lambda: sims[0].last_command.kp > 19.0)
+
+
+def test_pedal_keeps_what_it_really_sent_and_what_was_clamped(
+    pedal_rig: Callable[..., tuple[list[SimDamiaoMotor], DamiaoPedal]],
+) -> None:
+    """Clamp and report: the firmware receives the clamped fields, and ``last_sent`` says so in the user frame."""
+    sims, pedal = pedal_rig(recover_ramp_s=0.0)
+    assert pedal.last_sent == (None, None, None)
+    pedal.connect()
+    # x: a spring centre beyond PMAX (kp 0, so nothing moves); y (sign -1): a torque beyond TMAX against a spring;
+    # yaw (offset 0.1): a damping gain beyond the kd field.
+    pedal.write(
+        PedalCommand(
+            np.array([20.0, 0.0, 0.0]),
+            np.array([0.0, 20.0, 20.0]),
+            np.array([2.0, 2.0, 6.0]),
+            np.array([0.0, 15.0, 0.0]),
+        )
+    )
+    wait_for(lambda: sims[2].last_command.kd > 4.9 and sims[1].last_command.tau_nm < -9.9, 2.0)
+    wait_for(lambda: all(s is not None and s.clamped.any() for s in pedal.last_sent), 1.0)
+    x, y, yaw = pedal.last_sent
+    assert x is not None and y is not None and yaw is not None
+    assert (x.clamped_fields, y.clamped_fields, yaw.clamped_fields) == (("q",), ("tau",), ("kd",))
+    assert x.clamped.tolist() == [True, False, False, False, False] and x.sent
+    # The values are what the motor decoded, back in the user frame (q = sign * (q_motor - offset)).
+    assert sims[0].last_command.q_rad == pytest.approx(12.5) and x.q_rad == pytest.approx(12.5)
+    assert sims[1].last_command.tau_nm == pytest.approx(-10.0) and y.tau_nm == pytest.approx(10.0)
+    assert sims[2].last_command.kd == pytest.approx(5.0) and yaw.kd == pytest.approx(5.0)
+    assert y.kp == pytest.approx(sims[1].last_command.kp) and y.kp != 20.0  # quantised: 12 bits over 0-500
+    assert yaw.q_rad == pytest.approx(sims[2].last_command.q_rad - 0.1)
+    assert all(m.clamped_frames > 0 for m in pedal.motors)
+    pedal.limp()  # while limp, the limp frame is what was sent: nothing clamped
+    wait_for(lambda: all(s is not None and s.kp == 0.0 and not s.clamped.any() for s in pedal.last_sent), 1.0)
+
+
+def test_a_disabled_motor_is_named_in_the_faults_not_only_limp(
+    pedal_rig: Callable[..., tuple[list[SimDamiaoMotor], DamiaoPedal]],
+) -> None:
+    sims, pedal = pedal_rig(recover_ramp_s=0.0)
+    pedal.connect()
+    pedal.write(_spring([0.0, 0.0, 0.0]))
+    wait_for(lambda: sims[0].last_command.kp > 19.0)
+    on_special = sims[0]._on_special
+    # The x motor drops out (status 0x0, no error code) and, for now, does not take an enable.
+    sims[0]._on_special = lambda kind: None if kind == "enable" else on_special(kind)  # type: ignore[method-assign]
+    sims[0].enabled = False
+    try:
+        wait_for(lambda: pedal.is_limp and "pedal.x: motor disabled (status 0x0)" in pedal.faults, 1.0)
+        assert pedal.read().faults == pedal.faults
+    finally:
+        sims[0]._on_special = on_special  # type: ignore[method-assign]
+    wait_for(lambda: not pedal.is_limp and not pedal.faults, 1.0)  # re-enabled, and the fault is gone
 
 
 def test_pedal_connect_fails_clearly_without_motors() -> None:

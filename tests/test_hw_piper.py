@@ -878,3 +878,46 @@ def test_resume_on_a_follower_warns_that_the_arm_loses_power(
         arm.resume()
     assert "loses power" in (PiperArm.resume.__doc__ or "")
     assert any("cuts the arm's motor power" in r.getMessage() and r.levelname == "WARNING" for r in caplog.records)
+
+
+def test_a_leader_pushed_onto_its_home_stops_reads_no_limit_fault(
+    rig: Callable[..., tuple[SimPiperFirmware, PiperArm]],
+) -> None:
+    """J2's lower and J3's upper limit are the home pose's mechanical stops: pushed into them, the arm stays at
+    the limit (not past it) and neither the firmware nor the driver reports an angle-limit fault."""
+    sim, arm = rig(role="leader")
+    arm.connect()
+    sim.set_external_torque([0.0, -3.0, 3.0, 0.0, 0.0, 0.0])  # a hand (or gravity) leaning on both stops
+    wait_for(lambda: arm.read().q_rad[1] < 0.001 and arm.read().q_rad[2] > -0.001)
+    time.sleep(0.3)
+    q = sim.snapshot().q_rad
+    assert q[1] == pytest.approx(0.0, abs=1e-9) and q[2] == pytest.approx(0.0, abs=1e-9)
+    assert arm.faults == () and arm.healthy
+
+
+def test_an_angle_limit_bit_at_rest_on_a_home_stop_is_benign_but_past_it_a_fault(
+    rig: Callable[..., tuple[SimPiperFirmware, PiperArm]], caplog: pytest.LogCaptureFixture
+) -> None:
+    """Should the real firmware flag a joint resting on its home stop (its threshold is [NOT FOUND]), the driver
+    does not turn that into a fault; a joint really past the stop, or a flag on any other limit, still is one."""
+    caplog.set_level("INFO", logger="tripilot.shared.hardware.piper.driver")
+    # Stops 0.05 rad beyond every limit and a bit from 5 mrad past: a firmware that flags the arm at home.
+    params = SimPiperParams(
+        stop_margin_min_rad=(0.05,) * 6, stop_margin_max_rad=(0.05,) * 6, limit_flag_tolerance_rad=0.005
+    )
+    sim, arm = rig(role="leader", params=params)
+    arm.connect()  # relaxed (damping only): a teleported joint stays put
+    sim.set_state([0.0, 0.0, 0.012, 0.0, 0.0, 0.0])  # J3 12 mrad past its upper limit, inside the 20 mrad tolerance
+    wait_for(lambda: "angle-limit bit on J3" in caplog.text)
+    time.sleep(0.1)
+    assert arm.faults == () and arm.healthy and arm.read().faults == ()
+    sim.set_state([0.0, -0.012, 0.0, 0.0, 0.0, 0.0])  # J2 12 mrad below its lower limit: the same
+    wait_for(lambda: "angle-limit bit on J2" in caplog.text)
+    assert arm.faults == ()
+    sim.set_state([0.0, 0.0, 0.04, 0.0, 0.0, 0.0])  # 40 mrad past the J3 stop: not resting on it
+    wait_for(lambda: "J3 angle limit exceeded" in arm.faults)
+    assert not arm.healthy
+    sim.set_state([0.0, 0.0, 0.0, 1.757, 0.0, 0.0])  # J4's limit is no home stop: flagged at 12 mrad past
+    wait_for(lambda: arm.faults == ("J4 angle limit exceeded",))
+    sim.set_state(np.zeros(6))
+    wait_for(lambda: arm.healthy)

@@ -189,3 +189,60 @@ def test_rig_settings_reach_the_leader_drivers_and_the_pedal_motors() -> None:
             dev.leaders.connect()
     finally:
         dev.close()
+
+
+def test_leaders_resting_at_home_on_their_stops_report_no_faults() -> None:
+    """The example rig's leaders, pulled to the folded home pose (J2 and J3 on their stops) and then let go, under
+    the station's own leader law with no robot (gravity compensation only): no fault at any time. A fault here
+    makes the station send teleop = False and the robot hold."""
+    from importlib import resources
+
+    from tripilot.shared.config import load
+    from tripilot.shared.dynamics import ArmModel
+    from tripilot.shared.feedback.reflection import ForceReflection
+    from tripilot.shared.hardware.rig import EXAMPLE_RIG_RESOURCE, RigConfig
+
+    example = resources.files("tripilot.shared.hardware").joinpath(EXAMPLE_RIG_RESOURCE)
+    with resources.as_file(example) as path:
+        rig = load(RigConfig, str(path))
+    dev = build_station_devices(rig.station, simulated=True)
+    try:
+        dev.pedal.connect()
+        dev.leaders.connect()
+        assert dev.operator is not None
+        arms = (dev.leaders.left, dev.leaders.right)  # type: ignore[attr-defined]
+        reflection = [ForceReflection(ArmModel(), firmware=a.firmware) for a in arms]
+        sims = [f for f in dev.firmware if isinstance(f, SimPiperFirmware)]
+        home = np.zeros(12)
+        seen: dict[str, str] = {}
+
+        def run(duration_s: float, hand: np.ndarray | None, phase: str) -> None:
+            t_end = time.monotonic() + duration_s
+            dev.operator.set_operator_target(np.zeros(3), hand, None)  # type: ignore[union-attr]
+            while time.monotonic() < t_end:
+                s = dev.leaders.read()
+                for f in s.faults:
+                    seen.setdefault(f, phase)
+                now = time.monotonic()
+                outs = [r.step(s.q_rad[6 * i : 6 * i + 6], None, None, now) for i, r in enumerate(reflection)]
+                cat = np.concatenate
+                dev.leaders.write(
+                    LeaderCommand(
+                        cat([o.q_target_rad for o in outs]),
+                        np.zeros(12),
+                        cat([o.kp for o in outs]),
+                        cat([o.kd for o in outs]),
+                        cat([o.tau_ff_nm for o in outs]),
+                    )
+                )
+                time.sleep(0.005)
+
+        run(1.5, home, "pulled to home")
+        # The hand really put both leaders on their home stops (J2 at its lower, J3 at its upper limit).
+        for sim in sims:
+            q = sim.snapshot().q_rad
+            assert abs(q[1]) < 0.02 and abs(q[2]) < 0.02, q
+        run(1.5, None, "let go at home")
+        assert seen == {}, seen
+    finally:
+        dev.close()

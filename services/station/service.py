@@ -24,6 +24,12 @@ leader arm reports faults the command says ``teleop = False`` and the robot
 holds (``ArmCue.hold``), and once the fault clears the station asks for TELEOP
 again if it was teleoperating when the fault began. Each event is logged once
 and counted in the service stats.
+
+Clamp and report, never silent: where a device driver clamped an MIT field it
+sent (it keeps ``last_sent``), the cue says so: ``ArmCue.clamped`` per leader
+joint, ``PedalCue.clamped`` per pedal axis (spring centre to ±PMAX, torque to
+±TMAX, gains to their ranges); a pedal clamp is logged once when it begins and
+counted (``pedal_clamp_events``).
 """
 
 from __future__ import annotations
@@ -46,13 +52,23 @@ from tripilot.shared.feedback.freshness import Freshness, FreshnessConfig
 from tripilot.shared.feedback.guidance import Guidance, GuidanceConfig, fuse_base_intent
 from tripilot.shared.feedback.pedal import PedalCue, PedalCueConfig
 from tripilot.shared.feedback.reflection import ForceReflection, ReflectionConfig, lost_gains
+from tripilot.shared.hardware.damiao import DmMitSent
 from tripilot.shared.hardware.piper import MitSent
 from tripilot.shared.hardware.piper.firmware import profile_for
 from tripilot.shared.loop import RateLoop
 from tripilot.shared.runtime import ServiceBase
 from tripilot.shared.transport import Node, Received
 
-from .devices import LeaderArms, LeaderCommand, LeaderSample, OperatorDriven, PedalCommand, PedalDevice, PedalSample
+from .devices import (
+    PEDAL_AXES,
+    LeaderArms,
+    LeaderCommand,
+    LeaderSample,
+    OperatorDriven,
+    PedalCommand,
+    PedalDevice,
+    PedalSample,
+)
 from .operator import POSES, OperatorConfig, ScriptedOperator, load_script
 from .sim_devices import SimLeaderArms, SimLeaderConfig, SimPedal, SimPedalConfig
 
@@ -238,6 +254,50 @@ def driver_tau_clamped(leaders: LeaderArms) -> np.ndarray:
     return out
 
 
+def pedal_driver_clamps(pedal: PedalDevice) -> tuple[np.ndarray, tuple[tuple[str, float], ...]]:
+    """Where the pedal driver clamped the MIT frames it last sent (``DamiaoPedal.last_sent``, ``SimPedal.last_sent``).
+
+    Returns the (3,) per-axis mask (x, y, yaw) and each clamped field with the value it carried, e.g.
+    ``("x.tau", 10.0)`` (user frame).
+    """
+    mask = np.zeros(len(PEDAL_AXES), dtype=bool)
+    fields: list[tuple[str, float]] = []
+    sent = getattr(pedal, "last_sent", None)
+    if isinstance(sent, tuple):
+        for i, (axis, s) in enumerate(zip(PEDAL_AXES, sent, strict=False)):
+            if isinstance(s, DmMitSent) and s.clamped.any():
+                mask[i] = True
+                fields += [(f"{axis}.{f}", s.value(f)) for f in s.clamped_fields]
+    return mask, tuple(fields)
+
+
+class _ClampLatch:
+    """Edge detector for a driver's clamps: logs each newly clamped field once and counts the events."""
+
+    def __init__(self, what: str) -> None:
+        self.what = what
+        self.fields: frozenset[str] = frozenset()
+        self.events = 0
+
+    def update(self, clamps: tuple[tuple[str, float], ...]) -> bool:
+        """Record this tick's clamped fields; True when a field starts being clamped."""
+        now = frozenset(name for name, _ in clamps)
+        new = now - self.fields
+        was = bool(self.fields)
+        self.fields = now
+        if new:
+            self.events += 1
+            log.warning(
+                "station: %s clamp: %s (the motors' ranges); the pedal renders less than the cue asks",
+                self.what,
+                ", ".join(f"{name} sent {v:+.3f}" for name, v in clamps if name in new),
+            )
+            return True
+        if was and not now:
+            log.info("station: %s clamp cleared", self.what)
+        return False
+
+
 class _FaultLatch:
     """Edge detector for a device's fault list: logs each fault event once and counts it."""
 
@@ -306,6 +366,8 @@ class StationService:
         self._commands_sent = 0
         self.pedal_health = _FaultLatch("pedal", "base twist zeroed until it clears")
         self.leader_health = _FaultLatch("leader arms", "asking the robot to hold (teleop off) until it clears")
+        self.pedal_clamp = _ClampLatch("pedal")
+        self._pedal_clamped = np.zeros(len(PEDAL_AXES), dtype=bool)
         self._follower_health = [
             _FaultLatch(f"{side} follower", f"{side} leader gets gravity compensation only") for side in desc.SIDES
         ]
@@ -396,11 +458,11 @@ class StationService:
         return not sample.faults and self.freshness.is_fresh(fresh_mod.LEADER_STATE, now_ns)
 
     def _pedal_faults(self, sample: PedalSample) -> tuple[str, ...]:
-        """The pedal's faults; a driver that went limp without naming a fault (a motor disabled) counts too."""
+        """The pedal's faults; a driver that is still limp once its faults cleared (recovering) counts too."""
         if sample.faults:
             return tuple(sample.faults)
         if bool(getattr(self.dev.pedal, "is_limp", False)):
-            return (f"{self.dev.pedal.name}: limp (a motor is not enabled)",)
+            return (f"{self.dev.pedal.name}: limp (the driver holds zero stiffness; recovering from a fault)",)
         return ()
 
     # -- haptics: follower effort -> leader torque -----------------------------------
@@ -549,6 +611,9 @@ class StationService:
         self.dev.pedal.write(
             PedalCommand(centre_rad=cue.spring_centre_rad, kp=cue.kp, kd=cue.kd, tau_ff_nm=cue.tau_ff_nm)
         )
+        # What the driver really sent (a threaded driver's frames trail the write by up to one of its ticks).
+        self._pedal_clamped, clamps = pedal_driver_clamps(self.dev.pedal)
+        self.pedal_clamp.update(clamps)
         self._cmd_pub.put(
             m.WholeBodyCommand(
                 header=self._cmd_pub.header(),
@@ -589,6 +654,7 @@ class StationService:
                 pedal_q_rad=m.f64(cue.pedal_q_rad),
                 device_faults=pedal_faults,
                 base_zeroed=bool(pedal_faults),
+                clamped=self._pedal_clamped.copy(),
             )
         )
         self._guide_pub.put(
@@ -628,6 +694,8 @@ class StationService:
             c[f"stale_events_{name}"] = float(events)
         c["pedal_fault_events"] = float(self.pedal_health.events)
         c["pedal_faulted"] = float(bool(self.pedal_health.faults))
+        c["pedal_clamp_events"] = float(self.pedal_clamp.events)
+        c["pedal_clamped"] = float(bool(self.pedal_clamp.fields))
         c["leader_fault_events"] = float(self.leader_health.events)
         c["leader_faulted"] = float(bool(self.leader_health.faults))
         c["follower_fault_events"] = float(sum(h.events for h in self._follower_health))

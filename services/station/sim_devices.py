@@ -7,7 +7,11 @@ Both obey the same MIT law as the real motors, tau = kp(q* - q) + kd(dq* - dq)
   friction behind a DM-J4310-like MIT loop (torque limit 10 N·m), between
   mechanical stops. The operator's foot is a compliant spring-damper toward
   the displacement the operator intends. A spring-centre shift therefore
-  really moves the pedal's equilibrium and so the commanded velocity.
+  really moves the pedal's equilibrium and so the commanded velocity. The
+  command passes through the DM-J4310 MIT frame first (fields clamped to the
+  J4310's ±PMAX 12.5 rad, ±VMAX 30 rad/s, kp 0-500, kd 0-5 and ±T_MAX, then
+  quantised), as on the real motor, and :attr:`SimPedal.last_sent` reports it
+  as the real driver's ``DamiaoPedal.last_sent`` does.
 * :class:`SimLeaderArms` - two PiPER arms simulated in MuJoCo from the shared
   description (gravity included), driven by the leader MIT command (low gains
   plus the reflected feed-forward) and by the operator's hands, modelled as
@@ -33,6 +37,8 @@ import numpy as np
 
 from tripilot.shared import description as desc
 from tripilot.shared.config import setting
+from tripilot.shared.hardware.damiao import DmMitSent
+from tripilot.shared.hardware.damiao import protocol as dp
 from tripilot.shared.hardware.piper.firmware import V183_TO_V187
 from tripilot.shared.hardware.piper.protocol import encode_mit_batch
 
@@ -72,10 +78,14 @@ class SimPedal:
         self._dq = np.zeros(3)
         self._tau = np.zeros(3)
         self._cmd = PedalCommand(centre_rad=np.zeros(3), kp=np.zeros(3), kd=np.zeros(3), tau_ff_nm=np.zeros(3))
+        self._dq_des = np.zeros(3)
         self._foot = np.zeros(3)
         self._foot_on = np.ones(3, dtype=bool)
         self._t: float | None = None
         self._stop = np.asarray(self.cfg.travel_rad, dtype=np.float64)
+        self._limits = dp.MotorLimits(t_max=self.cfg.tau_max_nm)  # J4310 PMAX/VMAX defaults, TMAX as configured
+        #: Per axis, the MIT frame last "sent" (clamped, quantised), as ``DamiaoPedal.last_sent``.
+        self.last_sent: tuple[DmMitSent | None, ...] = (None, None, None)
 
     def connect(self) -> None:
         self._t = time.monotonic()
@@ -85,14 +95,33 @@ class SimPedal:
         self.limp()
 
     def limp(self) -> None:
-        with self._lock:
-            self._advance()
-            self._cmd = PedalCommand(centre_rad=np.zeros(3), kp=np.zeros(3), kd=np.zeros(3), tau_ff_nm=np.zeros(3))
+        z = np.zeros(3)
+        self.write(PedalCommand(centre_rad=z, kp=z, kd=z, tau_ff_nm=z))
 
     def write(self, cmd: PedalCommand) -> None:
+        sent = tuple(
+            DmMitSent.from_encoded(
+                dp.encode_mit(
+                    dp.DmMitCommand(
+                        float(cmd.centre_rad[i]), 0.0, float(cmd.kp[i]), float(cmd.kd[i]), float(cmd.tau_ff_nm[i])
+                    ),
+                    self._limits,
+                ),
+                True,
+            )
+            for i in range(3)
+        )
+        wire = PedalCommand(
+            centre_rad=np.array([s.q_rad for s in sent]),
+            kp=np.array([s.kp for s in sent]),
+            kd=np.array([s.kd for s in sent]),
+            tau_ff_nm=np.array([s.tau_nm for s in sent]),
+        )
         with self._lock:
             self._advance()
-            self._cmd = cmd
+            self._cmd = wire
+            self._dq_des = np.array([s.dq_radps for s in sent])
+            self.last_sent = sent
 
     def read(self) -> PedalSample:
         with self._lock:
@@ -130,9 +159,9 @@ class SimPedal:
         n = int(span / _DT_S)
         if n <= 0:
             return
-        c, cmd = self.cfg, self._cmd
+        c, cmd, dq_des = self.cfg, self._cmd, self._dq_des
         for _ in range(n):
-            motor = cmd.kp * (cmd.centre_rad - self._q) - cmd.kd * self._dq + cmd.tau_ff_nm
+            motor = cmd.kp * (cmd.centre_rad - self._q) + cmd.kd * (dq_des - self._dq) + cmd.tau_ff_nm
             motor = np.clip(motor, -c.tau_max_nm, c.tau_max_nm)
             acc = (motor + self._foot_torque() - c.friction_nms * self._dq) / c.rotor_inertia_kgm2
             self._dq = self._dq + acc * _DT_S

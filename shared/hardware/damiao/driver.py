@@ -14,7 +14,16 @@ back it re-enables any motor that disabled itself (clearing a
 communication-lost 0xD first) and ramps the gains back in over
 ``recover_ramp_s`` so the spring does not kick the foot. Over-current,
 over-voltage and over-temperature errors are latched: they keep the pedal limp
-until :meth:`DamiaoPedal.clear_errors`.
+until :meth:`DamiaoPedal.clear_errors`. Every motor that is not enabled is
+named in :attr:`DamiaoPedal.faults` (feedback lost, its error code, or "motor
+disabled"), so a limp pedal always says why.
+
+Clamp and report: :func:`~.protocol.encode_mit` clamps every MIT field into
+the motor's ranges before quantising; each motor keeps the frame it last sent
+(:attr:`DamiaoMotor.last_sent`, a :class:`DmMitSent` with the values after
+clamping and quantisation and a per-field ``clamped`` mask) and
+:attr:`DamiaoPedal.last_sent` gives the three, so the station can publish a
+clamp the driver applied (``PedalCue.clamped``).
 
 At connect the pedal checks each motor's registers against the rig
 (:meth:`DamiaoMotor.verify_config`): CTRL_MODE (10) must be MIT, PMAX/VMAX/TMAX
@@ -84,9 +93,18 @@ class MotorFeedback:
     age_s: float | None
 
 
+_NO_CLAMP = np.zeros(len(dp.MIT_FIELDS), dtype=bool)
+_NO_CLAMP.setflags(write=False)
+
+
 @dataclass(frozen=True)
 class DmMitSent:
-    """What one MIT frame really carried, in the user frame, and which fields were clamped."""
+    """What one MIT frame really carried, in the user frame, after clamping and quantisation.
+
+    ``clamped`` is (5,) bool in ``protocol.MIT_FIELDS`` order (q, dq, kp, kd, tau): where the motor's ranges
+    (±PMAX, ±VMAX, kp 0-500, kd 0-5, ±TMAX) cut the value asked for. ``sent`` is False when the frame did not
+    go out (a bus fault); the values are then what it would have carried.
+    """
 
     sent: bool
     q_rad: float
@@ -94,7 +112,29 @@ class DmMitSent:
     kp: float
     kd: float
     tau_nm: float
-    clamped: tuple[str, ...]
+    clamped: np.ndarray
+
+    @classmethod
+    def from_encoded(cls, enc: dp.DmMitEncoded, sent: bool, sign: int = 1, offset_rad: float = 0.0) -> DmMitSent:
+        """The frame ``encode_mit`` built, back in the user frame (``q_axis = sign * (q_motor - offset)``)."""
+        w = enc.sent
+        clamped = _NO_CLAMP
+        if enc.clamped:
+            clamped = np.array([f in enc.clamped for f in dp.MIT_FIELDS], dtype=bool)
+            clamped.setflags(write=False)
+        return cls(sent, sign * (w.q_rad - offset_rad), sign * w.dq_radps, w.kp, w.kd, sign * w.tau_nm, clamped)
+
+    @property
+    def clamped_fields(self) -> tuple[str, ...]:
+        """E.g. ``("q", "tau")``."""
+        return tuple(f for f, c in zip(dp.MIT_FIELDS, self.clamped, strict=True) if c)
+
+    def value(self, field: str) -> float:
+        """The value one MIT field carried (``field`` as in ``protocol.MIT_FIELDS``)."""
+        return float(getattr(self, _SENT_ATTR[field]))
+
+
+_SENT_ATTR: dict[str, str] = dict(zip(dp.MIT_FIELDS, ("q_rad", "dq_radps", "kp", "kd", "tau_nm"), strict=True))
 
 
 class DamiaoMotor:
@@ -142,6 +182,9 @@ class DamiaoMotor:
         self.implausible_frames = 0
         self.last_rejected = ""
         self.feedback_frames = 0
+        #: The last MIT frame sent (None before the first), and how many frames had a field clamped.
+        self.last_sent: DmMitSent | None = None
+        self.clamped_frames = 0
         self._stamp = 0.0  # receive stamp (seconds) of the last accepted frame
         self._reanchor = True  # accept the next in-range frame without the jump check
         self._cand: dp.DmFeedback | None = None  # frames rejected as jumps that agree with each other
@@ -271,13 +314,20 @@ class DamiaoMotor:
         return self._sent(self._ep.send(dp.REGISTER_ID, dp.refresh_request(self.motor_id)))
 
     def send_mit(self, q_rad: float, dq_radps: float, kp: float, kd: float, tau_nm: float) -> DmMitSent:
-        """One MIT frame in the user frame; clamps into the motor's ranges first and reports what it clamped."""
+        """One MIT frame in the user frame; clamps into the motor's ranges first and reports what it clamped.
+
+        What went out is also kept in :attr:`last_sent` (and frames with a clamp are counted in
+        :attr:`clamped_frames`), so a caller that only sets targets can still report the clamp.
+        """
         s = self.sign
         cmd = dp.DmMitCommand(s * q_rad + self.offset_rad, s * dq_radps, kp, kd, s * tau_nm)
         enc = dp.encode_mit(cmd, self.limits)
         ok = self._sent(self._ep.send(dp.command_id(self.motor_id, "mit"), enc.data))
-        w = enc.sent
-        return DmMitSent(ok, s * (w.q_rad - self.offset_rad), s * w.dq_radps, w.kp, w.kd, s * w.tau_nm, enc.clamped)
+        out = DmMitSent.from_encoded(enc, ok, s, self.offset_rad)
+        if enc.clamped:
+            self.clamped_frames += 1
+        self.last_sent = out
+        return out
 
     def to_motor_rad(self, q_axis_rad: float) -> float:
         """Axis angle -> motor angle (the rig's convention: q_axis = sign * (q_motor - offset))."""
@@ -600,6 +650,15 @@ class DamiaoPedal:
     def is_limp(self) -> bool:
         return self._fault_limp or self._user_limp
 
+    @property
+    def last_sent(self) -> tuple[DmMitSent | None, ...]:
+        """Per axis (x, y, yaw), the MIT frame last sent, after clamping and quantisation (None before the first).
+
+        The command thread sends the latest :meth:`write` on its next tick, so this trails a write by up to
+        one tick; while limp it is the limp frame (kp = kd = tau = 0).
+        """
+        return tuple(m.last_sent for m in self.motors)
+
     def clear_errors(self) -> None:
         """Clear latched motor errors (over-current, over-temperature, ...) so the pedal may re-enable."""
         self._latched.clear()
@@ -632,16 +691,18 @@ class DamiaoPedal:
                     "(clear_errors())"
                 )
         not_enabled = [i for i, s in enumerate(states) if not s.enabled]
+        for i in not_enabled:
+            # Every motor that is not enabled is named: lost feedback and error codes are above, a plain
+            # "disabled" status (the motor dropped out, or a cleared error left it off) is named here.
+            name = self.motors[i].name
+            if not any(f.startswith(f"{name}: ") for f in faults):
+                faults.append(f"{name}: motor disabled (status 0x{states[i].err_code:X})")
         lost = any(m.feedback_lost for m in self.motors)
         fault_now = bool(faults) or bool(not_enabled)
         if fault_now and not self._fault_limp:
             self._fault_limp = True
             self.limp_events += 1
-            log.warning(
-                "pedal %s: going limp: %s",
-                self.name,
-                "; ".join(faults) or f"motor(s) {', '.join(self.motors[i].name for i in not_enabled)} disabled",
-            )
+            log.warning("pedal %s: going limp: %s", self.name, "; ".join(faults))
         bus_ok = not self._ep.faults
         if fault_now:
             self._limp_ok_ns = None

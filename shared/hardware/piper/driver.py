@@ -34,6 +34,16 @@ Assumptions marked [UNCONFIRMED] in the protocol notes and made configurable her
 layout of firmware >= S-V1.8-8 (``trust_unconfirmed_mit``) and the 0x261-0x266
 rate (``low_speed_timeout_s``). ``rig_table`` (e.g. ``"robot.left_follower"``)
 lets error messages name the rig-file key that fixes them.
+
+Angle-limit bits (0x2A1 err_code byte 6, hardware-protocols.md §1.7) count as
+faults, except on a joint resting on a limit that is a mechanical stop of the
+folded home pose (J2's lower, J3's upper limit, both 0: the arm's zero is set
+there, §1.16) within ``home_stop_tolerance_rad`` of it. When the firmware sets
+that bit is [NOT FOUND] (the SDK names the bit, nothing says at what margin), and
+a PiPER parked at home sits on those limits by construction, so a bit there says
+nothing the measured angle does not: it is logged once, never a fault that stops
+the station or holds the robot. Past the tolerance, or on any other limit, the
+bit is a fault as before.
 """
 
 from __future__ import annotations
@@ -164,6 +174,7 @@ class PiperArm:
         hold_kd: float = 0.8,
         gripper_range_m: tuple[float, float] = (0.0, 0.07),
         enable_retry_s: float = 0.05,
+        home_stop_tolerance_rad: float = 0.02,
     ) -> None:
         if role not in ("leader", "follower"):
             raise ValueError(f"role must be 'leader' or 'follower', got {role!r}")
@@ -195,6 +206,10 @@ class PiperArm:
         self.hold_kd = hold_kd
         self.gripper_range_m = gripper_range_m
         self.enable_retry_s = enable_retry_s
+        if not home_stop_tolerance_rad >= 0.0:
+            raise ValueError("home_stop_tolerance_rad must be >= 0")
+        self.home_stop_tolerance_rad = float(home_stop_tolerance_rad)
+        self._benign_limit: tuple[int, ...] = ()
 
         if isinstance(endpoint_or_bus, CanEndpoint):
             self._ep = endpoint_or_bus
@@ -344,16 +359,38 @@ class PiperArm:
             ls = list(self._ls)
             st = self._status
             grip = self._gripper
+            q_arm = list(self._q_arm)
         for j, fb in enumerate(ls):
             if fb is not None:
                 out += [f"J{j + 1} {f}" for f in fb.faults]
         if st is not None:
-            out += list(st.faults)
+            benign = self._benign_angle_limits(st.angle_limit_joints, q_arm)
+            out += list(st.faults_except(benign))
         if grip is not None:
             out += [f"gripper {f}" for f in grip.faults]
         if now - self._last_bad_s <= 0.5:
             out.append(f"corrupt feedback: {self._last_bad_text}")
         return out
+
+    def _benign_angle_limits(self, flagged: tuple[int, ...], q_arm: Sequence[float]) -> tuple[int, ...]:
+        """The flagged joints (1-6) that rest on a home-pose stop (see the module docstring); logged on change."""
+        tol = self.home_stop_tolerance_rad
+        benign = tuple(
+            j
+            for j in flagged
+            if (pp.HOME_STOP_AT_MIN[j - 1] and abs(q_arm[j - 1] - pp.SDK_Q_MIN_RAD[j - 1]) <= tol)
+            or (pp.HOME_STOP_AT_MAX[j - 1] and abs(q_arm[j - 1] - pp.SDK_Q_MAX_RAD[j - 1]) <= tol)
+        )
+        if benign != self._benign_limit:
+            self._benign_limit = benign
+            if benign:
+                log.info(
+                    "PiPER %s: angle-limit bit on %s resting on the home stop (within %.0f mrad): not a fault",
+                    self.name,
+                    ", ".join(f"J{j} ({q_arm[j - 1]:+.4f} rad)" for j in benign),
+                    tol * 1e3,
+                )
+        return benign
 
     def _compute_faults(self, now: float) -> tuple[list[str], list[str]]:
         """(blocking faults that stop motion, advisory device faults)."""

@@ -26,6 +26,7 @@ from __future__ import annotations
 import math
 import re
 import struct
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -55,6 +56,15 @@ FIRMWARE_READ = 0x4AF
 
 ID_OFFSETS = (0x00, 0x10, 0x20)
 N_JOINTS = 6
+
+#: SDK software joint limits, arm frame (hardware-protocols.md §1.16: piper_param_manager.py, pyAgxArm
+#: ROBOT_JOINT_LIMIT_PRESET_RAD["piper"]); the angle-limit bits of 0x2A1 (§1.7) are about these joints.
+SDK_Q_MIN_RAD = (-2.6179, 0.0, -2.967, -1.745, -1.22, -2.09439)
+SDK_Q_MAX_RAD = (2.6179, 3.14, 0.0, 1.745, 1.22, 2.09439)
+#: Limits that are the mechanical stops of the folded home pose, where the arm's zero is: J2 rests on its lower
+#: stop and J3 on its upper one (both 0, §1.16), so a PiPER parked or powered up at home sits *on* these limits.
+HOME_STOP_AT_MIN = (False, True, False, False, False, False)
+HOME_STOP_AT_MAX = (False, False, True, False, False, False)
 
 
 class FrameError(DeviceError, ValueError):
@@ -418,10 +428,14 @@ class ArmStatus:
 
     @property
     def faults(self) -> tuple[str, ...]:
+        return self.faults_except(())
+
+    def faults_except(self, benign_angle_limit_joints: Sequence[int]) -> tuple[str, ...]:
+        """:attr:`faults` without the angle-limit bits of these joints (1-6), which the caller judged benign."""
         out: list[str] = []
         if self.arm_status not in ARM_STATUS_OK:
             out.append(f"arm status: {self.arm_status_name}")
-        out += [f"J{j} angle limit exceeded" for j in self.angle_limit_joints]
+        out += [f"J{j} angle limit exceeded" for j in self.angle_limit_joints if j not in benign_angle_limit_joints]
         out += [f"J{j} communication error" for j in self.comm_error_joints]
         return tuple(out)
 

@@ -22,9 +22,13 @@ What it models (and what is an assumption, marked as such):
   same mapping the project's other simulations use.
 * Dynamics per joint: inertia, viscous damping, an optional gravity load
   (``gravity_model(q)``, e.g. the Pinocchio model, or a per-joint ``g sin(q + phase)``),
-  hard stops just beyond the SDK joint limits (err_code angle-limit bits set
-  beyond the soft limit). Integrated implicitly in the
-  stiffness and damping, so high gains stay stable at the 1 ms step.
+  hard stops and the err_code angle-limit bits (set more than
+  ``limit_flag_tolerance_rad`` beyond a soft limit; the real firmware's threshold
+  is [NOT FOUND]). The stops lie a little beyond the SDK limits, except the two
+  the folded home pose rests on (J2's lower and J3's upper limit, both 0, where
+  the arm's zero is): those limits *are* the mechanical stops, so an arm resting
+  at home reads 0, not past its limit, and raises no bit. Integrated implicitly
+  in the stiffness and damping, so high gains stay stable at the 1 ms step.
 * Position mode (MOVE J, 0x00 flag): a setpoint slews to the target at
   ``max_speed_radps x speed%``; a stiff firmware loop tracks it and compensates
   the arm's own gravity (the real arm tracks tightly in this mode). With the
@@ -79,8 +83,11 @@ _S_HS = struct.Struct(">hhi")
 _S_GRIP = struct.Struct(">ihBB")
 _S_LS = struct.Struct(">HhbBH")
 #: SDK software joint limits (piper_param_manager.py), rad.
-SDK_Q_MIN_RAD = (-2.6179, 0.0, -2.967, -1.745, -1.22, -2.09439)
-SDK_Q_MAX_RAD = (2.6179, 3.14, 0.0, 1.745, 1.22, 2.09439)
+SDK_Q_MIN_RAD = pp.SDK_Q_MIN_RAD
+SDK_Q_MAX_RAD = pp.SDK_Q_MAX_RAD
+#: Mechanical stops this far beyond the SDK limits: 0 where the limit is a stop of the home pose (J2 min, J3 max).
+STOP_MARGIN_MIN_RAD = tuple(0.0 if at_stop else 0.05 for at_stop in pp.HOME_STOP_AT_MIN)
+STOP_MARGIN_MAX_RAD = tuple(0.0 if at_stop else 0.05 for at_stop in pp.HOME_STOP_AT_MAX)
 
 
 @dataclass(frozen=True)
@@ -99,7 +106,22 @@ class SimPiperParams:
     gravity_phase_rad: tuple[float, ...] = setting((0.0,) * N, "Phase of the gravity-like load", unit="rad")
     q_min_rad: tuple[float, ...] = setting(SDK_Q_MIN_RAD, "Soft joint limits (err_code bits beyond)", unit="rad")
     q_max_rad: tuple[float, ...] = setting(SDK_Q_MAX_RAD, "Soft joint limits (err_code bits beyond)", unit="rad")
-    hard_stop_margin_rad: float = setting(0.05, "Hard stops this far beyond the soft limits", min=0.0, unit="rad")
+    stop_margin_min_rad: tuple[float, ...] = setting(
+        STOP_MARGIN_MIN_RAD,
+        "Mechanical stops this far below the lower soft limits (0: the limit is the stop, as J2's at home)",
+        unit="rad",
+    )
+    stop_margin_max_rad: tuple[float, ...] = setting(
+        STOP_MARGIN_MAX_RAD,
+        "Mechanical stops this far above the upper soft limits (0: the limit is the stop, as J3's at home)",
+        unit="rad",
+    )
+    limit_flag_tolerance_rad: float = setting(
+        0.01,
+        "err_code angle-limit bit when a joint is more than this beyond a soft limit (real threshold [NOT FOUND])",
+        min=0.0,
+        unit="rad",
+    )
     tau_max_nm: tuple[float, ...] = setting((32.0, 32.0, 32.0, 10.0, 10.0, 10.0), "Motor torque saturation", unit="N m")
     kp_scale: tuple[float, ...] = setting(
         PIPER.mit_kp_scale, "Joint stiffness per unit of MIT wire kp (the one simulated mapping) [UNCONFIRMED]"
@@ -244,8 +266,8 @@ class SimPiperFirmware:
         self._enabled = np.zeros(N, dtype=bool)
         self._joints = [_Joint() for _ in range(N)]
         self._law: _Law | None = None
-        self._stop_lo = self._qlo - p.hard_stop_margin_rad
-        self._stop_hi = self._qhi + p.hard_stop_margin_rad
+        self._stop_lo = self._qlo - np.abs(np.asarray(p.stop_margin_min_rad, dtype=np.float64))
+        self._stop_hi = self._qhi + np.abs(np.asarray(p.stop_margin_max_rad, dtype=np.float64))
         self.ctrl_mode = pp.CTRL_MODE_STANDBY
         self.move_mode = pp.MOVE_P
         self.mit_flag = pp.MIT_FLAG_POS_VEL
@@ -802,7 +824,8 @@ class SimPiperFirmware:
         ids = self.ids
         q, dq = self._q, self._dq
         out: list[tuple[int, bytes]] = []
-        over = (q < self._qlo - 0.01) | (q > self._qhi + 0.01)
+        tol = p.limit_flag_tolerance_rad
+        over = (q < self._qlo - tol) | (q > self._qhi + tol)
         err = sum(1 << (8 + j) for j in range(N) if over[j])
         mode_feed = self.move_mode if self.ctrl_mode == pp.CTRL_MODE_CAN else pp.MOVE_P
         law = self._law
