@@ -846,8 +846,9 @@ def test_stale_enable_bits_do_not_read_as_enabled(rig: Callable[..., tuple[SimPi
     sim.silence_low_speed()  # joint and fast driver feedback keep streaming; the enable bits stop
     wait_for(lambda: not any(arm.read().joint_enabled), 1.0)
     assert not arm.read().enabled and all(sim.snapshot().enabled)  # the arm is enabled, but we cannot know it
-    wait_for(lambda: not arm.healthy)
-    assert any("enable state unknown" in f for f in arm.faults)
+    # (A loaded host can make the other streams miss a deadline first: wait for this fault, not any fault.)
+    wait_for(lambda: any("enable state unknown" in f for f in arm.faults), 2.0)
+    assert not arm.healthy
     sim.silence_low_speed(False)
     wait_for(lambda: arm.healthy, 2.0)
 
