@@ -169,6 +169,7 @@ class Demo:
                 f"--channels: unknown channel(s) {', '.join(sorted(unknown))}; use {', '.join(CHANNELS)}"
             )
         self.channels = channels
+        self.camera_hz = None if args.no_cameras else camera_rate_hz(args.camera_hz)
 
     def _spawn(self, name: str, argv: list[str]) -> Child:
         path = self.log_dir / f"{name}.log"
@@ -192,10 +193,10 @@ class Demo:
         net = ["--connect", self.endpoint, "--robot-id", a.robot_id]
         self._spawn("router", ["router", "--listen", self.endpoint, "--robot-id", a.robot_id])
         robot = ["robot", *net, "--scene", a.scene]
-        if a.no_cameras:
+        if self.camera_hz is None:
             robot += ["--set", "mujoco.cameras_enabled=false"]
         else:
-            hz = camera_rate_hz(a.camera_hz)
+            hz = self.camera_hz
             robot += ["--set", f"mujoco.camera_rate_hz={hz:g}", "--set", f"rates.camera_hz={hz:g}"]
         self._spawn("robot", robot)
         station = ["station", *net, "--set", f"operator.script={a.script}", "--set", f"operator_source={a.operator}"]
@@ -278,8 +279,6 @@ def run(args: argparse.Namespace) -> int:
     setup_logging("INFO")
     stop = threading.Event()
     install_stop_signals(stop)
-    if not args.no_cameras:
-        args.camera_hz = camera_rate_hz(args.camera_hz)  # checked before anything starts
     if args.duration is not None and args.duration <= 0:
         raise ConfigError(f"--duration must be a positive number of seconds, got {args.duration:g}")
     if not args.headless and not _port_free(args.ui_port):

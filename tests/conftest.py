@@ -8,6 +8,7 @@ import socket
 import subprocess
 import sys
 import time
+import urllib.request
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -16,6 +17,15 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 ARTIFACTS = REPO / "artifacts"
 os.environ.setdefault("MUJOCO_GL", "egl")
+
+
+def page_served(port: int) -> bool:
+    """The dashboard's page answers 200 on 127.0.0.1:port (False while it is not up yet)."""
+    try:
+        with urllib.request.urlopen(f"http://127.0.0.1:{port}/", timeout=1) as r:
+            return bool(r.status == 200)
+    except OSError:
+        return False
 
 
 def free_port() -> int:

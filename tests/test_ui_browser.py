@@ -16,7 +16,6 @@ import contextlib
 import importlib.util
 import threading
 import time
-import urllib.request
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -25,7 +24,7 @@ import msgspec
 import numpy as np
 import pytest
 
-from tests.conftest import ARTIFACTS, Proc, free_port, wait_for, zenoh_cfg
+from tests.conftest import ARTIFACTS, Proc, free_port, page_served, wait_for, zenoh_cfg
 from tests.test_ui_service import Harness, peer_cfg, start_ui
 from tripilot.shared import keys
 from tripilot.shared import messages as m
@@ -149,16 +148,9 @@ def stack(procs: list[Proc]) -> Iterator[dict[str, Any]]:
     procs.append(Proc("ui", ["ui", "--connect", ep, "--set", f"ui.port={hport}"]))
     node = Node("test", "robot", zenoh_cfg(rport))
 
-    def served() -> bool:
-        try:
-            with urllib.request.urlopen(f"http://127.0.0.1:{hport}/", timeout=1) as r:
-                return r.status == 200
-        except OSError:
-            return False
-
     try:
         try:
-            wait_for(served, 60.0, "the dashboard's page")
+            wait_for(lambda: page_served(hport), 60.0, "the dashboard's page")
         except AssertionError:
             raise AssertionError(_dump(procs)) from None
         yield {"router_port": rport, "http_port": hport, "node": node, "endpoint": ep, "procs": procs}

@@ -101,57 +101,35 @@ def test_invert_transform() -> None:
     assert ov.invert_transform(T) @ T == pytest.approx(np.eye(4))
 
 
+def _head_frame(stream: str, encoding: str, data: bytes, w: int = 320, h: int = 240, f: float = 0.0) -> m.CameraFrame:
+    """A head-camera frame with the given payload; intrinsics fx 200, fy 210, centred, unless ``f`` is given."""
+    return m.CameraFrame(
+        header=m.Header(schema=1, source="t", seq=1, t_mono_ns=0, t_wall_ns=0),
+        camera="head",
+        stream=stream,  # type: ignore[arg-type]
+        encoding=encoding,  # type: ignore[arg-type]
+        width=w,
+        height=h,
+        fx_px=f or 200.0,
+        fy_px=f or 210.0,
+        cx_px=f or 159.5,
+        cy_px=f or 119.5,
+        T_base_camera=m.f64(np.eye(4)),
+        data=data,
+    )
+
+
 def test_depth_and_colour_codecs() -> None:
     depth = (np.arange(240 * 320) % 5000).astype(np.uint16).reshape(240, 320)
-    hdr = m.Header(schema=1, source="t", seq=1, t_mono_ns=0, t_wall_ns=0)
-    frame = m.CameraFrame(
-        header=hdr,
-        camera="head",
-        stream="depth",
-        encoding="zlib-u16-mm",
-        width=320,
-        height=240,
-        fx_px=200.0,
-        fy_px=210.0,
-        cx_px=159.5,
-        cy_px=119.5,
-        T_base_camera=m.f64(np.eye(4)),
-        data=ov.encode_depth_mm(depth),
-    )
+    frame = _head_frame("depth", "zlib-u16-mm", ov.encode_depth_mm(depth))
     assert np.array_equal(ov.decode_depth_mm(frame), depth)
     rgb = np.zeros((240, 320, 3), np.uint8)
     rgb[:, :160] = (200, 30, 30)
-    cf = m.CameraFrame(
-        header=hdr,
-        camera="head",
-        stream="color",
-        encoding="jpeg",
-        width=320,
-        height=240,
-        fx_px=200.0,
-        fy_px=210.0,
-        cx_px=159.5,
-        cy_px=119.5,
-        T_base_camera=m.f64(np.eye(4)),
-        data=ov.encode_color(rgb, 90),
-    )
+    cf = _head_frame("color", "jpeg", ov.encode_color(rgb, 90))
     out = ov.decode_color(cf)
     assert out.shape == (240, 320, 3)
     assert np.abs(out[100, 50].astype(int) - (200, 30, 30)).max() < 12
-    bad = m.CameraFrame(
-        header=hdr,
-        camera="head",
-        stream="color",
-        encoding="jpeg",
-        width=640,
-        height=480,
-        fx_px=1.0,
-        fy_px=1.0,
-        cx_px=1.0,
-        cy_px=1.0,
-        T_base_camera=m.f64(np.eye(4)),
-        data=cf.data,
-    )
+    bad = _head_frame("color", "jpeg", cf.data, w=640, h=480, f=1.0)
     with pytest.raises(ValueError, match="header says"):
         ov.decode_color(bad)
 

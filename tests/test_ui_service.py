@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from tests.conftest import free_port, wait_for
+from tests.conftest import free_port, page_served, wait_for
 from tripilot.shared import keys
 from tripilot.shared import messages as m
 from tripilot.shared.transport import Node, ZenohConfig
@@ -1193,14 +1193,7 @@ def test_run_serves_and_stops_cleanly() -> None:
     t = threading.Thread(target=lambda: result.append(run(cfg, stop)), daemon=True)
     t.start()
 
-    def page() -> bool:
-        try:
-            with urllib.request.urlopen(f"http://127.0.0.1:{hport}/", timeout=1) as r:
-                return r.status == 200
-        except OSError:
-            return False
-
-    wait_for(page, 20.0, "dashboard page")
+    wait_for(lambda: page_served(hport), 20.0, "dashboard page")
     stop.set()
     t.join(timeout=10)
     assert result == [0]
@@ -1241,15 +1234,8 @@ def test_page_is_up_while_the_router_is_not() -> None:
     t = threading.Thread(target=lambda: result.append(run(cfg, stop)), daemon=True)
     t.start()
 
-    def page() -> bool:
-        try:
-            with urllib.request.urlopen(f"http://127.0.0.1:{hport}/", timeout=1) as r:
-                return r.status == 200
-        except OSError:
-            return False
-
     try:
-        wait_for(page, 20.0, "dashboard page without a router")
+        wait_for(lambda: page_served(hport), 20.0, "dashboard page without a router")
     finally:
         stop.set()
         t.join(timeout=10)
