@@ -4,7 +4,8 @@ Every piece runs as its own process and talks over Zenoh on loopback, exactly
 as it would across hosts. No display and no GPU are needed (MuJoCo renders
 with EGL in software). Open the printed URL in a browser to watch.
 
-    tripilot demo                         # until Ctrl-C; prints the dashboard URL
+    tripilot demo                         # loops the scripted route until Ctrl-C; prints the dashboard URL
+    tripilot demo --once                  # the route once, then the robot stands still
     tripilot demo --headless --duration 30    # no dashboard; prints a summary and exits 0
 
 The summary lists commands received by the robot, distance driven, watchdog
@@ -48,6 +49,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--scene", default="room", help="MuJoCo scene (default: room)")
     p.add_argument("--script", default="demo", help="station operator script (default: demo), or a .toml path")
+    p.add_argument(
+        "--once",
+        action="store_true",
+        help="run the scripted route once, then stand still (default: loop it until Ctrl-C or --duration)",
+    )
     p.add_argument(
         "--operator",
         choices=("script", "dashboard"),
@@ -200,6 +206,7 @@ class Demo:
             robot += ["--set", f"mujoco.camera_rate_hz={hz:g}", "--set", f"rates.camera_hz={hz:g}"]
         self._spawn("robot", robot)
         station = ["station", *net, "--set", f"operator.script={a.script}", "--set", f"operator_source={a.operator}"]
+        station += ["--set", f"operator.loop={'false' if a.once else 'true'}"]
         for ch in CHANNELS:
             station += ["--set", f"channels.{ch}={'true' if ch in self.channels else 'false'}"]
         self._spawn("station", station)

@@ -130,7 +130,12 @@ class LidarInfo:
 
 @dataclass(frozen=True)
 class CameraImage:
-    """One captured camera image: colour (H, W, 3) uint8 or depth (H, W) uint16 millimetres."""
+    """One captured camera image: colour (H, W, 3) uint8 or depth (H, W) uint16 millimetres.
+
+    ``t_mono_ns`` is the capture time (for a simulated camera: the simulation state that was rendered, on
+    this host's monotonic clock). A source that already encoded the image (the MuJoCo render process) gives
+    ``encoding`` and ``data`` too, so the publisher does not encode it again.
+    """
 
     camera: str
     stream: str
@@ -141,6 +146,8 @@ class CameraImage:
     cx_px: float
     cy_px: float
     T_base_camera: np.ndarray
+    encoding: str = ""
+    data: bytes = b""
 
 
 @runtime_checkable

@@ -69,7 +69,15 @@ class RateLoop:
     (the service decides what is safe); the loop itself never swallows errors.
     """
 
-    def __init__(self, name: str, rate_hz: float, *, warn_overruns: bool = True, nice: int | None = None) -> None:
+    def __init__(
+        self,
+        name: str,
+        rate_hz: float,
+        *,
+        warn_overruns: bool = True,
+        nice: int | None = None,
+        rt_priority: int = 0,
+    ) -> None:
         if rate_hz <= 0:
             raise ValueError(f"loop {name}: rate_hz must be > 0, got {rate_hz}")
         self.name = name
@@ -85,20 +93,43 @@ class RateLoop:
         self._warn = warn_overruns
         self._last_warn = 0.0
         self.nice = nice
+        self.rt_priority = rt_priority
+        self.priority = "normal"  # what the loop's thread actually got, for logs and stats
 
     def _raise_priority(self) -> None:
-        """Give this loop's thread a higher scheduling weight (a lower nice value), if we may.
+        """Raise this loop's thread: real-time (SCHED_FIFO) if asked and allowed, else a lower nice value.
 
-        A safety loop (watchdog, haptics) that a busy host starves is late exactly when it matters; on
-        Linux a thread's nice value is set through its thread id. Without the privilege (CAP_SYS_NICE) the
-        loop runs at normal priority and says so once.
+        A safety loop (watchdog, haptics) that a busy host starves is late exactly when it matters. On
+        Linux both are set per thread, through its thread id. SCHED_FIFO needs CAP_SYS_NICE or an
+        ``rtprio`` limit (``ulimit -r``), a negative nice CAP_SYS_NICE; without them the loop runs at the
+        best it may and says so in one line. The kernel's real-time throttling (95 % of each second by
+        default) keeps a real-time loop from ever freezing the host.
         """
-        if self.nice is None or not hasattr(os, "setpriority"):
-            return
-        try:
-            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), self.nice)
-        except OSError as exc:
-            log.info("loop %s: runs at normal priority (nice %d not permitted: %s)", self.name, self.nice, exc)
+        tid = threading.get_native_id()
+        denied: list[str] = []
+        if self.rt_priority > 0 and hasattr(os, "sched_setscheduler"):
+            try:
+                os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(self.rt_priority))
+                self.priority = f"SCHED_FIFO {self.rt_priority}"
+                log.info("loop %s: real-time priority (SCHED_FIFO %d)", self.name, self.rt_priority)
+                return
+            except OSError as exc:
+                denied.append(f"SCHED_FIFO {self.rt_priority}: {exc.strerror or exc}")
+        if self.nice is not None and hasattr(os, "setpriority"):
+            try:
+                os.setpriority(os.PRIO_PROCESS, tid, self.nice)
+                self.priority = f"nice {self.nice}"
+            except OSError as exc:
+                denied.append(f"nice {self.nice}: {exc.strerror or exc}")
+        if denied:
+            log.warning(
+                "loop %s: runs at %s priority; not permitted: %s (needs CAP_SYS_NICE, or `ulimit -r` for SCHED_FIFO)",
+                self.name,
+                self.priority,
+                "; ".join(denied),
+            )
+        elif self.nice is not None:
+            log.info("loop %s: priority nice %d", self.name, self.nice)
 
     def run(self, body: Callable[[float], None], stop: threading.Event) -> None:
         self._raise_priority()

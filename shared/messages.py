@@ -571,7 +571,11 @@ class GuidanceCue(Message, frozen=True):
 
 @register
 class CueStatus(Message, frozen=True):
-    """Freshness of every cue input, judged on the station's own clock."""
+    """Freshness of every cue input, judged on the station's own clock; and where a scripted operator is.
+
+    ``operator_step`` is the label of the route step the scripted operator is running ("" when no script
+    drives the station), ``operator_step_index`` counts from 0 of ``operator_steps``, ``operator_lap`` from 1.
+    """
 
     TYPE: ClassVar[str] = "CueStatus"
 
@@ -581,6 +585,11 @@ class CueStatus(Message, frozen=True):
     budget_ms: np.ndarray
     stale_events: np.ndarray
     channels_enabled: tuple[str, ...]
+    operator_step: str = ""
+    operator_step_index: int = -1
+    operator_steps: int = 0
+    operator_lap: int = 0
+    operator_done: bool = False
 
 
 # --------------------------------------------------------------------------- requests (queryables)

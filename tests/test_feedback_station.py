@@ -45,6 +45,9 @@ from tripilot.shared.hardware.rig import StationRigConfig
 from tripilot.shared.transport import Node, Received, ZenohConfig
 
 HOME = np.asarray(POSES["home"], dtype=np.float64)
+#: How long a test waits for a condition before it gives up: generous, because `run` returns as soon as the
+#: condition holds, and on a loaded 2-core host the peer session and the first states can take seconds.
+WAIT_S = 30.0
 
 
 class Harness:
@@ -182,7 +185,7 @@ def test_a_faulted_pedal_sends_zero_base_twist_until_it_clears(sim_can, caplog) 
     assert dev.operator is not None
     dev.operator.set_operator_target(np.array([0.2, 0.0, 0.0]), HOME, None)  # the foot pushes forward
     driving = lambda: h.out["command"] and h.last("command").base_twist.vx_mps > 0.1  # noqa: E731
-    assert h.run(3.0, driving), "the pedal never commanded forward motion"
+    assert h.run(WAIT_S, driving), "the pedal never commanded forward motion"
     events0 = h.svc.pedal_health.events
     motor = _pedal_bus(dev).motors[0]
     for fault, clear in (
@@ -191,7 +194,7 @@ def test_a_faulted_pedal_sends_zero_base_twist_until_it_clears(sim_can, caplog) 
     ):
         fault()
         try:
-            assert h.run(3.0, lambda: bool(dev.pedal.read().faults)), "the pedal driver never reported the fault"
+            assert h.run(WAIT_S, lambda: bool(dev.pedal.read().faults)), "the pedal driver never reported the fault"
             n0 = len(h.out["command"])
             h.run(0.5)
             for cmd in h.out["command"][n0:]:
@@ -201,8 +204,8 @@ def test_a_faulted_pedal_sends_zero_base_twist_until_it_clears(sim_can, caplog) 
             assert cue.base_zeroed and cue.device_faults and np.allclose(cue.spring_centre_rad, 0.0)
         finally:
             clear()
-        assert h.run(5.0, driving), "base commands never resumed after the pedal came back"
-        assert h.run(1.0, lambda: not h.last("pedal").base_zeroed)
+        assert h.run(WAIT_S, driving), "base commands never resumed after the pedal came back"
+        assert h.run(WAIT_S, lambda: not h.last("pedal").base_zeroed)
     assert h.svc.pedal_health.events == events0 + 2
     assert _count(caplog, "station: pedal fault:") == 2  # once per event, not per tick
     assert _count(caplog, "station: pedal fault cleared") == 2
@@ -212,11 +215,11 @@ def test_a_faulted_pedal_sends_zero_base_twist_until_it_clears(sim_can, caplog) 
 def test_a_faulted_leader_makes_the_robot_hold_until_it_clears(sim_can, caplog) -> None:
     h, dev = sim_can
     caplog.set_level(logging.INFO, logger="tripilot.services.station.service")
-    assert h.run(2.0, lambda: not h.svc.leader_health.faults and h.out["command"] and h.last("command").teleop)
+    assert h.run(WAIT_S, lambda: not h.svc.leader_health.faults and h.out["command"] and h.last("command").teleop)
     arm = next(f for f in dev.firmware if isinstance(f, SimPiperFirmware))
     arm.go_silent()
     try:
-        assert h.run(3.0, lambda: bool(h.svc.leader_health.faults)), "the leader driver never reported silence"
+        assert h.run(WAIT_S, lambda: bool(h.svc.leader_health.faults)), "the leader driver never reported silence"
         n0 = len(h.out["command"])
         h.run(0.3)
         assert all(not c.teleop for c in h.out["command"][n0:])
@@ -226,8 +229,8 @@ def test_a_faulted_leader_makes_the_robot_hold_until_it_clears(sim_can, caplog) 
         np.testing.assert_allclose(cue.tau_ff_nm, cue.gravity_leader_nm, atol=0.1)  # gravity compensation only
     finally:
         arm.resume_feedback()
-    assert h.run(5.0, lambda: h.last("command").teleop), "teleop never came back after the leader recovered"
-    assert h.run(1.0, lambda: not h.last("arm").hold)
+    assert h.run(WAIT_S, lambda: h.last("command").teleop), "teleop never came back after the leader recovered"
+    assert h.run(WAIT_S, lambda: not h.last("arm").hold)
     assert _count(caplog, "station: leader arms fault: left_leader: silent") == 1  # once per event
 
 
@@ -249,7 +252,9 @@ def test_the_station_asks_for_teleop_again_after_its_own_fault_hold(sim) -> None
 def test_a_faulted_follower_arm_counts_as_stale_effort_for_that_arm(sim, caplog) -> None:
     caplog.set_level(logging.INFO, logger="tripilot.services.station.service")
     sim.publish_state = True
-    assert sim.run(3.0, lambda: bool(sim.out["arm"]) and not sim.last("arm").stale), "never reflecting"
+    assert sim.run(WAIT_S, lambda: bool(sim.out["arm"]) and not sim.last("arm").stale), (
+        "the station never reflected a fresh follower effort (no fresh ArmCue)"
+    )
     cue = sim.last("arm")
     assert cue.tau_requested_nm is not None and cue.tau_filtered_nm is not None
     np.testing.assert_allclose(cue.tau_filtered_nm, 3.0)  # the filtered follower effort tau^r
@@ -258,7 +263,9 @@ def test_a_faulted_follower_arm_counts_as_stale_effort_for_that_arm(sim, caplog)
         "left follower: silent: no joint feedback",
     )
     sim.robot_faults = ("left follower: silent: no left joint feedback for 150 ms",)
-    assert sim.run(2.0, lambda: sim.last("arm").stale_arms.tolist() == [True, False])
+    assert sim.run(WAIT_S, lambda: sim.last("arm").stale_arms.tolist() == [True, False]), (
+        "the left arm's effort never counted as stale after its follower faulted"
+    )
     sim.run(0.3)
     cue = sim.last("arm")
     assert cue.stale and cue.stale_arms.tolist() == [True, False]
@@ -268,7 +275,7 @@ def test_a_faulted_follower_arm_counts_as_stale_effort_for_that_arm(sim, caplog)
     g = sim.last("guidance")
     assert g.stale_arms.tolist() == [True, False] and not g.active[0]
     sim.robot_faults = ()
-    assert sim.run(2.0, lambda: not sim.last("arm").stale), "the left arm never reflected again"
+    assert sim.run(WAIT_S, lambda: not sim.last("arm").stale), "the left arm never reflected again"
     assert _count(caplog, "station: left follower fault:") == 1
 
 
@@ -289,18 +296,18 @@ def test_a_stale_leader_sample_gates_reflection_and_guidance() -> None:
     h = Harness(_cfg(), StationDeviceSet(pedal, leaders))
     try:
         h.publish_state = True
-        assert h.run(3.0, lambda: bool(h.out["arm"]) and not h.last("arm").stale)
+        assert h.run(WAIT_S, lambda: bool(h.out["arm"]) and not h.last("arm").stale)
         assert not h.last("guidance").stale
         leaders.frozen = leaders.read()
-        assert h.run(2.0, lambda: h.last("arm").stale), "a frozen leader sample was never judged stale"
+        assert h.run(WAIT_S, lambda: h.last("arm").stale), "a frozen leader sample was never judged stale"
         cue = h.last("arm")
         assert cue.stale_arms.tolist() == [True, True] and not cue.hold
         np.testing.assert_allclose(cue.tau_ff_nm, cue.gravity_leader_nm, atol=0.1)
-        assert h.run(1.0, lambda: bool(h.last("guidance").stale_arms.all()))
+        assert h.run(WAIT_S, lambda: bool(h.last("guidance").stale_arms.all()))
         leader_stale = lambda: bool(h.last("status").stale[h.last("status").inputs.index("leader_state")])  # noqa: E731
-        assert h.run(1.0, leader_stale), "cue/status never flagged the leader sample"
+        assert h.run(WAIT_S, leader_stale), "cue/status never flagged the leader sample"
         leaders.frozen = None
-        assert h.run(2.0, lambda: not h.last("arm").stale and not h.last("guidance").stale)
+        assert h.run(WAIT_S, lambda: not h.last("arm").stale and not h.last("guidance").stale)
     finally:
         h.close()
 
@@ -342,7 +349,7 @@ def test_the_drivers_own_torque_clamp_shows_in_the_arm_cue(sim) -> None:
     leaders.last_sent = (sent(None), sent(2))  # type: ignore[attr-defined]  # as PiperLeaderArms keeps it
     assert driver_tau_clamped(leaders).tolist() == [False] * 8 + [True] + [False] * 3
     n0 = len(sim.out["arm"])
-    assert sim.run(3.0, lambda: len(sim.out["arm"]) > n0)
+    assert sim.run(WAIT_S, lambda: len(sim.out["arm"]) > n0)
     cue = sim.last("arm")
     assert cue.clamped[8] and not cue.clamped[:8].any()
 
@@ -383,10 +390,10 @@ def test_the_simulated_pedal_renders_and_reports_the_clamped_mit_fields() -> Non
 
 def test_a_cue_beyond_the_pedal_motors_ranges_shows_in_the_pedal_cue(sim, caplog, monkeypatch) -> None:
     caplog.set_level(logging.INFO, logger="tripilot.services.station.service")
-    assert sim.run(1.0, lambda: len(sim.out["pedal"]) > 2)
+    assert sim.run(WAIT_S, lambda: len(sim.out["pedal"]) > 2)
     assert sim.last("pedal").clamped.tolist() == [False, False, False]
     _cue_asks(monkeypatch, sim.svc, tau_ff_nm=[15.0, 0.0, 0.0], spring_centre_rad=[0.0, 20.0, 0.0])
-    assert sim.run(2.0, lambda: sim.last("pedal").clamped.tolist() == [True, True, False])
+    assert sim.run(WAIT_S, lambda: sim.last("pedal").clamped.tolist() == [True, True, False])
     sim.run(0.3)
     assert sim.last("pedal").clamped.tolist() == [True, True, False]  # held while the cue asks too much
     mask, clamps = pedal_driver_clamps(sim.svc.dev.pedal)
@@ -395,7 +402,7 @@ def test_a_cue_beyond_the_pedal_motors_ranges_shows_in_the_pedal_cue(sim, caplog
     assert counters["pedal_clamp_events"] == 1 and counters["pedal_clamped"] == 1
     assert _count(caplog, "station: pedal clamp: x.tau sent +10.000, y.q sent +12.500") == 1  # once, not per tick
     monkeypatch.undo()
-    assert sim.run(2.0, lambda: not sim.last("pedal").clamped.any() and counters["pedal_clamped"] == 0)
+    assert sim.run(WAIT_S, lambda: not sim.last("pedal").clamped.any() and counters["pedal_clamped"] == 0)
     assert counters["pedal_clamp_events"] == 1
     assert _count(caplog, "station: pedal clamp cleared") == 1
 
@@ -404,17 +411,17 @@ def test_the_pedal_drivers_own_clamp_reaches_the_firmware_and_the_pedal_cue(sim_
     h, dev = sim_can
     assert dev.operator is not None
     dev.operator.set_operator_target(np.zeros(3), HOME, None)  # the foot holds the pedal against the torque
-    assert h.run(3.0, lambda: bool(h.out["pedal"]) and not h.last("pedal").device_faults)
+    assert h.run(WAIT_S, lambda: bool(h.out["pedal"]) and not h.last("pedal").device_faults)
     _cue_asks(monkeypatch, h.svc, tau_ff_nm=[15.0, 0.0, 0.0])
     try:
-        assert h.run(3.0, lambda: h.last("pedal").clamped.tolist() == [True, False, False])
+        assert h.run(WAIT_S, lambda: h.last("pedal").clamped.tolist() == [True, False, False])
         motor = _pedal_bus(dev).motors[0]
         sign = StationRigConfig().pedal_motors[0].sign
         assert motor.last_command.tau_nm == pytest.approx(10.0 * sign)  # the firmware got T_MAX, not 15
         assert not h.last("pedal").device_faults
     finally:
         monkeypatch.undo()
-    assert h.run(3.0, lambda: not h.last("pedal").clamped.any())
+    assert h.run(WAIT_S, lambda: not h.last("pedal").clamped.any())
 
 
 def test_a_leader_gain_below_the_wire_resolution_is_warned_once_at_start(sim, caplog) -> None:

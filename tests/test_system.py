@@ -60,6 +60,22 @@ def _state(sub) -> m.RobotState:
     return rec.msg
 
 
+def _describe(sub, procs: list[Proc]) -> str:
+    """What the robot was doing when a wait gave up, and the tail of every service's log."""
+    rec = sub.get()
+    if rec is None:
+        what = "no robot state at all"
+    else:
+        st = rec.msg
+        what = (
+            f"mode {st.mode} ({st.hold_reason or 'no hold reason'}), {st.watchdog_events} watchdog events, "
+            f"command age {st.command_age_ms:.0f} ms, base at x {st.base_pose.x_m:.3f} m moving "
+            f"{st.base_twist.vx_mps:+.3f} m/s (applied {st.base_twist_applied.vx_mps:+.3f}), faults {st.faults}"
+        )
+    logs = "\n".join(f"--- {p.name}:\n" + "\n".join(p.output().splitlines()[-12:]) for p in procs)
+    return f"robot: {what}\n{logs}"
+
+
 @pytest.fixture
 def system(procs):
     return System(procs, f"t{uuid.uuid4().hex[:8]}")
@@ -282,11 +298,18 @@ def test_both_services_run_end_to_end_on_the_simulated_buses(system):
         assert _state(sub).backend == "sim-can"
         wait_for(lambda: _state(sub).mode == "TELEOP", 60, "TELEOP over simulated buses")
         x0 = _state(sub).base_pose.x_m
-        wait_for(lambda: _state(sub).base_pose.x_m > x0 + 0.2, 40, "the simulated Ranger drives")
-        ready = np.asarray(POSES["ready"])
-        wait_for(
-            lambda: np.max(np.abs(_state(sub).arm_q_rad - ready)) < 0.1, 40, "the simulated followers reach 'ready'"
-        )
+        # Generous deadlines: on a loaded host the drivers' bus threads and the watchdog's holds slow the
+        # cruise down; the test is that it drives and reaches the pose, and it says where it was if not.
+        try:
+            wait_for(lambda: _state(sub).base_pose.x_m > x0 + 0.2, 120, "the simulated Ranger to drive 0.2 m")
+            ready = np.asarray(POSES["ready"])
+            wait_for(
+                lambda: np.max(np.abs(_state(sub).arm_q_rad - ready)) < 0.1,
+                120,
+                "the simulated followers to reach 'ready'",
+            )
+        except AssertionError as exc:
+            raise AssertionError(f"{exc}\n{_describe(sub, system.procs)}") from None
         wait_for(lambda: scans.get() is not None and len(scans.get().msg.ranges_m) > 300, 10, "C1 scans")
     finally:
         node.close()

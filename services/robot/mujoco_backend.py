@@ -44,11 +44,17 @@ Lidar: one revolution of ``n_beams`` every 1/rate s of simulation time, swept as
 advances in batches of :data:`LIDAR_BATCH` beams (5 ms; a moving base smears the scan like the
 real one), cast with ``mj_multiRay`` from the ``lidar`` site against the environment geom group only.
 
-Cameras: a dedicated thread owns the GL context (created and used only there) and renders
-from snapshots of ``qpos`` taken at ``camera_rate_hz`` of simulation time; the physics loop
-only copies ``qpos`` and never waits. A snapshot that arrives while the thread is busy
-replaces the pending one (counted in ``frames_dropped``). One ``mjr_render`` per camera gives
-both colour and depth.
+Cameras: a child process (:mod:`.render_process`) owns the GL context, renders and encodes
+(JPEG, zlib depth) from snapshots of ``qpos`` taken at ``camera_rate_hz`` of simulation time,
+handed over through shared memory; the physics loop only copies ``qpos`` and never waits, and
+no frame holds this process's GIL. A snapshot that arrives while the child is busy replaces
+the pending one (counted in ``frames_dropped``). One ``mjr_render`` per camera gives both
+colour and depth.
+
+Stepping: ``step`` advances to the wall clock in chunks of up to ``max_substeps`` physics
+steps per ``mj_step`` call (one call, one GIL release), so a 200 Hz service loop takes five
+1 ms steps per tick; the base's lag filter and yaw rotation, contacts, lidar beams and camera
+snapshots are updated between chunks (a lidar batch of 25 beams is 5 ms anyway).
 
 Threading: ``write_arms``/``write_base`` only store targets under a lock (any thread);
 ``step``/``step_n``/``read``/``safe_stop`` serialise on the physics lock; ``poll_scan`` and
@@ -59,12 +65,9 @@ from __future__ import annotations
 
 import logging
 import math
-import os
 import threading
 import time
-from collections import deque
 from dataclasses import dataclass
-from typing import Any
 
 import mujoco
 import numpy as np
@@ -83,6 +86,7 @@ from .backend import (
     RobotSample,
     RobotSpec,
 )
+from .render_process import RenderProcess, RenderSettings
 
 log = logging.getLogger(__name__)
 
@@ -102,7 +106,7 @@ class MujocoBackendConfig:
 
     scene: str = setting("empty", "Scene to build: empty, room or corridor (tripilot.shared.description.SCENES)")
     physics_dt_s: float = setting(0.001, "Physics time step (at least 500 Hz)", min=0.0001, max=0.002, unit="s")
-    cameras_enabled: bool = setting(True, "Render the head and wrist cameras (a dedicated render thread)")
+    cameras_enabled: bool = setting(True, "Render the head and wrist cameras (in a child render process)")
     camera_names: tuple[str, ...] = setting(desc.CAMERA_NAMES, "Which cameras to render")
     camera_width: int = setting(320, "Rendered image width", min=16, max=1920, unit="px")
     camera_height: int = setting(240, "Rendered image height", min=16, max=1080, unit="px")
@@ -110,10 +114,23 @@ class MujocoBackendConfig:
     depth_enabled: bool = setting(True, "Also produce uint16 millimetre depth images")
     llvmpipe_threads: int = setting(
         0,
-        "Mesa llvmpipe rasteriser threads (LP_NUM_THREADS, unless already set); 0 renders in the camera thread "
-        "so software rendering cannot starve the physics loop",
+        "Mesa llvmpipe rasteriser threads (LP_NUM_THREADS, unless already set); 0 rasterises in the render "
+        "process's own thread, so software rendering takes at most one core",
         min=0,
         max=64,
+    )
+    render_nice: int = setting(
+        5,
+        "Nice value added to the render process: frames wait for CPU, control loops do not",
+        min=0,
+        max=19,
+    )
+    max_substeps: int = setting(
+        10,
+        "Most physics steps one mj_step call takes; base filter, contacts, lidar and camera snapshots update "
+        "between calls",
+        min=1,
+        max=50,
     )
     lidar_noise_m: float = setting(
         0.005, "Gaussian range noise of the simulated lidar (sigma)", min=0.0, max=0.5, unit="m"
@@ -187,182 +204,6 @@ def _wrap(a: float) -> float:
     return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
-# --------------------------------------------------------------------------- rendering
-
-
-@dataclass
-class _Snapshot:
-    t_sim_s: float
-    t_mono_ns: int
-    qpos: np.ndarray
-
-
-class _Renderer:
-    """The camera thread: owns the GL context and its own MjData; renders the newest snapshot."""
-
-    def __init__(self, model: mujoco.MjModel, cfg: MujocoBackendConfig, cameras: tuple[str, ...]) -> None:
-        self.model = model
-        self.cfg = cfg
-        self.cameras = cameras
-        self._cond = threading.Condition()
-        self._pending: _Snapshot | None = None
-        self._stop = False
-        self._out: deque[CameraImage] = deque(maxlen=8 * max(1, len(cameras)))
-        self._out_lock = threading.Lock()
-        self.ready = threading.Event()
-        self.error: BaseException | None = None
-        self.frames_rendered = 0
-        self.frames_dropped = 0
-        self.render_ms: deque[float] = deque(maxlen=256)
-        self._thread = threading.Thread(target=self._main, name="mujoco-render", daemon=True)
-
-    def start(self, timeout_s: float = 20.0) -> None:
-        self._thread.start()
-        if not self.ready.wait(timeout_s):
-            raise DeviceError(f"camera renderer did not start within {timeout_s:.0f} s")
-        if self.error is not None:
-            raise DeviceError(
-                f"camera renderer failed to start: {self.error}. Headless rendering needs EGL (MUJOCO_GL=egl, "
-                "Mesa) or OSMesa (MUJOCO_GL=osmesa); or set mujoco.cameras_enabled=false"
-            ) from self.error
-
-    def submit(self, snap: _Snapshot) -> None:
-        """Hand over a snapshot; never blocks on rendering."""
-        with self._cond:
-            if self._pending is not None:
-                self.frames_dropped += 1
-            self._pending = snap
-            self._cond.notify()
-
-    def take(self) -> list[CameraImage]:
-        with self._out_lock:
-            out = list(self._out)
-            self._out.clear()
-        return out
-
-    def stop(self) -> None:
-        with self._cond:
-            self._stop = True
-            self._cond.notify()
-        if self._thread.is_alive():
-            self._thread.join(timeout=5.0)
-
-    # -- the thread ----------------------------------------------------------------------
-
-    def _main(self) -> None:
-        try:
-            ctx, state = self._setup()
-        except BaseException as exc:  # reported to connect(), which raises DeviceError
-            self.error = exc
-            self.ready.set()
-            return
-        self.ready.set()
-        log.info(
-            "mujoco render thread: %d cameras at %dx%d, %.0f Hz (sim time)",
-            len(self.cameras),
-            self.cfg.camera_width,
-            self.cfg.camera_height,
-            self.cfg.camera_rate_hz,
-        )
-        try:
-            while True:
-                with self._cond:
-                    while self._pending is None and not self._stop:
-                        self._cond.wait(0.2)
-                    if self._stop:
-                        break
-                    snap, self._pending = self._pending, None
-                assert snap is not None
-                t0 = time.perf_counter()
-                images = self._render(state, snap)
-                self.render_ms.append((time.perf_counter() - t0) * 1e3)
-                with self._out_lock:
-                    self._out.extend(images)
-                self.frames_rendered += 1
-        except Exception:
-            log.exception("mujoco render thread failed; cameras stop")
-            self.error = RuntimeError("render thread failed")
-        finally:
-            state["context"].free()
-            ctx.free()
-            log.info("mujoco render thread: stopped after %d frame sets", self.frames_rendered)
-
-    def _setup(self) -> tuple[Any, dict[str, Any]]:
-        # Read by Mesa when the first GL context of the process is made; a user's own setting wins.
-        os.environ.setdefault("LP_NUM_THREADS", str(self.cfg.llvmpipe_threads))
-        backend = os.environ.get("MUJOCO_GL", "egl").lower()
-        if backend == "osmesa":
-            from mujoco.osmesa import GLContext
-        else:
-            from mujoco.egl import GLContext
-        w, h = self.cfg.camera_width, self.cfg.camera_height
-        ctx = GLContext(w, h)
-        ctx.make_current()
-        m = self.model
-        con = mujoco.MjrContext(m, mujoco.mjtFontScale.mjFONTSCALE_100)
-        mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, con)
-        con.readDepthMap = mujoco.mjtDepthMap.mjDEPTH_ZEROFAR
-        extent = m.stat.extent
-        near, far = m.vis.map.znear * extent, m.vis.map.zfar * extent
-        # Reverse-Z depth buffer (mjDEPTH_ZEROFAR) to metric depth, as mujoco.Renderer does it.
-        c = -(far + near) / (far - near)
-        d = -(2.0 * far * near) / (far - near)
-        cams = []
-        for name in self.cameras:
-            cam = mujoco.MjvCamera()
-            cam.type = mujoco.mjtCamera.mjCAMERA_FIXED
-            cam.fixedcamid = m.camera(name).id
-            spec = desc.ROBOT.camera(name)
-            cams.append((name, cam, spec, spec.intrinsics(w, h)))
-        state: dict[str, Any] = {
-            "context": con,
-            "data": mujoco.MjData(m),
-            "scene": mujoco.MjvScene(m, maxgeom=2000),
-            "option": mujoco.MjvOption(),
-            "perturb": mujoco.MjvPerturb(),
-            "rect": mujoco.MjrRect(0, 0, w, h),
-            "rgb": np.empty((h, w, 3), dtype=np.uint8),
-            "depth": np.empty((h, w), dtype=np.float32),
-            "c": -0.5 * c - 0.5,
-            "d": -0.5 * d,
-            "cams": cams,
-            "base_body": m.body("base").id,
-        }
-        return ctx, state
-
-    def _render(self, s: dict[str, Any], snap: _Snapshot) -> list[CameraImage]:
-        m, rd = self.model, s["data"]
-        rd.qpos[:] = snap.qpos
-        mujoco.mj_kinematics(m, rd)
-        mujoco.mj_camlight(m, rd)
-        T_world_base = desc.make_T(rd.xmat[s["base_body"]].reshape(3, 3), rd.xpos[s["base_body"]])
-        T_base_world = desc.inv_T(T_world_base)
-        out: list[CameraImage] = []
-        want_depth = self.cfg.depth_enabled
-        for name, cam, spec, (fx, fy, cx, cy) in s["cams"]:
-            mujoco.mjv_updateScene(m, rd, s["option"], s["perturb"], cam, mujoco.mjtCatBit.mjCAT_ALL, s["scene"])
-            mujoco.mjr_render(s["rect"], s["scene"], s["context"])
-            mujoco.mjr_readPixels(s["rgb"], s["depth"] if want_depth else None, s["rect"], s["context"])
-            cid = cam.fixedcamid
-            T = T_base_world @ desc.T_cv_from_mujoco_camera(rd.cam_xpos[cid], rd.cam_xmat[cid])
-            common = {
-                "camera": name,
-                "t_mono_ns": snap.t_mono_ns,
-                "fx_px": fx,
-                "fy_px": fy,
-                "cx_px": cx,
-                "cy_px": cy,
-                "T_base_camera": T,
-            }
-            out.append(CameraImage(stream="color", pixels=np.flipud(s["rgb"]).copy(), **common))
-            if want_depth:
-                z = s["d"] / (np.flipud(s["depth"]).astype(np.float64) + s["c"])
-                valid = (z >= spec.depth_min_m) & (z <= spec.depth_max_m)
-                mm = np.where(valid, np.rint(z * 1000.0), 0.0).astype(np.uint16)
-                out.append(CameraImage(stream="depth", pixels=mm, **common))
-        return out
-
-
 # --------------------------------------------------------------------------- backend
 
 
@@ -371,8 +212,9 @@ class MujocoBackend:
 
     name = "mujoco"
 
-    def __init__(self, cfg: MujocoBackendConfig | None = None) -> None:
+    def __init__(self, cfg: MujocoBackendConfig | None = None, *, jpeg_quality: int = 80) -> None:
         self.cfg = cfg if cfg is not None else MujocoBackendConfig()
+        self.jpeg_quality = jpeg_quality
         self.cfg.validate()
         self.spec = robot_spec()
         li = desc.ROBOT.lidar
@@ -390,7 +232,7 @@ class MujocoBackend:
         self._faults = BackendFaults()
         self._model: mujoco.MjModel | None = None
         self._data: mujoco.MjData | None = None
-        self._renderer: _Renderer | None = None
+        self._renderer: RenderProcess | None = None
         self._t_origin: float | None = None
         self._rng = np.random.default_rng(self.cfg.seed)
         # Pending commands (written by any thread, applied at the next step).
@@ -437,8 +279,25 @@ class MujocoBackend:
         )
         self._next_frame_t = 0.0
         if self.camera_names:
-            self._renderer = _Renderer(m, cfg, self.camera_names)
-            self._renderer.start()
+            self._renderer = RenderProcess(
+                RenderSettings(
+                    xml=xml,
+                    cameras=self.camera_names,
+                    width=cfg.camera_width,
+                    height=cfg.camera_height,
+                    depth=cfg.depth_enabled,
+                    jpeg_quality=self.jpeg_quality,
+                    llvmpipe_threads=cfg.llvmpipe_threads,
+                    nice=cfg.render_nice,
+                ),
+                nq=m.nq,
+            )
+            try:
+                self._renderer.start()
+            except BaseException:
+                self._renderer = None
+                self._model = self._data = None
+                raise
         log.info(
             "mujoco backend: scene %s, %d dofs, dt %.2f ms, cameras %s, lidar %d beams at %.0f Hz",
             cfg.scene,
@@ -630,32 +489,42 @@ class MujocoBackend:
         ctrl, qpos = d.ctrl, d.qpos
         ax, ay, aw = self._base_act
         f = self._base_f
-        alpha = self._base_alpha
+        keep = 1.0 - self._base_alpha
         yaw_q = self._yaw_q
         step = mujoco.mj_step
         renderer = self._renderer
         frame_dt = 1.0 / self.cfg.camera_rate_hz
-        for _ in range(n):
-            f[0] += alpha * (cx - f[0])
-            f[1] += alpha * (cy - f[1])
-            f[2] += alpha * (cw - f[2])
+        dt = self.cfg.physics_dt_s
+        most = self.cfg.max_substeps
+        while n > 0:
+            # One mj_step call for up to `most` steps, cut where the next lidar batch or camera frame is due.
+            t = d.time
+            k = min(n, most, max(1, math.ceil((self._next_beam_t - t) / dt - 1e-6)))
+            if renderer is not None:
+                k = min(k, max(1, math.ceil((self._next_frame_t - t) / dt - 1e-6)))
+            # The base's first-order lag, exact over k steps of a constant command.
+            decay = keep**k
+            f[0] = cx + decay * (f[0] - cx)
+            f[1] = cy + decay * (f[1] - cy)
+            f[2] = cw + decay * (f[2] - cw)
             yaw = qpos[yaw_q]
             c, s = math.cos(yaw), math.sin(yaw)
             ctrl[ax] = c * f[0] - s * f[1]
             ctrl[ay] = s * f[0] + c * f[1]
             ctrl[aw] = f[2]
-            step(m, d)
+            step(m, d, k)
+            n -= k
             t = d.time
             if d.ncon:
                 self._contacts(d, t)
             elif self._contacts_now:
                 self._contacts_now = 0
                 self._colliding = False
-            if t >= self._next_beam_t:
+            if t >= self._next_beam_t - 1e-9:
                 self._sweep(m, d, t)
-            if renderer is not None and t >= self._next_frame_t:
-                renderer.submit(_Snapshot(t, self._mono_ns(t), qpos.copy()))
-                self._next_frame_t = (math.floor(t / frame_dt + 1e-9) + 1) * frame_dt
+            if renderer is not None and t >= self._next_frame_t - 1e-9:
+                renderer.submit(t, self._mono_ns(t), qpos)
+                self._next_frame_t = (math.floor(t / frame_dt + 1e-6) + 1) * frame_dt
         bad = d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number
         if bad > self._badqacc_seen:
             self._badqacc_seen = bad
@@ -808,6 +677,7 @@ class MujocoBackend:
         """Counters for the service's stats and for benchmarks."""
         r = self._renderer
         render = sorted(r.render_ms) if r is not None and r.render_ms else [0.0]
+        encode = sorted(r.encode_ms) if r is not None and r.encode_ms else [0.0]
         return {
             "sim_time_s": self.sim_time_s,
             "sim_lag_events": float(self.sim_lag_events),
@@ -816,4 +686,5 @@ class MujocoBackend:
             "frames_rendered": float(self.frames_rendered),
             "frames_dropped": float(self.frames_dropped),
             "render_ms_p50": render[len(render) // 2],
+            "encode_ms_p50": encode[len(encode) // 2],
         }

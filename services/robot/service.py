@@ -3,9 +3,10 @@
 Data flow (see the README's architecture section)::
 
     station/command --(callback: validate, clamp, apply)--> backend.write_arms / write_base
-    control loop (500 Hz): backend.step -> watchdog -> base slew -> robot/state (100-200 Hz)
+    control loop (200 Hz): backend.step (5 physics steps) -> watchdog -> base slew -> robot/state (100-200 Hz)
     lidar revolution -> robot/lidar/scan + clearance profile -> robot/lidar/clearance (10 Hz)
-    camera thread: colour JPEG + depth zlib -> robot/camera/<name>/<stream> (30 Hz)
+    camera thread: colour JPEG + depth zlib -> robot/camera/<name>/<stream> (30 Hz); the MuJoCo
+    backend renders and encodes in its own process, so this thread only publishes
 
 Commands are applied in the Zenoh callback the moment they arrive, so the
 command path adds microseconds to the network's latency, not a loop period.
@@ -16,11 +17,9 @@ to zero and the arms hold their current pose, and the state says so.
 
 from __future__ import annotations
 
-import io
 import logging
 import threading
 import time
-import zlib
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -36,6 +35,7 @@ from tripilot.shared.runtime import ServiceBase
 from tripilot.shared.transport import Node, Received
 
 from .backend import ArmTargets, CameraSource, LidarSource, RobotBackend
+from .imaging import decode_pixels, encode_pixels
 from .modes import ModeMachine
 from .mujoco_backend import MujocoBackendConfig
 from .safety import CommandFilter, SafetyConfig
@@ -53,7 +53,12 @@ class WatchdogConfig:
 @dataclass(frozen=True)
 class RatesConfig:
     control_hz: float = setting(
-        500.0, "Control loop: backend step, watchdog, base slew", min=50.0, max=2000.0, unit="Hz"
+        200.0,
+        "Control loop: backend step, watchdog, base slew (200 Hz: the PiPER's own CAN rate; the MuJoCo backend "
+        "takes its 1 ms physics steps several per call)",
+        min=50.0,
+        max=2000.0,
+        unit="Hz",
     )
     state_hz: float = setting(100.0, "Robot state publish rate", min=1.0, max=200.0, unit="Hz")
     camera_hz: float = setting(
@@ -65,6 +70,14 @@ class RatesConfig:
         "Nice value of the control (watchdog) thread: lower runs first on a busy host (needs CAP_SYS_NICE)",
         min=-20,
         max=19,
+    )
+    control_rt_priority: int = setting(
+        0,
+        "SCHED_FIFO priority of the control thread (1-99; 0: off, control_nice only). Needs CAP_SYS_NICE or "
+        "`ulimit -r`; the loop logs what it got. Off by default: Zenoh's receive threads stay at normal "
+        "priority, and a real-time watchdog must not outrun the commands it judges",
+        min=0,
+        max=99,
     )
 
     def validate(self) -> None:
@@ -134,7 +147,7 @@ def overrides_from_args(args: Any) -> dict[str, Any]:
 def _mujoco_backend(cfg: RobotServiceConfig) -> RobotBackend:
     from .mujoco_backend import MujocoBackend
 
-    return MujocoBackend(cfg.mujoco)
+    return MujocoBackend(cfg.mujoco, jpeg_quality=cfg.rates.jpeg_quality)
 
 
 def _rig_backend(cfg: RobotServiceConfig, simulated: bool) -> RobotBackend:
@@ -489,17 +502,12 @@ def _box(box: tuple[float, float, float, float] | None) -> m.Box2D | None:
 
 
 def encode_image(header: m.Header, img: Any, jpeg_quality: int) -> m.CameraFrame:
-    """Colour to JPEG, depth to zlib-compressed uint16 millimetres (lossless)."""
-    from PIL import Image
-
-    if img.stream == "color":
-        buf = io.BytesIO()
-        Image.fromarray(np.ascontiguousarray(img.pixels, dtype=np.uint8)).save(buf, format="JPEG", quality=jpeg_quality)
-        data, encoding = buf.getvalue(), "jpeg"
+    """Colour to JPEG, depth to zlib-compressed uint16 millimetres (lossless); a pre-encoded image as it is."""
+    if getattr(img, "data", b""):
+        enc: m.ImageEncoding = "jpeg" if img.encoding == "jpeg" else "zlib-u16-mm"
+        data = img.data
     else:
-        data = zlib.compress(np.ascontiguousarray(img.pixels, dtype="<u2").tobytes(), 1)
-        encoding = "zlib-u16-mm"
-    enc: m.ImageEncoding = "jpeg" if encoding == "jpeg" else "zlib-u16-mm"
+        enc, data = encode_pixels(img.stream, img.pixels, jpeg_quality)
     h, w = img.pixels.shape[:2]
     return m.CameraFrame(
         header=header,
@@ -519,12 +527,7 @@ def encode_image(header: m.Header, img: Any, jpeg_quality: int) -> m.CameraFrame
 
 def decode_image(frame: m.CameraFrame) -> np.ndarray:
     """The inverse of :func:`encode_image`: (H, W, 3) uint8 or (H, W) uint16 mm."""
-    from PIL import Image
-
-    if frame.encoding == "jpeg":
-        return np.asarray(Image.open(io.BytesIO(frame.data)).convert("RGB"))
-    raw = zlib.decompress(frame.data)
-    return np.frombuffer(raw, dtype="<u2").reshape(frame.height, frame.width)
+    return decode_pixels(frame.encoding, frame.data, frame.width, frame.height)
 
 
 def run(cfg: RobotServiceConfig, stop: threading.Event) -> int:
@@ -540,7 +543,12 @@ def run(cfg: RobotServiceConfig, stop: threading.Event) -> int:
         if cfg.start_mode == "TELEOP":
             svc.modes.request("TELEOP", "start_mode")
             svc.filter.begin_ramp(backend.read().arm_q_rad, time.monotonic())
-        control = RateLoop("robot.control", cfg.rates.control_hz, nice=cfg.rates.control_nice)
+        control = RateLoop(
+            "robot.control",
+            cfg.rates.control_hz,
+            nice=cfg.rates.control_nice,
+            rt_priority=cfg.rates.control_rt_priority,
+        )
         node.loops.append(control)
         state_due = Every(cfg.rates.state_hz)
         lidar_due = Every(50.0)  # poll often; scans complete at the lidar's own 10 Hz

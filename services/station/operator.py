@@ -234,8 +234,17 @@ class ScriptedOperator:
         self._yielded = np.zeros(3, dtype=bool)
         self._felt_since: list[float | None] = [None, None, None]
         self.done = False
+        self.lap = 0
+
+    @property
+    def progress(self) -> tuple[int, int, str, int]:
+        """(step index from 0, number of steps, its label, lap from 1); index -1 before the first step."""
+        label = self.script.steps[self._index].label if self._index >= 0 else ""
+        return self._index, len(self.script.steps), label, self.lap
 
     def _enter(self, index: int, now_s: float) -> None:
+        if index == 0:
+            self.lap += 1
         self._index = index
         step = self.script.steps[index]
         self._step_t0 = now_s
@@ -246,7 +255,14 @@ class ScriptedOperator:
             self._gripper = np.asarray(step.gripper, dtype=np.float64)
         self._yielded[:] = False
         self._felt_since = [None, None, None]
-        log.info("operator: step %d/%d: %s (%.1f s)", index + 1, len(self.script.steps), step.label, step.duration_s)
+        log.info(
+            "operator: step %d/%d: %s (%.1f s)%s",
+            index + 1,
+            len(self.script.steps),
+            step.label,
+            step.duration_s,
+            f", lap {self.lap}" if self.cfg.loop else "",
+        )
 
     def intent(self, twist: tuple[float, float, float]) -> np.ndarray:
         """Foot target for a wanted twist, compensating the neutral centring spring."""
@@ -267,6 +283,10 @@ class ScriptedOperator:
             elif self.cfg.loop:
                 self._enter(0, self._step_t0 + step.duration_s)
             else:
+                if not self.done:
+                    log.info(
+                        "operator: script %s finished; standing still (operator.loop repeats it)", self.script.name
+                    )
                 self.done = True
                 break
             step = self.script.steps[self._index]

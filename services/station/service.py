@@ -98,6 +98,13 @@ class StationRatesConfig:
         min=-20,
         max=19,
     )
+    loop_rt_priority: int = setting(
+        0,
+        "SCHED_FIFO priority of the haptics and command threads (1-99; 0: off, loop_nice only). Needs "
+        "CAP_SYS_NICE or `ulimit -r`; each loop logs what it got",
+        min=0,
+        max=99,
+    )
 
 
 @dataclass(frozen=True)
@@ -674,6 +681,19 @@ class StationService:
             )
         )
 
+    def _operator_progress(self) -> dict[str, Any]:
+        op = self.script_operator
+        if op is None:
+            return {}
+        index, steps, label, lap = op.progress
+        return {
+            "operator_step": label,
+            "operator_step_index": index,
+            "operator_steps": steps,
+            "operator_lap": lap,
+            "operator_done": op.done,
+        }
+
     def _publish_status(self, now_ns: int, ch: ChannelsConfig) -> None:
         snap = self.freshness.snapshot(now_ns)
         on = tuple(name for name, flag in (("pedal", ch.pedal), ("force", ch.force), ("guidance", ch.guidance)) if flag)
@@ -686,6 +706,7 @@ class StationService:
                 budget_ms=snap.budget_ms,
                 stale_events=snap.stale_events,
                 channels_enabled=on,
+                **self._operator_progress(),
             )
         )
         c = self.node.counters
@@ -743,8 +764,9 @@ def run(cfg: StationServiceConfig, stop: threading.Event) -> int:
     try:
         node = Node("station", cfg.robot_id, cfg.zenoh, stop=stop)
         svc = StationService(cfg, devices, node)
-        haptics = RateLoop("station.haptics", cfg.rates.haptics_hz, nice=cfg.rates.loop_nice)
-        command = RateLoop("station.command", cfg.rates.command_hz, nice=cfg.rates.loop_nice)
+        nice, rt = cfg.rates.loop_nice, cfg.rates.loop_rt_priority
+        haptics = RateLoop("station.haptics", cfg.rates.haptics_hz, nice=nice, rt_priority=rt)
+        command = RateLoop("station.command", cfg.rates.command_hz, nice=nice, rt_priority=rt)
         node.loops += [haptics, command]
         t = threading.Thread(target=haptics.run, args=(svc.haptics_tick, stop), name="haptics", daemon=True)
         t.start()

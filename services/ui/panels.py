@@ -170,6 +170,7 @@ def status_html(s: StatusSnapshot) -> str:
             )
         if rows:
             parts.append(_table(("cue input", "", "age / budget", "stale events"), rows))
+        parts.append(operator_html(cs))
     # -- services ---------------------------------------------------------------------
     parts.append(_section("Services"))
     rows = []
@@ -377,3 +378,18 @@ class CameraPanels:
             view.last_caption = caption
         view.shown = ShownFrame(frame, depth, pairing, rgb, caption)
         log.debug("camera %s frame %d shown (%s, %.0f ms old)", view.name, frame.header.seq, pairing, age_ms)
+
+
+def operator_html(cs: m.CueStatus) -> str:
+    """Which step of its route the station's scripted operator is running (empty without a script)."""
+    if not cs.operator_step and cs.operator_steps == 0:
+        return ""
+    if cs.operator_done:
+        text = _span(f"route finished after lap {cs.operator_lap}: standing still", _GREY, True)
+    else:
+        text = (
+            f"step {cs.operator_step_index + 1}/{cs.operator_steps}: "
+            + _span(html.escape(cs.operator_step), _GREEN, True)
+            + f" (lap {cs.operator_lap})"
+        )
+    return f'<div style="font-size:0.8em" id="route-step">route: {text}</div>'
