@@ -280,10 +280,12 @@ def report(
     holds: list[tuple[float, bool]] = []  # (time, explained by a probe stall)
     slow_seconds: dict[str, int] = {n: 0 for n in CONTROL_LOOPS}
     slow_seconds_stalled: dict[str, int] = {n: 0 for n in CONTROL_LOOPS}
-    for (ta, sa, _), (tb, sb, _) in itertools.pairwise(samples):
+    with_robot = [(t, st) for t, st, _ in samples if "robot" in st]  # a stats query may time out
+    for (ta, sa), (tb, sb) in itertools.pairwise(with_robot):
         dw = counter(sb, "robot", "watchdog_events") - counter(sa, "robot", "watchdog_events")
         for _ in range(max(0, round(dw))):
             holds.append((tb, stalled(ta - 2.0, tb + 1.0)))
+    for (ta, sa, _), (tb, sb, _) in itertools.pairwise(samples):
         la, lb = loops_of(sa), loops_of(sb)
         for name in CONTROL_LOOPS:
             if name in la and name in lb:
@@ -301,17 +303,23 @@ def report(
         if len(win) < 2:
             continue
         (ta, sa, ca), (tb, sb, cb) = win[0], win[-1]
-        la, lb = loops_of(sa), loops_of(sb)
-        loops = {
-            n: {
-                "hz": (lb[n].ticks - la[n].ticks) / (tb - ta),
-                "nominal_hz": lb[n].rate_hz,
-                "overruns": lb[n].overruns - la[n].overruns,
-            }
-            for n in lb
-            if n in la
-        }
-        lat = sb.get("robot").latencies_ms.get("command_apply_ms") if sb.get("robot") else None
+        loops = {}
+        for n in {lp for s in win for lp in loops_of(s[1])}:
+            have = [(t, loops_of(st)[n]) for t, st, _ in win if n in loops_of(st)]  # a stats query may time out
+            if len(have) >= 2 and have[-1][0] > have[0][0]:
+                (t0_, a), (t1_, b) = have[0], have[-1]
+                loops[n] = {
+                    "hz": (b.ticks - a.ticks) / (t1_ - t0_),
+                    "nominal_hz": b.rate_hz,
+                    "overruns": b.overruns - a.overruns,
+                }
+        robot_st = next((st["robot"] for _, st, _ in reversed(win) if "robot" in st), None)
+        lat = robot_st.latencies_ms.get("command_apply_ms") if robot_st else None
+        wd = [
+            (t, counter(st, "robot", "watchdog_events"), counter(st, "robot", "own_stalls"))
+            for t, st, _ in win
+            if "robot" in st
+        ]
         sets, _per = cams.frame_sets(ta, tb)
         dash = float("nan")
         if wire is not None:
@@ -327,7 +335,7 @@ def report(
                 "minute": i + 1,
                 "holds": sum(1 for t, _ in holds if ta < t <= tb),
                 "holds_unexplained": sum(1 for t, ok in holds if ta < t <= tb and not ok),
-                "own_stalls": counter(sb, "robot", "own_stalls") - counter(sa, "robot", "own_stalls"),
+                "own_stalls": wd[-1][2] - wd[0][2] if wd else float("nan"),
                 "loops": loops,
                 "command_p99_ms": lat[1] if lat else float("nan"),
                 "command_p50_ms": lat[0] if lat else float("nan"),

@@ -62,6 +62,36 @@ class Samples:
             self.count = 0
 
 
+def raise_process_priority(nice: int, who: str) -> bool:
+    """Give every thread of this process (and every thread it starts later) the nice value ``nice``.
+
+    Why the whole process: a Python control loop is only as fast as whichever thread holds the GIL.
+    Raising the loop's thread alone leaves a Zenoh callback or a publisher thread that holds the GIL at
+    normal priority; on a busy host it is preempted mid-bytecode and the raised loop waits behind it
+    (priority inversion). Threads inherit the nice value of the thread that starts them, so call this
+    before starting any. Returns whether it was allowed; says so in one line either way.
+    """
+    if not hasattr(os, "setpriority"):
+        return False
+    try:
+        tids = [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError:
+        tids = [threading.get_native_id()]
+    try:
+        for tid in tids:
+            os.setpriority(os.PRIO_PROCESS, tid, nice)
+    except OSError as exc:
+        log.warning(
+            "%s: runs at normal priority: nice %d for its threads not permitted (%s; needs CAP_SYS_NICE)",
+            who,
+            nice,
+            exc.strerror or exc,
+        )
+        return False
+    log.info("%s: all threads at nice %d", who, nice)
+    return True
+
+
 class RateLoop:
     """Run ``body(now_s)`` at ``rate_hz`` until ``stop`` is set.
 

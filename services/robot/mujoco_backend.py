@@ -121,7 +121,7 @@ class MujocoBackendConfig:
     )
     render_nice: int = setting(
         5,
-        "Nice value added to the render process: frames wait for CPU, control loops do not",
+        "Nice value of the render process (absolute): frames wait for CPU, control loops do not",
         min=0,
         max=19,
     )

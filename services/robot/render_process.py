@@ -56,7 +56,7 @@ class RenderSettings:
     depth: bool
     jpeg_quality: int
     llvmpipe_threads: int
-    nice: int
+    nice: int  # absolute nice value of the render process (>= 0: never above the control loops)
 
 
 class _Image(msgspec.Struct, frozen=True):
@@ -151,7 +151,7 @@ class RenderProcess:
                     msg = None
                 if isinstance(msg, _Ready):
                     log.info(
-                        "mujoco render process (pid %d, %s): %d cameras at %dx%d, nice +%d",
+                        "mujoco render process (pid %d, %s): %d cameras at %dx%d, nice %d",
                         msg.pid,
                         msg.gl,
                         len(self.settings.cameras),
@@ -283,8 +283,8 @@ class RenderProcess:
 def _child_main(s: RenderSettings, shm_name: str, nq: int, wake: Connection, out: Connection, parent: int) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole group; the parent stops us
     try:
-        if s.nice > 0:
-            os.nice(s.nice)
+        # Absolute, not relative: the robot process may itself run at a negative nice value.
+        os.setpriority(os.PRIO_PROCESS, 0, s.nice)
         # Read by Mesa when the first GL context of the process is made; a user's own setting wins.
         os.environ.setdefault("LP_NUM_THREADS", str(s.llvmpipe_threads))
         # Spawned children share the parent's resource tracker, so attaching adds nothing the parent's

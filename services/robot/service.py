@@ -30,7 +30,7 @@ from tripilot.shared import messages as m
 from tripilot.shared.config import section, setting
 from tripilot.shared.errors import ConfigError, DeviceError, SafetyError
 from tripilot.shared.feedback.clearance import ClearanceConfig, clearance_profile
-from tripilot.shared.loop import Every, RateLoop
+from tripilot.shared.loop import Every, RateLoop, raise_process_priority
 from tripilot.shared.runtime import ServiceBase
 from tripilot.shared.transport import Node, Received
 
@@ -68,6 +68,13 @@ class RatesConfig:
     control_nice: int = setting(
         -10,
         "Nice value of the control (watchdog) thread: lower runs first on a busy host (needs CAP_SYS_NICE)",
+        min=-20,
+        max=19,
+    )
+    process_nice: int = setting(
+        -5,
+        "Nice value of every other thread of the robot process (Zenoh, publishers): a control loop waits for "
+        "whichever thread holds the GIL, so that one must not queue behind other work (needs CAP_SYS_NICE)",
         min=-20,
         max=19,
     )
@@ -531,6 +538,7 @@ def decode_image(frame: m.CameraFrame) -> np.ndarray:
 
 
 def run(cfg: RobotServiceConfig, stop: threading.Event) -> int:
+    raise_process_priority(cfg.rates.process_nice, "robot")  # before any thread starts: they inherit it
     backend = BACKENDS[cfg.backend](cfg)
     log.info("robot: connecting backend %s", cfg.backend)
     backend.connect()

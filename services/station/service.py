@@ -55,7 +55,7 @@ from tripilot.shared.feedback.reflection import ForceReflection, ReflectionConfi
 from tripilot.shared.hardware.damiao import DmMitSent
 from tripilot.shared.hardware.piper import MitSent
 from tripilot.shared.hardware.piper.firmware import profile_for
-from tripilot.shared.loop import RateLoop
+from tripilot.shared.loop import RateLoop, raise_process_priority
 from tripilot.shared.runtime import ServiceBase
 from tripilot.shared.transport import Node, Received
 
@@ -95,6 +95,13 @@ class StationRatesConfig:
     loop_nice: int = setting(
         -10,
         "Nice value of the haptics and command threads: lower runs first on a busy host (needs CAP_SYS_NICE)",
+        min=-20,
+        max=19,
+    )
+    process_nice: int = setting(
+        -5,
+        "Nice value of every other thread of the station process (Zenoh, device threads): its loops wait for "
+        "whichever thread holds the GIL, so that one must not queue behind other work (needs CAP_SYS_NICE)",
         min=-20,
         max=19,
     )
@@ -756,6 +763,7 @@ class StationService:
 
 
 def run(cfg: StationServiceConfig, stop: threading.Event) -> int:
+    raise_process_priority(cfg.rates.process_nice, "station")  # before any thread starts: they inherit it
     devices = DEVICES[cfg.devices](cfg)
     devices.pedal.connect()
     devices.leaders.connect()
