@@ -61,9 +61,10 @@ def test_frames_come_encoded_from_another_process_with_the_rendered_state_time()
     try:
         pid = b._renderer.pid if b._renderer is not None else None
         assert pid is not None and pid != os.getpid() and _alive(pid)
+        t_before = time.monotonic_ns()
         b.step(time.monotonic())  # the clock's origin
-        t_sim0 = b.sim_time_s
         images = _images(b)
+        t_polled = time.monotonic_ns()
         W, H = b.cfg.camera_width, b.cfg.camera_height
         for name in desc.CAMERA_NAMES:
             color, depth = images[(name, "color")], images[(name, "depth")]
@@ -74,9 +75,10 @@ def test_frames_come_encoded_from_another_process_with_the_rendered_state_time()
             jpeg = decode_pixels("jpeg", color.data, W, H).astype(float)  # type: ignore[attr-defined]
             assert jpeg.shape == (H, W, 3) and np.abs(jpeg - color.pixels).mean() < 6.0  # type: ignore[attr-defined]
             assert color.t_mono_ns == depth.t_mono_ns  # type: ignore[attr-defined]
-        # The capture time is the simulation time of the rendered state, on this host's monotonic clock.
+        # The capture time is that of the rendered state (its simulation time on this host's monotonic clock),
+        # not the time it was polled: a colour and a depth image of one frame set share it.
         t = images[("head", "color")].t_mono_ns  # type: ignore[attr-defined]
-        assert b._mono_ns(t_sim0) <= t <= b._mono_ns(b.sim_time_s)
+        assert t_before <= t <= t_polled
         # The robot service publishes the encoded bytes as they came (no second encode in this process).
         frame = encode_image(m.Stamper("test")(), images[("head", "color")], 10)
         assert frame.data == images[("head", "color")].data  # type: ignore[attr-defined]
