@@ -37,7 +37,7 @@ def test_a_looping_route_starts_again_and_counts_its_laps() -> None:
 
 def test_a_route_played_once_stands_still_at_its_end() -> None:
     length = load_script("demo").duration_s
-    op, seen = _play(loop=False, seconds=length + 3.0)
+    op, _ = _play(loop=False, seconds=length + 3.0)
     assert op.done and op.progress[3] == 1
     out = op.step(length + 10.0)
     assert out.done and np.all(out.pedal_target_rad == 0.0)  # the foot comes off the pedal
