@@ -29,8 +29,9 @@ import math
 import os
 import socket
 import time
+import types
 from collections.abc import Iterator
-from typing import Annotated, Any, ClassVar, Literal, TypeVar
+from typing import Annotated, Any, ClassVar, Literal, TypeVar, Union, get_args, get_origin, get_type_hints
 
 import msgspec
 import numpy as np
@@ -100,12 +101,52 @@ def f64(values: Any) -> np.ndarray:
 # --------------------------------------------------------------------------- base
 
 
+def _may_hold_float(tp: Any) -> bool:
+    """Whether a field of this annotation can hold a float or a float array (what _check_finite checks)."""
+    if get_origin(tp) is Annotated:
+        return _may_hold_float(get_args(tp)[0])
+    if tp in (int, str, bool, bytes, type(None)) or get_origin(tp) in (Literal, tuple, list, dict):
+        return False  # containers were never looked into; nested Structs check themselves
+    if isinstance(tp, type) and issubclass(tp, msgspec.Struct):
+        return False
+    args = get_args(tp)
+    if args and get_origin(tp) in (Union, types.UnionType):
+        return any(_may_hold_float(a) for a in args)
+    return True  # float, np.ndarray, Any, or anything unrecognised: check it
+
+
+_FLOAT_FIELDS: dict[type, tuple[str, ...]] = {}
+
+
+def _float_fields(cls: type[msgspec.Struct]) -> tuple[str, ...]:
+    """The fields of ``cls`` that can hold floats, found once per class from its annotations."""
+    out = _FLOAT_FIELDS.get(cls)
+    if out is None:
+        try:
+            hints = get_type_hints(cls, include_extras=True)
+            out = tuple(f for f in cls.__struct_fields__ if _may_hold_float(hints.get(f, Any)))
+        except Exception:
+            out = tuple(cls.__struct_fields__)
+        _FLOAT_FIELDS[cls] = out
+    return out
+
+
 class Struct(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True):
-    """Base of every wire struct: rejects non-finite floats in any field."""
+    """Base of every wire struct: rejects non-finite floats in any field.
+
+    Only the fields whose annotation can hold a float are looked at (msgspec has already checked every
+    decoded value against its annotation): a command decodes in the robot's receive path, where each
+    microsecond is command latency.
+    """
 
     def __post_init__(self) -> None:
-        for field in self.__struct_fields__:
-            _check_finite(field, getattr(self, field))
+        for field in _float_fields(type(self)):
+            value = getattr(self, field)
+            if type(value) is float:
+                if not math.isfinite(value):
+                    raise ValueError(f"{field} is not finite")
+            else:
+                _check_finite(field, value)
 
 
 class Header(Struct, frozen=True):

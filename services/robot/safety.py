@@ -104,6 +104,8 @@ class CommandFilter:
                 min(self.cfg.base_alpha_max_radps2, s.base_alpha_max_radps2),
             ]
         )
+        self._v_max_f = tuple(float(x) for x in self._v_max)
+        self._a_max_f = tuple(float(x) for x in self._a_max)
 
     # -- arms --------------------------------------------------------------------
 
@@ -133,7 +135,7 @@ class CommandFilter:
         """Clamp one arm command (12 joints) against limits, velocity and the start ramp."""
         q = np.asarray(q_cmd, dtype=np.float64)
         clamped = np.zeros(q.shape, dtype=bool)
-        q_lim = np.clip(q, self._q_lo, self._q_hi)
+        q_lim = _clip(q, self._q_lo, self._q_hi)
         pos_clamped = np.abs(q_lim - q) > self.cfg.clamp_report_tolerance_rad
         if pos_clamped.any():
             self.tally.joint_position += 1
@@ -142,12 +144,12 @@ class CommandFilter:
             self.q_prev, self.t_prev_s = q_lim.copy(), now_s
             self.clamped_now = tuple(str(n) for n in self._names[clamped])
             return q_lim
-        dt = float(np.clip(now_s - self.t_prev_s, 1e-3, 0.05))
+        dt = min(max(now_s - self.t_prev_s, 1e-3), 0.05)
         if self.ramping:
             step = np.full(q.shape, self.cfg.start_ramp_speed_radps * dt)
         else:
             step = self._dq_max * dt
-        delta = np.clip(q_lim - self.q_prev, -step, step)
+        delta = _clip(q_lim - self.q_prev, -step, step)
         out = self.q_prev + delta
         vel_clamped = np.abs(out - q_lim) > 1e-12
         if self.ramping:
@@ -178,14 +180,25 @@ class CommandFilter:
             self.base_prev = np.zeros(3)
             self.t_base_prev_s = now_s
             return Twist2D()
-        v = target.as_array()
-        v_lim = np.clip(v, -self._v_max, self._v_max)
-        if (v_lim != v).any():
+        # Three numbers: plain floats, not numpy (each np.clip costs microseconds on the command path).
+        v = (target.vx_mps, target.vy_mps, target.wz_radps)
+        v_lim = tuple(min(max(x, -lim), lim) for x, lim in zip(v, self._v_max_f, strict=True))
+        if v_lim != v:
             self.tally.base_velocity += 1
-        dt = 0.0 if self.t_base_prev_s is None else float(np.clip(now_s - self.t_base_prev_s, 0.0, 0.05))
-        step = self._a_max * dt
-        out = self.base_prev + np.clip(v_lim - self.base_prev, -step, step)
-        if np.abs(out - v_lim).max() > 1e-9 and np.abs(v_lim - self.base_prev).max() > step.max() + 1e-9:
+        dt = 0.0 if self.t_base_prev_s is None else min(max(now_s - self.t_base_prev_s, 0.0), 0.05)
+        step = [a * dt for a in self._a_max_f]
+        prev = [float(p) for p in self.base_prev]
+        out = [p + min(max(t - p, -st), st) for p, t, st in zip(prev, v_lim, step, strict=True)]
+        if (
+            max(abs(o - t) for o, t in zip(out, v_lim, strict=True)) > 1e-9
+            and max(abs(t - p) for t, p in zip(v_lim, prev, strict=True)) > max(step) + 1e-9
+        ):
             self.tally.base_acceleration += 1
-        self.base_prev, self.t_base_prev_s = out, now_s
-        return Twist2D.from_array(out)
+        self.base_prev, self.t_base_prev_s = np.array(out), now_s
+        return Twist2D(vx_mps=out[0], vy_mps=out[1], wz_radps=out[2])
+
+
+def _clip(x: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """np.clip for finite arrays, without its Python-level dispatch (a few microseconds a call)."""
+    out: np.ndarray = np.minimum(np.maximum(x, lo), hi)
+    return out
