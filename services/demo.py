@@ -70,8 +70,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--camera-hz",
         type=float,
         metavar="HZ",
-        help="camera rate (default: the paper's 30 Hz, or 10 Hz on a host with 2 cores or fewer, where software "
-        "rendering of three cameras would starve the control loops)",
+        help="camera rate (default: the paper's 30 Hz, or 10 Hz on a host with 2 cores or fewer: software "
+        "rendering of three RGB-D cameras costs about 40-50 ms of CPU a frame set, 1.2-1.5 cores at 30 Hz)",
     )
     p.add_argument("--robot-id", default="demo", help="robot id (default: demo)")
     p.add_argument("--router-port", type=int, default=0, help="router TCP port on 127.0.0.1 (default: a free one)")
@@ -87,7 +87,9 @@ def camera_rate_hz(requested: float | None, cores: int | None = None) -> float:
         return requested
     n = cores if cores is not None else (os.cpu_count() or 1)
     if n <= 2:
-        log.info("demo: %d CPU cores: cameras at 10 Hz so the control loops keep their rates (--camera-hz 30)", n)
+        log.info(
+            "demo: %d CPU cores: cameras at 10 Hz (software rendering at 30 Hz needs 1.2-1.5 cores; --camera-hz 30)", n
+        )
         return 10.0
     return 30.0
 
