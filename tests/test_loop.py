@@ -81,3 +81,45 @@ def test_samples_percentiles():
         s.add(float(v))
     p50, p99, mx, n = s.summary()
     assert (round(p50), round(p99), mx, n) == (50, 99, 100.0, 100)
+
+
+def _run_briefly(loop: RateLoop) -> None:
+    stop = threading.Event()
+    t = threading.Thread(target=loop.run, args=(lambda now: stop.set() if loop.ticks >= 2 else None, stop))
+    t.start()
+    t.join(timeout=30.0)
+    assert not t.is_alive()
+
+
+def test_a_refused_real_time_priority_falls_back_to_nice_and_says_why(monkeypatch, caplog):
+    import logging
+    import os
+
+    def refuse(*_args):
+        raise PermissionError(1, "Operation not permitted")
+
+    monkeypatch.setattr(os, "sched_setscheduler", refuse, raising=False)
+    monkeypatch.setattr(os, "setpriority", lambda *_a: None)
+    caplog.set_level(logging.INFO, logger="tripilot.shared.loop")
+    loop = RateLoop("test.rt", 200.0, nice=-3, rt_priority=20)
+    _run_briefly(loop)
+    assert loop.priority == "nice -3"
+    line = next(r.getMessage() for r in caplog.records if "test.rt" in r.getMessage())
+    assert "runs at nice -3 priority" in line and "SCHED_FIFO 20" in line and "not permitted" in line
+
+
+def test_no_priority_at_all_is_named_in_one_line(monkeypatch, caplog):
+    import logging
+    import os
+
+    def refuse(*_args):
+        raise PermissionError(1, "Operation not permitted")
+
+    monkeypatch.setattr(os, "sched_setscheduler", refuse, raising=False)
+    monkeypatch.setattr(os, "setpriority", refuse)
+    caplog.set_level(logging.INFO, logger="tripilot.shared.loop")
+    loop = RateLoop("test.none", 200.0, nice=-10, rt_priority=5)
+    _run_briefly(loop)
+    assert loop.priority == "normal"
+    lines = [r.getMessage() for r in caplog.records if "test.none" in r.getMessage()]
+    assert len(lines) == 1 and "runs at normal priority" in lines[0] and "nice -10" in lines[0]
