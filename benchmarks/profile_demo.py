@@ -51,7 +51,7 @@ def summarise(path: Path, top: int) -> list[str]:
         total += n
         frames = stack.split(";")
         self_n[_short(frames[-1])] += n
-        for f in {_short(f) for f in frames if "tripilot" in f or "/services/" in f or "/shared/" in f}:
+        for f in {_short(f) for f in frames if any(k in f for k in ("tripilot", "services/", "shared/"))}:
             ours[f] += n
     if total == 0:
         return ["    (no samples)"]
