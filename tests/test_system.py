@@ -294,9 +294,12 @@ def test_both_services_run_end_to_end_on_the_simulated_buses(system):
     try:
         sub = node.latest(keys.ROBOT_STATE, m.RobotState)
         scans = node.latest(keys.LIDAR_SCAN, m.LidarScan)
-        wait_for(lambda: sub.get() is not None, 60, "robot state")
-        assert _state(sub).backend == "sim-can"
-        wait_for(lambda: _state(sub).mode == "TELEOP", 60, "TELEOP over simulated buses")
+        try:
+            wait_for(lambda: sub.get() is not None, 120, "the first robot state over simulated buses")
+            assert _state(sub).backend == "sim-can"
+            wait_for(lambda: _state(sub).mode == "TELEOP", 120, "TELEOP over simulated buses")
+        except AssertionError as exc:
+            raise AssertionError(f"{exc}\n{_describe(sub, system.procs)}") from None
         x0 = _state(sub).base_pose.x_m
         # Generous deadlines: on a loaded host the drivers' bus threads and the watchdog's holds slow the
         # cruise down; the test is that it drives and reaches the pose, and it says where it was if not.
