@@ -127,6 +127,17 @@ class Harness:
     def last(self, name: str) -> Any:
         return self.out[name][-1]
 
+    def freshness(self) -> str:
+        """What the station's freshness check saw last, for a failure message: each input's age and budget."""
+        if not self.out["status"]:
+            return f"no CueStatus yet ({len(self.out['arm'])} ArmCues)"
+        st = self.out["status"][-1]
+        ages = ", ".join(
+            f"{n} {a:.0f}/{b:.0f} ms{' STALE' if s else ''}"
+            for n, a, b, s in zip(st.inputs, st.age_ms, st.budget_ms, st.stale, strict=False)
+        )
+        return f"{len(self.out['arm'])} ArmCues; input age/budget: {ages}"
+
     def close(self) -> None:
         self.robot.close()
         self.node.close()
@@ -253,7 +264,7 @@ def test_a_faulted_follower_arm_counts_as_stale_effort_for_that_arm(sim, caplog)
     caplog.set_level(logging.INFO, logger="tripilot.services.station.service")
     sim.publish_state = True
     assert sim.run(WAIT_S, lambda: bool(sim.out["arm"]) and not sim.last("arm").stale), (
-        "the station never reflected a fresh follower effort (no fresh ArmCue)"
+        f"the station never reflected a fresh follower effort (no fresh ArmCue): {sim.freshness()}"
     )
     cue = sim.last("arm")
     assert cue.tau_requested_nm is not None and cue.tau_filtered_nm is not None
@@ -264,7 +275,7 @@ def test_a_faulted_follower_arm_counts_as_stale_effort_for_that_arm(sim, caplog)
     )
     sim.robot_faults = ("left follower: silent: no left joint feedback for 150 ms",)
     assert sim.run(WAIT_S, lambda: sim.last("arm").stale_arms.tolist() == [True, False]), (
-        "the left arm's effort never counted as stale after its follower faulted"
+        f"the left arm's effort never counted as stale after its follower faulted: {sim.freshness()}"
     )
     sim.run(0.3)
     cue = sim.last("arm")
@@ -275,7 +286,7 @@ def test_a_faulted_follower_arm_counts_as_stale_effort_for_that_arm(sim, caplog)
     g = sim.last("guidance")
     assert g.stale_arms.tolist() == [True, False] and not g.active[0]
     sim.robot_faults = ()
-    assert sim.run(WAIT_S, lambda: not sim.last("arm").stale), "the left arm never reflected again"
+    assert sim.run(WAIT_S, lambda: not sim.last("arm").stale), f"the left arm never reflected again: {sim.freshness()}"
     assert _count(caplog, "station: left follower fault:") == 1
 
 

@@ -309,13 +309,14 @@ class MujocoBackend:
         )
 
     def close(self) -> None:
-        """Stop the base, stop the render thread, release the simulation."""
+        """Stop the base, stop the render process, release the simulation."""
         if self._model is None:
             return
         self.write_base(Twist2D())
-        if self._renderer is not None:
-            self._renderer.stop()
-        r = self._renderer
+        with self._physics_lock:  # a physics step in another thread submits to the renderer under this lock
+            r, self._renderer = self._renderer, None
+        if r is not None:
+            r.stop()
         log.info(
             "mujoco backend: closed at sim time %.2f s (%d lag events, %d collisions, %d scans, %s)",
             self.sim_time_s,
@@ -325,7 +326,6 @@ class MujocoBackend:
             f"{r.frames_rendered} frame sets rendered, {r.frames_dropped} dropped" if r else "no cameras",
         )
         with self._physics_lock:
-            self._renderer = None
             self._model = None
             self._data = None
 
