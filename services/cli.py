@@ -91,6 +91,11 @@ COMMANDS: dict[str, Command] = {
         ),
         Command("doctor", "check a rig config against this machine and name what is wrong", "tripilot.services.doctor"),
         Command("field", "train or inspect the manipulability field artifact", "tripilot.services.field_cli"),
+        Command(
+            "calibrate",
+            "calibrate the head and wrist cameras (ChArUco board, SE(3) solve) and write the calibration file",
+            "tripilot.services.calibrate",
+        ),
     )
 }
 

@@ -26,7 +26,9 @@ What is checked, per device in the rig file:
   battery and error codes;
 * the C1 lidar: the serial port exists and is accessible (udev rule hint),
   GET_INFO names a C-series lidar, GET_HEALTH is not an error;
-* RealSense: pyrealsense2 is importable and each configured serial is connected.
+* RealSense: pyrealsense2 is importable and each configured serial is connected;
+* the camera calibration (``--calibration FILE``, what the robot's ``calibration_file`` names):
+  present, solved for this robot description, not older than 90 days, covering every camera.
 
 ``--simulated`` starts the simulated firmware (virtual CAN channels, a pty) and
 runs the same checks against it; ``--inject DEVICE:FAULT`` breaks a simulated
@@ -641,6 +643,47 @@ def check_cameras(label: str, cameras: Sequence[Any], *, simulated: bool) -> lis
     return out
 
 
+#: A calibration older than this is reported as stale (mounts shift: a bumped camera, a re-seated gripper).
+CALIBRATION_MAX_AGE_DAYS = 90.0
+RECALIBRATE_FIX = "recalibrate: stop the robot service, then `tripilot calibrate --hardware --rig RIG --out FILE`"
+
+
+def check_calibration(
+    path: str, camera_names: Sequence[str] = (), *, max_age_days: float = CALIBRATION_MAX_AGE_DAYS
+) -> Check:
+    """The camera calibration the robot would load: present, for this description, recent, covering the cameras."""
+    from tripilot.shared.calibration.file import load as load_calibration
+    from tripilot.shared.calibration.solver import CalibrationError
+
+    name = "robot.calibration"
+    if not path:
+        return Check(
+            name,
+            "WARN",
+            "no calibration file given (--calibration FILE): cameras publish the design mounts, overlays are guesses",
+            RECALIBRATE_FIX + ", and start the robot with --set calibration_file=FILE",
+        )
+    try:
+        cal = load_calibration(path)
+    except ConfigError:
+        return Check(name, "FAIL", f"calibration file {path} is missing", RECALIBRATE_FIX)
+    except CalibrationError as exc:
+        return Check(name, "FAIL", str(exc), RECALIBRATE_FIX)
+    age = cal.age_days()
+    missing = [c for c in camera_names if c not in cal.cameras]
+    detail = (
+        f"{path}: {', '.join(cal.cameras)}, {age:.0f} days old, rms {cal.quality.rms_mm:.2f} mm / "
+        f"{cal.quality.rms_deg:.3f} deg ({cal.source})"
+    )
+    if age > max_age_days:
+        return Check(name, "WARN", f"stale: {detail} (older than {max_age_days:g} days)", RECALIBRATE_FIX)
+    if missing:
+        return Check(name, "WARN", f"{detail}; not calibrated: {', '.join(missing)}", RECALIBRATE_FIX)
+    if cal.source == "sim":
+        return Check(name, "WARN", f"{detail}: solved in simulation, not on this rig", RECALIBRATE_FIX)
+    return Check(name, "OK", detail)
+
+
 # --------------------------------------------------------------------------- the doctor
 
 
@@ -908,6 +951,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="with --simulated: break a simulated device first, e.g. lidar:health-error, "
         "left_follower:silent, base:base-error, pedal0:motor-error, right_leader:firmware=S-V1.8-2",
     )
+    parser.add_argument(
+        "--calibration",
+        metavar="FILE",
+        default="",
+        help="camera calibration the robot loads (calibration_file); checked for presence, robot description, age",
+    )
     parser.add_argument("--json", action="store_true", help="print the checks as JSON")
     parser.add_argument(
         "--example-rig",
@@ -984,6 +1033,8 @@ def run(args: argparse.Namespace) -> int:
     finally:
         for lg, level in zip(quiet, levels, strict=True):
             lg.setLevel(level)
+    if not args.station:
+        checks.append(check_calibration(args.calibration, [c.name for c in rig.robot.cameras]))
     failed = sum(c.status == "FAIL" for c in checks)
     warned = sum(c.status == "WARN" for c in checks)
     if args.json:

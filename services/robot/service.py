@@ -16,6 +16,7 @@ to zero and the arms hold their current pose, and the state says so.
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import logging
 import threading
@@ -28,6 +29,9 @@ import numpy as np
 
 from tripilot.shared import keys
 from tripilot.shared import messages as m
+from tripilot.shared.calibration.file import LiveExtrinsics
+from tripilot.shared.calibration.file import load as load_calibration
+from tripilot.shared.calibration.solver import CalibrationError
 from tripilot.shared.config import section, setting
 from tripilot.shared.errors import ConfigError, DeviceError, SafetyError
 from tripilot.shared.feedback.clearance import ClearanceConfig, clearance_profile
@@ -98,6 +102,11 @@ class RobotServiceConfig(ServiceBase):
         "mujoco", "What moves: the MuJoCo simulation, the real drivers over simulated buses, or the real rig"
     )
     rig_file: str = setting("", "Rig config (TOML) for backend hardware or sim-can; empty = built-in example rig")
+    calibration_file: str = setting(
+        "",
+        "Camera calibration (JSON from `tripilot calibrate`): cameras publish T_base_camera from it (head fixed, "
+        "wrists through live FK); empty = the mounts the backend knows (description or rig file)",
+    )
     mujoco: MujocoBackendConfig = section(MujocoBackendConfig, "MuJoCo backend")
     watchdog: WatchdogConfig = section(WatchdogConfig, "Command watchdog")
     rates: RatesConfig = section(RatesConfig, "Loop and stream rates")
@@ -196,6 +205,7 @@ class RobotService:
         self._scan_pub = node.publisher(keys.LIDAR_SCAN)
         self._clear_pub = node.publisher(keys.CLEARANCE)
         self._cam_pubs: dict[tuple[str, str], Any] = {}
+        self.extrinsics = _load_extrinsics(cfg.calibration_file)
         self._scan_count = 0
         self._cmd_latency = node.latency("command_apply_ms")  # sender stamp -> applied (same host only)
         self._cmd_handling = node.latency("command_handling_ms")  # received -> applied, this process
@@ -378,6 +388,8 @@ class RobotService:
                 np.hypot(sample.base_pose.x_m - self._last_pose.x_m, sample.base_pose.y_m - self._last_pose.y_m)
             )
         self._last_pose = sample.base_pose
+        if self.extrinsics is not None:
+            self.extrinsics.record(sample.t_mono_ns, sample.arm_q_rad)
         if sample.faults != self._last_faults:
             log.warning("backend faults: %s", ", ".join(sample.faults) or "cleared")
             self._last_faults = sample.faults
@@ -479,7 +491,29 @@ class RobotService:
             pub = self._cam_pubs.get(key)
             if pub is None:
                 pub = self._cam_pubs[key] = self.node.publisher(keys.CAMERA, camera=img.camera, stream=img.stream)
+            if self.extrinsics is not None:
+                T = self.extrinsics.T_base_camera(img.camera, img.t_mono_ns, img.T_base_camera)
+                img = dataclasses.replace(img, T_base_camera=T)
             pub.put(encode_image(pub.header(), img, self.cfg.rates.jpeg_quality))
+
+
+def _load_extrinsics(path: str) -> LiveExtrinsics | None:
+    """The calibration the cameras' poses come from; a file for another robot description stops the start."""
+    if not path:
+        log.info("robot: no calibration file: camera poses are the backend's nominal mounts")
+        return None
+    try:
+        cal = load_calibration(path)
+    except CalibrationError as exc:
+        raise ConfigError(f"calibration_file: {exc}", field="calibration_file") from None
+    log.info(
+        "robot: camera poses from calibration %s (%s, %.0f days old, cameras %s)",
+        path,
+        cal.created_utc,
+        cal.age_days(),
+        ", ".join(cal.cameras),
+    )
+    return LiveExtrinsics(cal)
 
 
 def _box(box: tuple[float, float, float, float] | None) -> m.Box2D | None:

@@ -45,6 +45,7 @@ from .robot import (
     RobotDescription,
     T_base_armbase,
     T_base_camera,
+    description_id,
 )
 from .scenes import CORRIDOR, ROOM, SCENES, Scene, get_scene
 from .transforms import (
@@ -94,6 +95,7 @@ __all__ = [
     "arm_link_poses",
     "arm_mjcf",
     "check_side",
+    "description_id",
     "frame_from_axes",
     "get_scene",
     "inertia_problems",

@@ -261,3 +261,29 @@ def T_base_camera(  # noqa: N802 (frame notation)
     T_arm_gripper = arm_link_poses(np.asarray(arm_q_rad, dtype=np.float64))["gripper_base"]
     out: np.ndarray = T_base_armbase(side) @ T_arm_gripper @ cam.T_parent_cv
     return out
+
+
+def description_id(d: RobotDescription | None = None) -> str:
+    """A short hash of what camera extrinsics depend on: arm kinematics, arm mounts, camera parents.
+
+    A calibration names the description it was solved on; one solved on another (a changed
+    link length, mount or camera parent) is refused rather than silently applied.
+    """
+    import hashlib
+    import json
+
+    d = ROBOT if d is None else d
+
+    def r(v: object) -> object:
+        return [round(float(x), 9) for x in np.asarray(v, dtype=np.float64).ravel()]
+
+    canon = {
+        "links": [
+            [lk.name, lk.joint, lk.joint_type, r(lk.joint_pos_m), r(lk.joint_rpy_rad), r(lk.joint_axis)]
+            for lk in d.piper.links
+        ],
+        "mounts": [[m.side, r(m.pos_m)] for m in d.arm_mounts],
+        "cameras": [[c.name, c.parent] for c in d.cameras],
+    }
+    text = json.dumps(canon, sort_keys=True, separators=(",", ":"))
+    return "sha256:" + hashlib.sha256(text.encode()).hexdigest()[:16]
