@@ -32,6 +32,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol
 
+import msgspec
 import numpy as np
 
 from tripilot.shared import description as desc
@@ -450,7 +451,7 @@ def run(args: argparse.Namespace) -> int:
             {
                 "ok": not out.problems,
                 "problems": out.problems,
-                "calibration": json.loads(calfile.msgspec.json.encode(out.file)),
+                "calibration": json.loads(msgspec.json.encode(out.file)),
             },
             sys.stdout,
             indent=2,

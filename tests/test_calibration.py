@@ -130,7 +130,9 @@ def test_the_saved_file_round_trips_and_is_refused_for_another_robot_description
     with pytest.raises(ConfigError, match="calibration_file"):
         _load_extrinsics(str(other))
     # A description with a changed link gets a different identity.
-    moved = dataclasses.replace(desc.ROBOT, arm_mounts=(desc.ArmMount("left", (0.26, 0.2, 0.8)), desc.ROBOT.mount("right")))
+    moved = dataclasses.replace(
+        desc.ROBOT, arm_mounts=(desc.ArmMount("left", (0.26, 0.2, 0.8)), desc.ROBOT.mount("right"))
+    )
     assert desc.description_id(moved) != desc.description_id()
 
 
@@ -229,12 +231,14 @@ def _synthetic(poses, noise_px=0.2, mount_seed=5, q_offset=None):
     intr = {c: Intrinsics(640, 480, *desc.intrinsics_from_fovy(desc.ROBOT.camera(c).fovy_deg, 640, 480)) for c in CAMS}
     R = desc.rpy_matrix((math.pi, 0.0, math.pi / 2 + 0.2))  # lying face up, turned a little on the table
     w, h = BoardSpec().size_m
-    board_T = desc.make_T(R, np.asarray(BOARD_AT) + [0, 0, 0.002] - R @ [w / 2, h / 2, 0.0])
+    board_T = desc.make_T(R, np.asarray(BOARD_AT) + np.array([0, 0, 0.002]) - R @ [w / 2, h / 2, 0.0])
     errors = synthetic.random_mount_errors(CAMS, 20.0, 2.0, seed=mount_seed)
     true_poses = poses
     if q_offset is not None:
         true_poses = [{s: q[s] + q_offset.get(s, 0.0) for s in q} for q in poses]
-    data = synthetic.make(true_poses, CAMS, intr, board_T, mount_error=errors, noise_px=noise_px, seed=1, min_coverage=0.3)
+    data = synthetic.make(
+        true_poses, CAMS, intr, board_T, mount_error=errors, noise_px=noise_px, seed=1, min_coverage=0.3
+    )
     if q_offset is not None:  # the encoders read the commanded angle, the arm sits at angle + offset
         data.arm_q = {i: {s: q[s] - q_offset.get(s, 0.0) for s in q} for i, q in data.arm_q.items()}
     return data
@@ -272,3 +276,82 @@ def test_joint_zero_offsets_are_estimated_and_reported_only_when_they_help(poses
     clean = _synthetic(poses, noise_px=0.1)
     _, _, report = compare_joint_offsets(clean.observations, clean.arm_q, CAMS)
     assert not report.improves, report.line()
+
+
+# --------------------------------------------------------------------------- the robot service
+
+
+def _calibration(shift: dict[str, np.ndarray], description_id: str | None = None) -> calfile.CalibrationFile:
+    def cam(name: str) -> calfile.CameraCalibration:
+        T = nominal_mount(name) @ shift[name]
+        return calfile.CameraCalibration(
+            parent="base" if name == "head" else f"{desc.ROBOT.camera(name).side}_gripper_base",
+            T_parent_camera=T.tolist(),
+            std_mm=0.3,
+            std_deg=0.03,
+            rms_mm=0.2,
+            rms_deg=0.02,
+            n_used=10,
+        )
+
+    return calfile.CalibrationFile(
+        format=calfile.FORMAT,
+        version=calfile.VERSION,
+        created_utc=calfile.now_utc(),
+        source="hardware",
+        description_id=description_id or desc.description_id(),
+        board={"squares_x": 7},
+        cameras={c: cam(c) for c in shift},
+        quality=calfile.Quality(rms_mm=0.2, rms_deg=0.02, reduced_chi2=1.0, n_poses=10, n_edges=30, n_rejected=0),
+    )
+
+
+@pytest.mark.slow
+def test_the_robot_publishes_calibrated_camera_poses_head_fixed_wrists_through_fk(tmp_path, procs):
+    import uuid
+
+    from tests.conftest import Proc, free_port, wait_for, zenoh_cfg
+    from tripilot.shared import keys
+    from tripilot.shared import messages as m
+    from tripilot.shared.transport import Node
+
+    shift = {c: exp6([0.01, -0.02, 0.015, 0.02, -0.01, 0.03]) for c in ("head", "left_wrist")}
+    path = calfile.save(_calibration(shift), tmp_path / "cal.json")
+    rid, port = f"r{uuid.uuid4().hex[:8]}", free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    procs.append(Proc("router", ["router", "--listen", ep, "--robot-id", rid]))
+    sets = ["mujoco.camera_width=160", "mujoco.camera_height=120", "rates.camera_hz=10", f"calibration_file={path}"]
+    procs.append(Proc("robot", ["robot", "--connect", ep, "--robot-id", rid, *[a for s in sets for a in ("--set", s)]]))
+    node = Node("test", rid, zenoh_cfg(port))
+    try:
+        head = node.latest(keys.CAMERA, m.CameraFrame, camera="head", stream="color")
+        wrist = node.latest(keys.CAMERA, m.CameraFrame, camera="left_wrist", stream="depth")
+        right = node.latest(keys.CAMERA, m.CameraFrame, camera="right_wrist", stream="color")
+        state = node.latest(keys.ROBOT_STATE, m.RobotState)
+        wait_for(lambda: head.get() and wrist.get() and right.get() and state.get(), 90, "camera frames and state")
+        cal = calfile.load(path)
+        np.testing.assert_allclose(head.get().msg.T_base_camera, cal.T_base_camera("head"), atol=1e-9)
+        q_left = np.asarray(state.get().msg.arm_q_rad)[:6]  # the arms hold still
+        np.testing.assert_allclose(wrist.get().msg.T_base_camera, cal.T_base_camera("left_wrist", q_left), atol=1e-4)
+        assert pose_error(np.asarray(head.get().msg.T_base_camera), desc.T_base_camera("head"))[0] > 10
+        # A camera the file does not cover keeps the pose the backend reports (the model's).
+        T_right = desc.T_base_camera("right_wrist", np.asarray(state.get().msg.arm_q_rad)[6:])
+        np.testing.assert_allclose(right.get().msg.T_base_camera, T_right, atol=1e-4)
+    finally:
+        node.close()
+
+
+def test_the_robot_refuses_a_calibration_for_another_description(tmp_path):
+    import subprocess
+    import sys
+
+    path = calfile.save(_calibration({"head": np.eye(4)}, "sha256:0123456789abcdef"), tmp_path / "cal.json")
+    out = subprocess.run(
+        [sys.executable, "-m", "tripilot.services.cli", "robot", "--set", f"calibration_file={path}"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert out.returncode == 2, out.stderr
+    assert "calibration_file: calibration file" in out.stderr and "recalibrate" in out.stderr
+    assert "Traceback" not in out.stderr

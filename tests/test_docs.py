@@ -46,7 +46,7 @@ def test_every_key_names_a_known_message_type():
 
 def test_help_explains_every_command():
     out = subprocess.run([sys.executable, "-m", "tripilot.services.cli", "--help"], capture_output=True, text=True)
-    for cmd in ("router", "robot", "station", "ui", "demo", "keys", "config", "doctor", "field"):
+    for cmd in ("router", "robot", "station", "ui", "demo", "keys", "config", "doctor", "field", "calibrate"):
         assert cmd in out.stdout
     robot = subprocess.run(
         [sys.executable, "-m", "tripilot.services.cli", "robot", "--help"], capture_output=True, text=True

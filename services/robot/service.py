@@ -169,7 +169,9 @@ BACKENDS: dict[str, Any] = {
 class RobotService:
     """Owns the safety logic; the backend only executes already-safe targets."""
 
-    def __init__(self, cfg: RobotServiceConfig, backend: RobotBackend, node: Node) -> None:
+    def __init__(
+        self, cfg: RobotServiceConfig, backend: RobotBackend, node: Node, extrinsics: LiveExtrinsics | None = None
+    ) -> None:
         self.cfg = cfg
         self.backend = backend
         self.node = node
@@ -205,7 +207,7 @@ class RobotService:
         self._scan_pub = node.publisher(keys.LIDAR_SCAN)
         self._clear_pub = node.publisher(keys.CLEARANCE)
         self._cam_pubs: dict[tuple[str, str], Any] = {}
-        self.extrinsics = _load_extrinsics(cfg.calibration_file)
+        self.extrinsics = extrinsics  # from cfg.calibration_file, loaded by run() before the backend starts
         self._scan_count = 0
         self._cmd_latency = node.latency("command_apply_ms")  # sender stamp -> applied (same host only)
         self._cmd_handling = node.latency("command_handling_ms")  # received -> applied, this process
@@ -562,13 +564,14 @@ def decode_image(frame: m.CameraFrame) -> np.ndarray:
 
 
 def run(cfg: RobotServiceConfig, stop: threading.Event) -> int:
+    extrinsics = _load_extrinsics(cfg.calibration_file)  # a bad file stops the start before anything moves
     backend = BACKENDS[cfg.backend](cfg)
     log.info("robot: connecting backend %s", cfg.backend)
     backend.connect()
     node: Node | None = None
     try:
         node = Node("robot", cfg.robot_id, cfg.zenoh, stop=stop)
-        svc = RobotService(cfg, backend, node)
+        svc = RobotService(cfg, backend, node, extrinsics)
         svc.modes.enable()
         svc._hold("startup")
         if cfg.start_mode == "TELEOP":

@@ -96,7 +96,7 @@ class CalibrationFile(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
         return out
 
 
-def _check_T(name: str, T: np.ndarray) -> None:
+def _check_T(name: str, T: np.ndarray) -> None:  # noqa: N802 (frame notation)
     if T.shape != (4, 4) or not np.all(np.isfinite(T)):
         raise CalibrationError(f"camera {name}: T_parent_camera must be a finite 4x4 matrix")
     R = T[:3, :3]

@@ -142,9 +142,7 @@ class SimCalibrationRig:
             self.model = mujoco.MjModel.from_xml_string(xml)
         self.data = mujoco.MjData(self.model)
         m = self.model
-        self._arm_q = {
-            s: np.array([m.joint(n).qposadr[0] for n in desc.arm_joint_names(s)]) for s in desc.SIDES
-        }
+        self._arm_q = {s: np.array([m.joint(n).qposadr[0] for n in desc.arm_joint_names(s)]) for s in desc.SIDES}
         self._errors = {c: np.asarray(e, dtype=np.float64) for c, e in (mount_error or {}).items()}
         for cam, E in self._errors.items():
             T = nominal_mount(cam) @ E  # OpenCV-axes mount in the parent body
@@ -195,7 +193,7 @@ class SimCalibrationRig:
             out[cam] = Capture(cam, rgb, z, intr, T)
         return out
 
-    def true_T_base_camera(self, camera: str) -> np.ndarray:
+    def true_T_base_camera(self, camera: str) -> np.ndarray:  # noqa: N802 (frame notation)
         side = camera_side(camera)
         if not side:
             return self.true_mount(camera)
@@ -212,4 +210,3 @@ class SimCalibrationRig:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
-

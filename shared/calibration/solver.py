@@ -305,7 +305,7 @@ class _Problem:
         self.Zinv = [se3(ob.T_cam_board).inverse() for ob in self.obs]
         self.prior = 1.0 / math.radians(cfg.joint_offset_prior_deg)
 
-    def F(self, ob: Observation, st: _State) -> np.ndarray:
+    def F(self, ob: Observation, st: _State) -> np.ndarray:  # noqa: N802 (the paper's B_T_G)
         side = camera_side(ob.camera)
         if not side:
             return np.eye(4)
@@ -380,7 +380,8 @@ class _Problem:
         if self.cfg.loss == "huber":
             return np.where(s <= k, 1.0, k / np.maximum(s, 1e-12))
         if self.cfg.loss == "cauchy":
-            return 1.0 / (1.0 + (s / k) ** 2)
+            out: np.ndarray = 1.0 / (1.0 + (s / k) ** 2)
+            return out
         return np.ones_like(s)
 
     def cost(self, r: np.ndarray) -> float:
@@ -403,7 +404,8 @@ class _Problem:
 def _sym(A: np.ndarray) -> np.ndarray:
     S = 0.5 * (A + A.T)
     # A detection's information can be near-singular along a direction it cannot see; keep it positive.
-    return S + 1e-9 * max(1.0, float(np.trace(S))) * np.eye(6)
+    out: np.ndarray = S + 1e-9 * max(1.0, float(np.trace(S))) * np.eye(6)
+    return out
 
 
 def _initial_board(obs: Sequence[Observation], st: _State, problem: _Problem) -> np.ndarray:
