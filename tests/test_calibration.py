@@ -6,6 +6,7 @@ import dataclasses
 import json
 import math
 
+import msgspec
 import numpy as np
 import pytest
 
@@ -355,3 +356,23 @@ def test_the_robot_refuses_a_calibration_for_another_description(tmp_path):
     assert out.returncode == 2, out.stderr
     assert "calibration_file: calibration file" in out.stderr and "recalibrate" in out.stderr
     assert "Traceback" not in out.stderr
+
+
+def test_doctor_reports_a_missing_foreign_or_stale_calibration(tmp_path):
+    from tripilot.services.doctor import check_calibration
+
+    every = {c: np.eye(4) for c in CAMS}
+    assert check_calibration("").status == "WARN"
+    missing = check_calibration(str(tmp_path / "none.json"))
+    assert missing.status == "FAIL" and "missing" in missing.detail and "tripilot calibrate" in missing.fix
+    foreign = calfile.save(_calibration(every, "sha256:0123456789abcdef"), tmp_path / "foreign.json")
+    c = check_calibration(str(foreign))
+    assert c.status == "FAIL" and "robot description" in c.detail
+    good = calfile.save(_calibration(every), tmp_path / "good.json")
+    assert check_calibration(str(good), CAMS).status == "OK"
+    stale = msgspec.structs.replace(_calibration(every), created_utc="2020-01-01T00:00:00Z")
+    c = check_calibration(str(calfile.save(stale, tmp_path / "stale.json")), CAMS)
+    assert c.status == "WARN" and c.detail.startswith("stale:")
+    partial = calfile.save(_calibration({"head": np.eye(4)}), tmp_path / "partial.json")
+    c = check_calibration(str(partial), CAMS)
+    assert c.status == "WARN" and "not calibrated: left_wrist, right_wrist" in c.detail

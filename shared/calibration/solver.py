@@ -177,7 +177,7 @@ def rotation_spread(rotations: Sequence[np.ndarray]) -> tuple[np.ndarray, np.nda
     One large eigenvalue and two near zero mean every motion turned about the same axis.
     """
     M = np.zeros((3, 3))
-    for i in range(len(rotations)):
+    for i in range(min(len(rotations), 8)):  # pairs with the first few poses: O(n), and every axis still shows
         for j in range(i + 1, len(rotations)):
             w = pin.log3(rotations[i].T @ rotations[j])
             w = rotations[i] @ w  # axis in the base frame
@@ -185,6 +185,16 @@ def rotation_spread(rotations: Sequence[np.ndarray]) -> tuple[np.ndarray, np.nda
     vals, vecs = np.linalg.eigh(M)
     order = np.argsort(vals)[::-1]
     return vals[order], vecs[:, order]
+
+
+def _fk(
+    cache: dict[tuple[int, str], np.ndarray], pose: int, side: str, arm_q: Mapping[int, Mapping[str, np.ndarray]]
+) -> np.ndarray:
+    """``B_T_G`` at a calibration pose, computed once per pose and side."""
+    F = cache.get((pose, side))
+    if F is None:
+        F = cache[(pose, side)] = gripper_pose(side, arm_q[pose][side])
+    return F
 
 
 # --------------------------------------------------------------------------- pre-checks
@@ -217,8 +227,10 @@ def check_input(
     cameras: Sequence[str],
     cfg: SolverConfig,
     rejected_why: Sequence[str] = (),
+    fk: dict[tuple[int, str], np.ndarray] | None = None,
 ) -> None:
     """Refuse input that cannot determine the cameras asked for, naming what to change."""
+    fk = {} if fk is None else fk
     by_cam: dict[str, list[Observation]] = {c: [] for c in cameras}
     for ob in observations:
         if ob.camera in by_cam:
@@ -245,7 +257,7 @@ def check_input(
                     f"at least {cfg.min_poses} are needed{hint}"
                 )
             side = camera_side(cam)
-            Rs = [gripper_pose(side, arm_q[p][side])[:3, :3] for p in poses]
+            Rs = [_fk(fk, p, side, arm_q)[:3, :3] for p in poses]
             vals, vecs = rotation_spread(Rs)
             total = math.degrees(math.sqrt(max(vals[0], 0.0) / max(1, len(Rs) - 1)))
             if total < cfg.min_rotation_deg:
@@ -287,6 +299,7 @@ class _Problem:
         cameras: Sequence[str],
         cfg: SolverConfig,
         offsets: bool,
+        fk: dict[tuple[int, str], np.ndarray] | None = None,
     ) -> None:
         self.obs = list(obs)
         self.arm_q = arm_q
@@ -304,6 +317,8 @@ class _Problem:
         self.sqrt_info = [np.linalg.cholesky(_sym(ob.info)).T for ob in self.obs]
         self.Zinv = [se3(ob.T_cam_board).inverse() for ob in self.obs]
         self.prior = 1.0 / math.radians(cfg.joint_offset_prior_deg)
+        self._fk: dict[tuple[int, str], np.ndarray] = fk if fk is not None else {}
+        self._Fse3: dict[int, pin.SE3] = {}
 
     def F(self, ob: Observation, st: _State) -> np.ndarray:  # noqa: N802 (the paper's B_T_G)
         side = camera_side(ob.camera)
@@ -311,8 +326,8 @@ class _Problem:
             return np.eye(4)
         q = np.asarray(self.arm_q[ob.pose][side], dtype=np.float64)
         if side in st.offsets:
-            q = q + st.offsets[side]
-        return gripper_pose(side, q)
+            return gripper_pose(side, q + st.offsets[side])
+        return _fk(self._fk, ob.pose, side, self.arm_q)  # without offsets the kinematics never change
 
     def residuals(self, st: _State, jac: bool) -> tuple[np.ndarray, np.ndarray | None, list[np.ndarray]]:
         """Whitened residuals (6 per edge, then the offset priors), their Jacobian, and raw edge twists."""
@@ -321,10 +336,16 @@ class _Problem:
         J = np.zeros((m, self.n)) if jac else None
         raw: list[np.ndarray] = []
         Y = se3(st.Y)
+        Xs = {c: se3(st.X[c]) for c in self.cameras}
         for k, ob in enumerate(self.obs):
             F = self.F(ob, st)
-            X = se3(st.X[ob.camera])
-            FX = se3(F) * X
+            X = Xs[ob.camera]
+            Fk = self._Fse3.get(k) if not st.offsets else None
+            if Fk is None:
+                Fk = se3(F)
+                if not st.offsets:
+                    self._Fse3[k] = Fk
+            FX = Fk * X
             P = FX.inverse() * Y  # predicted board in camera
             E = self.Zinv[k] * P
             e = np.asarray(pin.log6(E).vector)
@@ -435,11 +456,12 @@ def _lm(problem: _Problem, st: _State) -> tuple[_State, int, float]:
                 lam *= 10.0
                 continue
             cand = problem.step(st, dx)
-            r2, J2, _ = problem.residuals(cand, jac=True)
+            r2, _, _ = problem.residuals(cand, jac=False)
             c2 = problem.cost(r2)
             if c2 < cost:
-                assert J2 is not None
-                st, r, J = cand, r2, J2
+                st = cand
+                r, J, _ = problem.residuals(st, jac=True)
+                assert J is not None
                 converged = cost - c2 < 1e-10 * max(1.0, cost) or float(np.max(np.abs(dx))) < 1e-10
                 cost = c2
                 lam = max(lam / 10.0, 1e-9)
@@ -467,12 +489,13 @@ def solve(
     cfg = cfg or SolverConfig()
     cams = list(cameras) if cameras is not None else sorted({o.camera for o in observations})
     kept, why, rejected = select(observations, cfg)
-    check_input(kept, arm_q, cams, cfg, why)
+    fk: dict[tuple[int, str], np.ndarray] = {}
+    check_input(kept, arm_q, cams, cfg, why, fk)
     kept = [o for o in kept if o.camera in cams]
     X0 = {c: np.asarray((initial or {}).get(c, nominal_mount(c)), dtype=np.float64) for c in cams}
     sides = sorted({camera_side(c) for c in cams if camera_side(c)})
     st = _State(X0, np.eye(4), {s: np.zeros(6) for s in sides} if cfg.estimate_joint_offsets else {})
-    problem = _Problem(kept, arm_q, cams, cfg, offsets=cfg.estimate_joint_offsets)
+    problem = _Problem(kept, arm_q, cams, cfg, offsets=cfg.estimate_joint_offsets, fk=fk)
     st.Y = _initial_board(kept, st, problem)
     st, iters, cost = _lm(problem, st)
     r, J, raw = problem.residuals(st, jac=True)
