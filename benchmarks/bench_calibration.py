@@ -11,7 +11,7 @@ alone: it needs no starting guess but ignores the head, the weights and outliers
 
 Goal: a 10-pose solve of all three cameras well under 1 s (it runs once per calibration,
 so this is a usability bound, not a control-loop one); wrist error at 0.5 px noise below
-1 mm / 0.1 deg.
+2 mm / 0.2 deg (the accuracy the simulation test asks for).
 
     python benchmarks/bench_calibration.py [--repeats 20] [--plot artifacts/calibration_noise.png]
 """
@@ -39,7 +39,7 @@ from tripilot.shared.calibration.solver import SolverConfig, camera_side, grippe
 CAMS = desc.CAMERA_NAMES
 BOARD_AT = (0.66, 0.0, 0.75)
 SOLVE_GOAL_S = 1.0
-NOISE_GOAL = (0.5, 1.0, 0.1)  # at this noise (px): wrist error below mm, deg
+NOISE_GOAL = (0.5, 2.0, 0.2)  # at this noise (px): wrist error below the issue's 2 mm / 0.2 deg
 #: The noise sweep goes past the default reprojection gate (1.5 px) on purpose: keep every view.
 NOISY = SolverConfig(max_reproj_px=10.0)
 

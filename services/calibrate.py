@@ -343,13 +343,20 @@ def calibrate(
     limits: QualityLimits | None = None,
     source: str = "sim",
     progress: bool = False,
+    poses: Sequence[dict[str, np.ndarray]] | None = None,
 ) -> Outcome:
-    """The whole procedure without the command line: collect, solve, judge, and build the file."""
+    """The whole procedure without the command line: collect, solve, judge, and build the file.
+
+    ``poses`` replaces the default plan (``n_poses`` viewpoints of the board at ``board_at``).
+    """
     from tripilot.shared.calibration.poses import plan
 
     board = board or BoardSpec()
     detector = BoardDetector(board)
-    poses = None if manual else plan(n_poses, board_at)
+    if poses is not None:
+        n_poses = len(poses)
+    elif not manual:
+        poses = plan(n_poses, board_at)
     got = collect(rig, poses, n_poses, detector, progress)
     cfg = solver or SolverConfig()
     cams = [c for c in rig.cameras]

@@ -47,7 +47,7 @@ def sim_run(poses):
     errors = synthetic.random_mount_errors(CAMS, MOUNT_MM, MOUNT_DEG, seed=3)
     rig = cal_cli.SimRig(640, 480, errors)
     try:
-        out = cal_cli.calibrate(rig, n_poses=10, board_at=BOARD_AT)
+        out = cal_cli.calibrate(rig, poses=poses)
         # One more look from the last pose, with depth, for the overlay check.
         caps = rig.sim.capture(depth=True)
         yield rig.sim, out, caps
@@ -199,7 +199,7 @@ def test_a_board_that_is_not_visible_is_named(poses):
     rig.sim = SimCalibrationRig(width=320, height=240, with_board=False)
     try:
         with pytest.raises(CalibrationError, match=r"board not visible: camera \w+ saw the board in none of the 4"):
-            cal_cli.calibrate(rig, n_poses=4, board_at=BOARD_AT)
+            cal_cli.calibrate(rig, poses=poses[:4])
     finally:
         rig.close()
 
