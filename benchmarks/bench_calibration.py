@@ -78,7 +78,7 @@ def opencv_baseline(data: synthetic.SyntheticData, cam: str) -> np.ndarray:
         G = np.linalg.inv(gripper_pose(side, data.arm_q[ob.pose][side]))  # base -> gripper
         R_b2g.append(G[:3, :3])
         t_b2g.append(G[:3, 3].reshape(3, 1))
-    R_b2w, t_b2w, R_g2c, t_g2c = cv2.calibrateRobotWorldHandEye(R_w2c, t_w2c, R_b2g, t_b2g)
+    _, _, R_g2c, t_g2c = cv2.calibrateRobotWorldHandEye(R_w2c, t_w2c, R_b2g, t_b2g)
     T_g2c = desc.make_T(R_g2c, np.asarray(t_g2c).reshape(3))  # gripper -> camera
     out: np.ndarray = np.linalg.inv(T_g2c)
     return out
@@ -111,7 +111,9 @@ def main() -> int:
         print(row(f"{n} poses, {len(data.observations)} views: LM solve (s)", ours, "s"))
         print(row(f"{n} poses: baseline OpenCV hand-eye, 2 wrists (s)", theirs, "s"))
         errs = {c: pose_error(sol.cameras[c].T_parent_camera, data.true_mounts[c]) for c in CAMS}
-        base_errs = {c: pose_error(opencv_baseline(data, c), data.true_mounts[c]) for c in ("left_wrist", "right_wrist")}
+        base_errs = {
+            c: pose_error(opencv_baseline(data, c), data.true_mounts[c]) for c in ("left_wrist", "right_wrist")
+        }
         print(
             "    error at 0.3 px: "
             + ", ".join(f"{c} {e[0]:.2f} mm {e[1]:.3f} deg" for c, e in errs.items())

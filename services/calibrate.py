@@ -50,6 +50,7 @@ from tripilot.shared.calibration.solver import (
     solve,
 )
 from tripilot.shared.errors import ConfigError
+from tripilot.shared.runtime import setup_logging
 
 log = logging.getLogger(__name__)
 
@@ -412,7 +413,8 @@ def _floats(text: str, n: int, what: str) -> list[float]:
 def run(args: argparse.Namespace) -> int:
     from tripilot.shared.calibration.synthetic import random_mount_errors
 
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    setup_logging("INFO")
+    logging.getLogger("OpenGL").setLevel(logging.WARNING)  # PyOpenGL announces its optional accelerator
     nx, ny, sq, mk = _floats(args.board, 4, "--board")
     board = BoardSpec(int(nx), int(ny), sq, mk)
     board.validate()

@@ -376,3 +376,23 @@ def test_doctor_reports_a_missing_foreign_or_stale_calibration(tmp_path):
     partial = calfile.save(_calibration({"head": np.eye(4)}), tmp_path / "partial.json")
     c = check_calibration(str(partial), CAMS)
     assert c.status == "WARN" and "not calibrated: left_wrist, right_wrist" in c.detail
+
+
+@pytest.mark.slow
+def test_the_rig_path_drives_a_robot_backend_to_a_pose_and_captures_every_camera(poses):
+    """The path `--hardware` takes, on the MuJoCo backend: ramped moves through the command filter, settle, capture."""
+    from tripilot.services.robot.mujoco_backend import MujocoBackend, MujocoBackendConfig
+
+    backend = MujocoBackend(MujocoBackendConfig(camera_width=160, camera_height=120, camera_rate_hz=10.0))
+    rig = cal_cli.BackendRig(backend, manual=False, ramp_radps=0.6, settle_timeout_s=30.0)
+    try:
+        target = poses[0]
+        got = rig.move_to(target)
+        for side in ("left", "right"):
+            np.testing.assert_allclose(got[side], target[side], atol=0.03)
+        views = rig.capture_views(timeout_s=30.0)
+        assert sorted(v.camera for v in views) == sorted(CAMS)
+        for v in views:
+            assert v.image.shape == (120, 160, 3) and (v.intrinsics.width, v.intrinsics.height) == (160, 120)
+    finally:
+        rig.close()
