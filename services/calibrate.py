@@ -8,8 +8,9 @@
 With the board lying flat at ``--board-at`` (base frame; default the simulated table's
 spot, 0.66 m ahead of the base centre at table height), the arms move slowly (the robot's
 start-up ramp speed, joint limits clamped) through ``--poses`` viewpoints (ten, as in the
-paper) from the default plan, or the operator places them (``--manual``: the arms are
-left unpowered, so use the PiPER's teach mode). At each pose every camera looks for the
+paper) from the default plan, or the operator places them (``--manual``: no arm targets
+are sent, the joints are read after each placement; the arms must be compliant, e.g. in
+the PiPER's teach mode). At each pose every camera looks for the
 board; then all detections are solved together (docs/calibration.md). The summary lists
 each camera's mount, its change from the design, its uncertainty and residuals.
 
@@ -40,7 +41,6 @@ from tripilot.shared.calibration import file as calfile
 from tripilot.shared.calibration.detect import BoardDetector, BoardSpec, Intrinsics
 from tripilot.shared.calibration.se3 import pose_error
 from tripilot.shared.calibration.solver import (
-    CalibrationError,
     Observation,
     OffsetReport,
     Solution,
@@ -49,7 +49,7 @@ from tripilot.shared.calibration.solver import (
     nominal_mount,
     solve,
 )
-from tripilot.shared.errors import ConfigError
+from tripilot.shared.errors import CalibrationError, ConfigError
 from tripilot.shared.runtime import setup_logging
 
 log = logging.getLogger(__name__)
@@ -422,10 +422,10 @@ def run(args: argparse.Namespace) -> int:
     if args.poses < 1:
         raise ConfigError("--poses: must be at least 1")
     if args.hardware:
-        from tripilot.services.robot.service import RobotServiceConfig, _rig_backend
+        from tripilot.services.robot.service import BACKENDS, RobotServiceConfig
 
         cfg = RobotServiceConfig(backend="hardware", rig_file=args.rig)
-        rig: Any = BackendRig(_rig_backend(cfg, simulated=False), manual=args.manual)
+        rig: Any = BackendRig(BACKENDS["hardware"](cfg), manual=args.manual)
         source = "manual" if args.manual else "hardware"
     else:
         if args.manual:

@@ -57,7 +57,7 @@ from typing import Any, Literal
 import can
 
 from tripilot.shared.config import load
-from tripilot.shared.errors import BusError, ConfigError, DeviceError
+from tripilot.shared.errors import BusError, CalibrationError, ConfigError, DeviceError
 from tripilot.shared.hardware import canbus
 from tripilot.shared.hardware.damiao import protocol as dmp
 from tripilot.shared.hardware.damiao.sim import SimDamiaoBus, SimDamiaoMotor
@@ -653,7 +653,6 @@ def check_calibration(
 ) -> Check:
     """The camera calibration the robot would load: present, for this description, recent, covering the cameras."""
     from tripilot.shared.calibration.file import load as load_calibration
-    from tripilot.shared.calibration.solver import CalibrationError
 
     name = "robot.calibration"
     if not path:

@@ -9,7 +9,8 @@ Every error a user can meet derives from :class:`TripilotError`::
     ├── DeviceError            a hardware device (or its simulated firmware) faulted
     │   ├── BusError           the bus itself failed (bus-off, error frames, interface down)
     │   └── DeviceTimeoutError      a device went silent past its deadline
-    └── SafetyError            a request was refused because it is unsafe (e.g. start-up deviation)
+    ├── SafetyError            a request was refused because it is unsafe (e.g. start-up deviation)
+    └── CalibrationError       calibration input or a calibration file cannot be trusted; says what to change
 
 Services catch MessageError per message (count, log once per kind, carry on)
 and DeviceError per device (go safe, report, try to recover). Anything else is a bug.
@@ -76,3 +77,10 @@ class DeviceTimeoutError(DeviceError):
 
 class SafetyError(TripilotError):
     """A request was refused because executing it would be unsafe."""
+
+
+class CalibrationError(TripilotError):
+    """Calibration input cannot give a trustworthy answer, or a calibration file does not fit this robot.
+
+    The message says what to change (more or other poses, the board, the intrinsics, recalibrate).
+    """

@@ -22,13 +22,13 @@ from tripilot.shared.calibration.poses import plan
 from tripilot.shared.calibration.se3 import exp6, pose_error
 from tripilot.shared.calibration.sim import SimCalibrationRig, TableSpec
 from tripilot.shared.calibration.solver import (
-    CalibrationError,
     SolverConfig,
     compare_joint_offsets,
     gripper_pose,
     nominal_mount,
     solve,
 )
+from tripilot.shared.errors import CalibrationError
 
 CAMS = desc.CAMERA_NAMES
 BOARD_AT = (0.66, 0.0, 0.75)

@@ -31,9 +31,8 @@ from tripilot.shared import keys
 from tripilot.shared import messages as m
 from tripilot.shared.calibration.file import LiveExtrinsics
 from tripilot.shared.calibration.file import load as load_calibration
-from tripilot.shared.calibration.solver import CalibrationError
 from tripilot.shared.config import section, setting
-from tripilot.shared.errors import ConfigError, DeviceError, SafetyError
+from tripilot.shared.errors import CalibrationError, ConfigError, DeviceError, SafetyError
 from tripilot.shared.feedback.clearance import ClearanceConfig, clearance_profile
 from tripilot.shared.loop import Every, RateLoop
 from tripilot.shared.runtime import ServiceBase

@@ -10,9 +10,9 @@
 See docs/calibration.md for the method, what is observable, and the commands.
 """
 
+from ..errors import CalibrationError
 from .se3 import exp6, log6, pose_error
 from .solver import (
-    CalibrationError,
     Observation,
     Solution,
     SolverConfig,

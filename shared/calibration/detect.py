@@ -23,8 +23,8 @@ from typing import Any
 import numpy as np
 
 from ..description import intrinsics_from_fovy
-from ..errors import ConfigError
-from .solver import CalibrationError, Observation
+from ..errors import CalibrationError, ConfigError
+from .solver import Observation
 
 INSTALL_HINT = "pip install 'tripilot-ff[calib]' (opencv-python-headless)"
 

@@ -32,8 +32,8 @@ import msgspec
 import numpy as np
 
 from ..description import description_id
-from ..errors import ConfigError
-from .solver import CalibrationError, camera_side, gripper_pose
+from ..errors import CalibrationError, ConfigError
+from .solver import camera_side, gripper_pose
 
 FORMAT = "tripilot-calibration"
 VERSION = 1

@@ -16,7 +16,8 @@ from collections.abc import Sequence
 import numpy as np
 
 from ..description import PIPER, T_base_armbase, inv_T, make_T
-from .solver import CalibrationError, nominal_mount
+from ..errors import CalibrationError
+from .solver import nominal_mount
 
 #: (distance m, elevation deg, azimuth offset deg, roll deg) per candidate viewpoint, tried in order.
 _VIEWS: tuple[tuple[float, float, float, float], ...] = (

@@ -40,6 +40,7 @@ scaled by the reduced chi-square.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 from collections.abc import Mapping, Sequence
@@ -50,7 +51,7 @@ import numpy as np
 import pinocchio as pin
 
 from ..description import ROBOT, T_base_armbase, arm_link_poses
-from ..errors import TripilotError
+from ..errors import CalibrationError
 from .se3 import exp6, log6, se3
 
 log = logging.getLogger(__name__)
@@ -58,10 +59,6 @@ log = logging.getLogger(__name__)
 ARM_SIDES = ("left", "right")
 #: Joints whose zero offset can be estimated (joint 6 is absorbed by the wrist mount).
 OFFSET_JOINTS = (0, 1, 2, 3, 4)
-
-
-class CalibrationError(TripilotError):
-    """Calibration input cannot give a trustworthy answer; the message says what to change."""
 
 
 @dataclass(frozen=True)
@@ -587,8 +584,6 @@ def compare_joint_offsets(
 ) -> tuple[Solution, Solution, OffsetReport]:
     """Solve without and with per-joint zero offsets; 'improves' means the reduced chi-square drops by 10 %+."""
     cfg = cfg or SolverConfig()
-    import dataclasses
-
     plain = solve(observations, arm_q, cameras, dataclasses.replace(cfg, estimate_joint_offsets=False))
     with_off = solve(observations, arm_q, cameras, dataclasses.replace(cfg, estimate_joint_offsets=True))
     report = OffsetReport(
