@@ -309,6 +309,7 @@ def _calibration(shift: dict[str, np.ndarray], description_id: str | None = None
 
 @pytest.mark.slow
 def test_the_robot_publishes_calibrated_camera_poses_head_fixed_wrists_through_fk(tmp_path, procs):
+    import time
     import uuid
 
     from tests.conftest import Proc, free_port, wait_for, zenoh_cfg
@@ -332,8 +333,19 @@ def test_the_robot_publishes_calibrated_camera_poses_head_fixed_wrists_through_f
         wait_for(lambda: head.get() and wrist.get() and right.get() and state.get(), 90, "camera frames and state")
         cal = calfile.load(path)
         np.testing.assert_allclose(head.get().msg.T_base_camera, cal.T_base_camera("head"), atol=1e-9)
-        q_left = np.asarray(state.get().msg.arm_q_rad)[:6]  # the arms hold still
-        np.testing.assert_allclose(wrist.get().msg.T_base_camera, cal.T_base_camera("left_wrist", q_left), atol=1e-4)
+
+        def still() -> bool:  # the arms settle under their hold gains after start-up
+            q0 = np.asarray(state.get().msg.arm_q_rad)
+            time.sleep(0.3)
+            return bool(np.max(np.abs(np.asarray(state.get().msg.arm_q_rad) - q0)) < 2e-4)
+
+        wait_for(still, 60, "the arms to hold still")
+        seq = wrist.get().msg.header.seq
+        wait_for(lambda: wrist.get().msg.header.seq > seq + 1, 30, "a wrist frame captured while still")
+        q_left = np.asarray(state.get().msg.arm_q_rad)[:6]
+        e_mm, e_deg = pose_error(np.asarray(wrist.get().msg.T_base_camera), cal.T_base_camera("left_wrist", q_left))
+        assert e_mm < 0.5 and e_deg < 0.05, (e_mm, e_deg)
+        assert pose_error(np.asarray(wrist.get().msg.T_base_camera), desc.T_base_camera("left_wrist", q_left))[0] > 10
         assert pose_error(np.asarray(head.get().msg.T_base_camera), desc.T_base_camera("head"))[0] > 10
         # A camera the file does not cover keeps the pose the backend reports (the model's).
         T_right = desc.T_base_camera("right_wrist", np.asarray(state.get().msg.arm_q_rad)[6:])

@@ -16,6 +16,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from ..description import PIPER, T_base_armbase, inv_T, make_T
+from ..description.transforms import rot_x
 from ..errors import CalibrationError
 from .solver import nominal_mount
 
@@ -34,6 +35,12 @@ _VIEWS: tuple[tuple[float, float, float, float], ...] = (
     (0.34, 52.0, 5.0, 45.0),
     (0.30, 77.0, -45.0, 25.0),
 )
+
+
+#: The lower part of a wrist image shows the gripper's own fingers: aim so the board sits this far above the centre.
+AIM_ABOVE_CENTRE_DEG = 12.0
+#: Added to every viewpoint's distance, so more of the board fits in the upper part of the view.
+EXTRA_DISTANCE_M = 0.04
 
 
 def look_at(eye: np.ndarray, target: np.ndarray, roll_rad: float) -> np.ndarray:
@@ -76,8 +83,9 @@ def plan(
             az = math.radians(180.0 - sign * (45.0 + az_off))
             e = math.radians(el)
             u = np.array([math.cos(e) * math.cos(az), math.cos(e) * math.sin(az), math.sin(e)])
-            eye = centre + (dist - jitter) * u
+            eye = centre + (dist + EXTRA_DISTANCE_M - jitter) * u
             T_cam = look_at(eye, centre, math.radians(roll + 15.0 * (k // len(_VIEWS))))
+            T_cam = T_cam @ make_T(rot_x(-math.radians(AIM_ABOVE_CENTRE_DEG)))
             T_tcp = inv_T(base) @ T_cam @ inv_T(X) @ T_G_tcp
             q, ok = arm.ik(T_tcp[:3, 3], T_tcp[:3, :3], q_prev, iters=200, restarts=3)
             if ok:
