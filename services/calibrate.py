@@ -16,8 +16,8 @@ each camera's mount, its change from the design, its uncertainty and residuals.
 
 A clearly bad calibration is not saved (exit 1), and the summary says why: a camera's
 uncertainty or residual above the limits, too many rejected views, or a mount implausibly
-far from the design. The robot service does not use hardware while this runs: stop
-``tripilot robot`` first on the rig. The file is then given to the robot with
+far from the design. On the rig this command owns the robot's buses while it runs: stop
+``tripilot robot`` first. The file is then given to the robot with
 ``--set calibration_file=FILE``.
 """
 
@@ -91,10 +91,20 @@ class CalibrationRig(Protocol):
 class SimRig:
     """:class:`~tripilot.shared.calibration.sim.SimCalibrationRig` behind the command's interface."""
 
-    def __init__(self, width: int, height: int, mount_error: dict[str, np.ndarray] | None) -> None:
+    def __init__(
+        self,
+        width: int,
+        height: int,
+        mount_error: dict[str, np.ndarray] | None,
+        board: BoardSpec | None = None,
+        board_at: Sequence[float] = (0.66, 0.0, 0.75),
+    ) -> None:
         from tripilot.shared.calibration.sim import SimCalibrationRig
 
-        self.sim = SimCalibrationRig(width=width, height=height, mount_error=mount_error)
+        x, y, z = (float(v) for v in board_at)
+        self.sim = SimCalibrationRig(
+            board, width=width, height=height, mount_error=mount_error, board_centre_m=(x, y, z)
+        )
         self.cameras = self.sim.cameras
 
     def move_to(self, q: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -432,7 +442,7 @@ def run(args: argparse.Namespace) -> int:
             raise ConfigError("--manual places the real arms by hand: use it with --hardware")
         mm, deg = _floats(args.mount_error, 2, "--mount-error")
         errors = random_mount_errors(desc.CAMERA_NAMES, mm, deg, args.seed) if (mm or deg) else None
-        rig = SimRig(args.width, args.height, errors)
+        rig = SimRig(args.width, args.height, errors, board, board_at)
         source = "sim"
     try:
         out = calibrate(

@@ -130,6 +130,7 @@ class SimCalibrationRig:
         mount_error: Mapping[str, np.ndarray] | None = None,
         with_board: bool = True,
         scene: str = "empty",
+        board_centre_m: tuple[float, float, float] = BOARD_CENTRE_M,
     ) -> None:
         import mujoco
 
@@ -138,7 +139,15 @@ class SimCalibrationRig:
         self.cameras = cameras
         self.width, self.height = width, height
         with board_texture(self.board) as png:
-            xml = scene_xml(self.board, png, scene=scene, width=width, height=height, with_board=with_board)
+            xml = scene_xml(
+                self.board,
+                png,
+                scene=scene,
+                width=width,
+                height=height,
+                with_board=with_board,
+                board_centre_m=board_centre_m,
+            )
             self.model = mujoco.MjModel.from_xml_string(xml)
         self.data = mujoco.MjData(self.model)
         m = self.model
