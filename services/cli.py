@@ -91,6 +91,8 @@ COMMANDS: dict[str, Command] = {
         ),
         Command("doctor", "check a rig config against this machine and name what is wrong", "tripilot.services.doctor"),
         Command("field", "train or inspect the manipulability field artifact", "tripilot.services.field_cli"),
+        Command("up", "start this host's services from its deployment profile and supervise them", "tripilot.services.up"),
+        Command("certs", "create a CA and per-identity TLS certificates for a deployment", "tripilot.services.certs"),
     )
 }
 
@@ -99,6 +101,11 @@ def add_network_arguments(p: argparse.ArgumentParser) -> None:
     """The options every service shares; they override the config file."""
     g = p.add_argument_group("network (override the config file)")
     g.add_argument("--config", metavar="FILE", help="TOML config file for this service (default: built-in defaults)")
+    g.add_argument(
+        "--config-table",
+        metavar="NAME",
+        help="read the config from table NAME of --config (a `tripilot up` profile holds one per service)",
+    )
     g.add_argument("--robot-id", metavar="ID", help="robot id: keys live under tripilot/<ID>/ (default: robot)")
     g.add_argument(
         "--connect",
@@ -153,7 +160,9 @@ def load_service_config(cmd: Command, args: argparse.Namespace, extra: dict[str,
     if hook is not None:
         overrides.update(hook(args))
     overrides.update(extra or {})
-    return config_mod.load(cls, args.config, overrides, label=args.config or f"{cmd.name} config")
+    table = getattr(args, "config_table", None)
+    label = f"{args.config} [{table}]" if table else args.config
+    return config_mod.load(cls, args.config, overrides, label=label or f"{cmd.name} config", table=table)
 
 
 def _run_service(cmd: Command, args: argparse.Namespace) -> int:

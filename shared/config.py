@@ -232,8 +232,12 @@ def load(
     overrides: Mapping[str, Any] | None = None,
     *,
     label: str | None = None,
+    table: str | None = None,
 ) -> T:
-    """Build a validated config from a TOML file (or defaults) and dotted-key overrides."""
+    """Build a validated config from a TOML file (or defaults) and dotted-key overrides.
+
+    ``table`` reads one table of the file instead of the whole (a deployment profile holds several).
+    """
     data: dict[str, Any] = {}
     name = label or (str(path) if path else cls.__name__)
     if path is not None:
@@ -244,6 +248,11 @@ def load(
             data = tomllib.loads(p.read_text())
         except tomllib.TOMLDecodeError as exc:
             raise ConfigError(f"{p}: not valid TOML: {exc}") from None
+        if table is not None:
+            part = data.get(table)
+            if not isinstance(part, dict):
+                raise ConfigError(f"{p} has no [{table}] table")
+            data = part
     for key, value in (overrides or {}).items():
         _set_path(data, key, value)
     problems = _Problems()

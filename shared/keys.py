@@ -39,6 +39,7 @@ class KeySpec:
     rate: str
     qos: QosClass
     doc: str
+    callers: tuple[str, ...] = ()  # queryables: the roles that may ask (empty: every known identity; shared/acl.py)
 
     def key(self, robot_id: str, **params: str) -> str:
         """The concrete key expression for one robot (``params`` fill ``{camera}`` etc.)."""
@@ -165,6 +166,7 @@ MODE = KeySpec(
     "on request",
     "query",
     "Mode change: HOLD, TELEOP, POLICY, ESTOP, RESET, QUERY. Answers the mode applied.",
+    ("station", "ui"),
 )
 CARRY = KeySpec(
     "carry",
@@ -174,6 +176,7 @@ CARRY = KeySpec(
     "on request",
     "query",
     "Set or clear the carried-object box used by the clearance profile.",
+    ("ui",),
 )
 CHANNELS = KeySpec(
     "channels",
@@ -183,6 +186,7 @@ CHANNELS = KeySpec(
     "on request",
     "query",
     "Switch feedback channels (pedal, force, guidance) for ablations.",
+    ("ui",),
 )
 STATS = KeySpec(
     "stats",

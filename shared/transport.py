@@ -18,6 +18,7 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
+import os
 import re
 import struct
 import threading
@@ -30,7 +31,7 @@ import zenoh
 
 from . import keys
 from . import messages as m
-from .config import setting
+from .config import section, setting
 from .errors import ConfigError, MessageError, TransportError
 from .loop import RateLoop, Samples
 
@@ -40,6 +41,45 @@ M = TypeVar("M", bound=m.Message)
 R = TypeVar("R", bound=m.Message)
 
 DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
+
+
+@dataclass(frozen=True)
+class TlsConfig:
+    """This identity's certificate for `tls/` and `quic/` endpoints (mutual authentication; `tripilot certs`)."""
+
+    root_ca: str = setting("", "CA certificate (PEM) that every peer's certificate must chain to")
+    certificate: str = setting("", "This identity's certificate (PEM); its common name is the identity")
+    private_key: str = setting("", "This identity's private key (PEM; keep it mode 0600)")
+    verify_name_on_connect: bool = setting(
+        True, "Check that the router's certificate names the host in the endpoint (off only for tests)"
+    )
+
+    @property
+    def configured(self) -> bool:
+        return bool(self.root_ca or self.certificate or self.private_key)
+
+    def validate(self) -> None:
+        if not self.configured:
+            return
+        for name in ("root_ca", "certificate", "private_key"):
+            path = getattr(self, name)
+            if not path:
+                raise ConfigError("TLS needs root_ca, certificate and private_key (tripilot certs)", field=name)
+            if not os.path.isfile(path):
+                raise ConfigError(f"{path} does not exist (create it with `tripilot certs`)", field=name)
+        if os.stat(self.private_key).st_mode & 0o077:
+            raise ConfigError(
+                f"{self.private_key} is readable by other users: chmod 600 it", field="private_key"
+            )
+
+
+def _secure(ep: str) -> bool:
+    return ep.split("/", 1)[0] in ("tls", "quic")
+
+
+def _loopback(ep: str) -> bool:
+    host = ep.partition("/")[2].split("#", 1)[0].rpartition(":")[0].strip("[]")
+    return ep.startswith("unixsock-stream/") or host in ("localhost", "::1") or host.startswith("127.")
 
 
 @dataclass(frozen=True)
@@ -57,6 +97,23 @@ class ZenohConfig:
     connect_timeout_s: float = setting(
         0.0, "Give up connecting after this long (0 = keep retrying until stopped)", min=0.0, unit="s"
     )
+    tls: TlsConfig = section(TlsConfig, "Certificates for tls/ and quic/ endpoints (mutual authentication)")
+
+    def security(self) -> str:
+        """One line naming the link security in use (every service logs it at start)."""
+        eps = (*self.connect, *self.listen)
+        secure = [ep for ep in eps if _secure(ep)]
+        if eps and len(secure) == len(eps):
+            return f"TLS with mutual authentication, identity {self.tls.certificate} (CA {self.tls.root_ca})"
+        plain = [ep for ep in eps if not _secure(ep)]
+        text = "plain TCP (unencrypted, unauthenticated: localhost or one trusted LAN only)"
+        if secure:
+            text = f"mixed: TLS on {', '.join(secure)}; {text} on {', '.join(plain)}"
+        return text
+
+    def exposed_plain(self) -> list[str]:
+        """Plain endpoints that leave this host (worth a warning)."""
+        return [ep for ep in (*self.connect, *self.listen) if not _secure(ep) and not _loopback(ep)]
 
     def validate(self) -> None:
         for name, eps in (("connect", self.connect), ("listen", self.listen)):
@@ -67,6 +124,11 @@ class ZenohConfig:
                     raise ConfigError(str(exc), field=name) from None
         if self.mode == "client" and not self.connect:
             raise ConfigError("mode 'client' needs at least one `connect` endpoint (the router)", field="connect")
+        if any(_secure(ep) for ep in (*self.connect, *self.listen)) and not self.tls.configured:
+            raise ConfigError(
+                "tls/ and quic/ endpoints need zenoh.tls.root_ca, certificate and private_key (tripilot certs)",
+                field="tls",
+            )
 
 
 def _zerror(exc: BaseException) -> str:
@@ -93,7 +155,9 @@ def check_endpoint(ep: str, *, listen: bool) -> None:
         raise ValueError(f"endpoint {ep!r}: port must be a number from {lowest} to 65535")
 
 
-def zenoh_config(cfg: ZenohConfig, mode: str | None = None) -> zenoh.Config:
+def zenoh_config(
+    cfg: ZenohConfig, mode: str | None = None, access_control: dict[str, Any] | None = None
+) -> zenoh.Config:
     """Translate our config into Zenoh's (json5 keys of zenoh 1.x)."""
     zc = zenoh.Config()
     zc.insert_json5("mode", json.dumps(mode or cfg.mode))
@@ -103,6 +167,19 @@ def zenoh_config(cfg: ZenohConfig, mode: str | None = None) -> zenoh.Config:
     zc.insert_json5("transport/shared_memory/enabled", json.dumps(cfg.shared_memory))
     zc.insert_json5("transport/link/tx/lease", json.dumps(cfg.lease_ms))
     zc.insert_json5("transport/link/tx/keep_alive", json.dumps(4))
+    if cfg.tls.configured:
+        tls = {
+            "root_ca_certificate": cfg.tls.root_ca,
+            "listen_certificate": cfg.tls.certificate,
+            "listen_private_key": cfg.tls.private_key,
+            "connect_certificate": cfg.tls.certificate,
+            "connect_private_key": cfg.tls.private_key,
+            "enable_mtls": True,
+            "verify_name_on_connect": cfg.tls.verify_name_on_connect,
+        }
+        zc.insert_json5("transport/link/tls", json.dumps(tls))
+    if access_control is not None:
+        zc.insert_json5("access_control", json.dumps(access_control))
     return zc
 
 
@@ -112,6 +189,7 @@ def open_session(
     mode: str | None = None,
     stop: threading.Event | None = None,
     what: str = "service",
+    access_control: dict[str, Any] | None = None,
 ) -> zenoh.Session:
     """Open a Zenoh session, retrying with backoff while the router is unreachable."""
     delay = 0.2
@@ -120,7 +198,7 @@ def open_session(
     while True:
         attempt += 1
         try:
-            session = zenoh.open(zenoh_config(cfg, mode))
+            session = zenoh.open(zenoh_config(cfg, mode, access_control))
         except zenoh.ZError as exc:
             if (mode or cfg.mode) == "router" or not cfg.connect:
                 # Nothing to wait for: a listener that cannot open (port in use, address not on this host) fails.
@@ -160,6 +238,14 @@ def open_session(
             list(cfg.connect),
             list(cfg.listen),
         )
+        log.info("%s: link security: %s", what, cfg.security())
+        exposed = cfg.exposed_plain()
+        if exposed:
+            log.warning(
+                "%s: plain TCP beyond this host (%s): anyone on that network can read and send; use tls/ endpoints",
+                what,
+                ", ".join(exposed),
+            )
         return session
 
 
