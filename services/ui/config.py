@@ -7,6 +7,8 @@ from dataclasses import dataclass
 from tripilot.shared.config import section, setting
 from tripilot.shared.feedback.pedal import PedalCueConfig
 
+from .auth import AuthConfig
+
 
 @dataclass(frozen=True)
 class UiRates:
@@ -156,8 +158,7 @@ class OperatorConfig:
 class UiConfig:
     host: str = setting(
         "127.0.0.1",
-        "Address the dashboard listens on. Anything but loopback lets every host that can reach it press e-stop, "
-        "change modes and drive the robot (there is no login yet): only on a trusted network",
+        "Address the dashboard listens on. Beyond loopback its controls need a login (ui.auth); e-stop never does",
     )
     port: int = setting(8080, "HTTP/websocket port of the dashboard", min=1, max=65535)
     title: str = setting("TriPilot-FF", "Page title")
@@ -174,6 +175,7 @@ class UiConfig:
     cameras: CameraPanelConfig = section(CameraPanelConfig, "Camera panels")
     scene: SceneConfig = section(SceneConfig, "3D scene")
     operator: OperatorConfig = section(OperatorConfig, "Virtual operator (simulation)")
+    auth: AuthConfig = section(AuthConfig, "Login for the controls, sessions, websocket Origin check")
     m_min: float = setting(
         0.175, "Colour ramp: m̂ below this is red (keep equal to the station's guidance.m_min)", min=0.0, max=1.0
     )

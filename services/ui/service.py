@@ -7,9 +7,11 @@ router, and any number of browsers may watch at once::
     # then open http://127.0.0.1:8080
 
 It binds to 127.0.0.1 by default. ``--host 0.0.0.0`` (or ``ui.host``) serves
-every network interface: the dashboard has e-stop, mode and drive controls
-and no login yet, so anyone who can reach the port can move the robot. Do
-that only on a trusted network, or tunnel instead (ssh -L 8080:127.0.0.1:8080).
+every network interface; then the controls (mode, channels, recording, the
+virtual operator) need a login as an ``operator`` of ``ui.auth.users_file``
+(``tripilot users add NAME --file FILE``), while e-stop stays with every
+viewer. Over plain HTTP the password crosses the network in clear: put a TLS
+proxy in front, or tunnel (ssh -L 8080:127.0.0.1:8080). See services/ui/auth.py.
 """
 
 from __future__ import annotations
@@ -27,6 +29,8 @@ from tripilot.shared.errors import TransportError
 from tripilot.shared.runtime import ServiceBase
 from tripilot.shared.transport import Node
 
+from . import controls
+from .auth import Gate, gated_viser_server
 from .config import UiConfig
 from .dashboard import Dashboard
 
@@ -58,19 +62,34 @@ def overrides_from_args(args: argparse.Namespace) -> dict[str, Any]:
     return out
 
 
+def _login_status(gate: Gate, client: viser.ClientHandle) -> None:
+    """One line per browser: who it is logged in as, or where to log in."""
+    if not gate.required:
+        return
+    s = gate.session_of_client(client.client_id)
+    if s is not None:
+        text = f"Logged in as **{s.user}** ({s.role}). [Log out](/logout)"
+    else:
+        text = "**View only**: E-STOP works; the other controls need an operator. [Log in](/login)"
+    client.gui.add_markdown(text, order=-1000)
+
+
 def run(cfg: UiServiceConfig, stop: threading.Event) -> int:
     """Serve the dashboard until ``stop`` is set.
 
     The page is up at once; until the Zenoh router answers it says what it waits for.
     """
-    if cfg.ui.host not in ("127.0.0.1", "localhost", "::1"):
-        log.warning(
-            "dashboard served on %s: anyone who can reach port %d can e-stop, change modes and drive "
-            "the robot (no login yet)",
+    gate = Gate(cfg.ui.auth, cfg.ui.host)
+    if gate.required:
+        log.info(
+            "ui: served on %s: controls need an operator login (%s), view %s, e-stop for everyone",
             cfg.ui.host,
-            cfg.ui.port,
+            cfg.ui.auth.users_file or "no users file: controls locked for everyone",
+            "open" if cfg.ui.auth.view_without_login else "after login",
         )
-    server = viser.ViserServer(host=cfg.ui.host, port=cfg.ui.port, label=cfg.ui.title, verbose=False)
+    server = gated_viser_server(gate, host=cfg.ui.host, port=cfg.ui.port, label=cfg.ui.title, verbose=False)
+    previous = controls.set_authorizer(gate.authorize)
+    server.on_client_connect(lambda client: _login_status(gate, client))
     log.info("ui: dashboard at http://%s:%d/ (robot id %s)", cfg.ui.host, server.get_port(), cfg.robot_id)
     waiting = server.gui.add_markdown(
         f"**Waiting for the Zenoh network** at {', '.join(cfg.zenoh.connect) or 'peers'} "
@@ -90,6 +109,7 @@ def run(cfg: UiServiceConfig, stop: threading.Event) -> int:
         dashboard.run()
     finally:
         stop.set()
+        controls.set_authorizer(previous)
         if dashboard is not None:
             dashboard.close()
         server.stop()
