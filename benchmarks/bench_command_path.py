@@ -37,8 +37,11 @@ from tripilot.shared import messages as m
 from tripilot.shared.transport import Node, ZenohConfig
 
 
-def measure(seconds: float, rate_hz: float, robot_id: str, endpoint: str) -> tuple[list[float], m.ServiceStats]:
-    node = Node("bench-station", robot_id, ZenohConfig(connect=(endpoint,), connect_timeout_s=30))
+def measure(
+    seconds: float, rate_hz: float, robot_id: str, endpoint: str, cfg: ZenohConfig | None = None
+) -> tuple[list[float], m.ServiceStats]:
+    """Play the station for ``seconds``; ``cfg`` overrides the session config (bench_tls.py: certificates)."""
+    node = Node("bench-station", robot_id, cfg or ZenohConfig(connect=(endpoint,), connect_timeout_s=30))
     raw_ms: list[float] = []
     lock = threading.Lock()
 
