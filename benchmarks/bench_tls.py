@@ -79,7 +79,9 @@ def main() -> int:
     args = ap.parse_args()
     with tempfile.TemporaryDirectory(prefix="tripilot-bench-pki-") as tmp:
         pki = Path(tmp)
-        certs.create(pki, [certs.Identity("router", ("127.0.0.1",)), certs.Identity("robot"), certs.Identity("station")])
+        certs.create(
+            pki, [certs.Identity("router", ("127.0.0.1",)), certs.Identity("robot"), certs.Identity("station")]
+        )
         cmd: dict[str, list[list[float]]] = {"plain": [], "tls": []}
         raw: dict[str, list[float]] = {"plain": [], "tls": []}
         for r in range(args.rounds):

@@ -24,8 +24,13 @@ import logging
 import os
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 from tripilot.shared.errors import ConfigError
+
+if TYPE_CHECKING:  # cryptography is imported where used: only this command needs it (the `security` extra)
+    from cryptography import x509
+    from cryptography.hazmat.primitives.asymmetric import ec
 
 log = logging.getLogger(__name__)
 
@@ -66,21 +71,23 @@ def _write_public(path: Path, data: bytes) -> None:
     path.chmod(0o644)
 
 
-def _new_key():  # type: ignore[no-untyped-def]
+def _new_key() -> ec.EllipticCurvePrivateKey:
     from cryptography.hazmat.primitives.asymmetric import ec
 
     return ec.generate_private_key(ec.SECP256R1())
 
 
-def _pem_key(key) -> bytes:  # type: ignore[no-untyped-def]
+def _pem_key(key: ec.EllipticCurvePrivateKey) -> bytes:
     from cryptography.hazmat.primitives import serialization
 
-    return key.private_bytes(  # type: ignore[no-any-return]
+    return key.private_bytes(
         serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()
     )
 
 
-def load_or_create_ca(out: Path, *, days: int = CA_DAYS, org: str = "TriPilot-FF deployment"):  # type: ignore[no-untyped-def]
+def load_or_create_ca(
+    out: Path, *, days: int = CA_DAYS, org: str = "TriPilot-FF deployment"
+) -> tuple[x509.Certificate, Any]:
     """The CA in ``out`` (ca.pem + ca.key), created if absent."""
     from cryptography import x509
     from cryptography.hazmat.primitives import hashes, serialization
@@ -95,7 +102,9 @@ def load_or_create_ca(out: Path, *, days: int = CA_DAYS, org: str = "TriPilot-FF
         log.info("certs: using the existing CA %s", cert_path)
         return cert, key
     key = _new_key()
-    name = x509.Name([x509.NameAttribute(NameOID.ORGANIZATION_NAME, org), x509.NameAttribute(NameOID.COMMON_NAME, "tripilot-ca")])
+    name = x509.Name(
+        [x509.NameAttribute(NameOID.ORGANIZATION_NAME, org), x509.NameAttribute(NameOID.COMMON_NAME, "tripilot-ca")]
+    )
     now = dt.datetime.now(dt.UTC)
     cert = (
         x509.CertificateBuilder()
@@ -130,7 +139,7 @@ def load_or_create_ca(out: Path, *, days: int = CA_DAYS, org: str = "TriPilot-FF
     return cert, key
 
 
-def issue(out: Path, ident: Identity, ca_cert, ca_key, *, days: int = HOST_DAYS) -> Path:  # type: ignore[no-untyped-def]
+def issue(out: Path, ident: Identity, ca_cert: x509.Certificate, ca_key: Any, *, days: int = HOST_DAYS) -> Path:
     """Write ``<name>.pem`` (leaf + CA) and ``<name>.key`` for one identity; returns the certificate path."""
     from cryptography import x509
     from cryptography.hazmat.primitives import hashes, serialization
@@ -157,9 +166,7 @@ def issue(out: Path, ident: Identity, ca_cert, ca_key, *, days: int = HOST_DAYS)
         .add_extension(
             x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH]), critical=False
         )
-        .add_extension(
-            x509.AuthorityKeyIdentifier.from_issuer_public_key(ca_key.public_key()), critical=False
-        )
+        .add_extension(x509.AuthorityKeyIdentifier.from_issuer_public_key(ca_key.public_key()), critical=False)
         .sign(ca_key, hashes.SHA256())
     )
     _write_private(out / f"{ident.name}.key", _pem_key(key))
@@ -168,7 +175,9 @@ def issue(out: Path, ident: Identity, ca_cert, ca_key, *, days: int = HOST_DAYS)
     return cert_path
 
 
-def create(out: Path, names: list[Identity], *, days: int = HOST_DAYS, ca_days: int = CA_DAYS, force: bool = False) -> list[Path]:
+def create(
+    out: Path, names: list[Identity], *, days: int = HOST_DAYS, ca_days: int = CA_DAYS, force: bool = False
+) -> list[Path]:
     """Create (or reuse) the CA in ``out`` and issue every identity; refuses to overwrite unless ``force``."""
     out.mkdir(parents=True, exist_ok=True)
     out.chmod(0o700)
@@ -211,7 +220,9 @@ def run(args: argparse.Namespace) -> int:
     try:
         import cryptography  # noqa: F401
     except ImportError:
-        raise ConfigError("tripilot certs needs the cryptography package: pip install 'tripilot-ff[security]'") from None
+        raise ConfigError(
+            "tripilot certs needs the cryptography package: pip install 'tripilot-ff[security]'"
+        ) from None
     if args.days < 1 or args.ca_days < args.days:
         raise ConfigError("--days must be at least 1 and --ca-days at least --days")
     names = [Identity.parse(t) for t in (args.name or DEFAULT_NAMES)]

@@ -91,7 +91,9 @@ COMMANDS: dict[str, Command] = {
         ),
         Command("doctor", "check a rig config against this machine and name what is wrong", "tripilot.services.doctor"),
         Command("field", "train or inspect the manipulability field artifact", "tripilot.services.field_cli"),
-        Command("up", "start this host's services from its deployment profile and supervise them", "tripilot.services.up"),
+        Command(
+            "up", "start this host's services from its deployment profile and supervise them", "tripilot.services.up"
+        ),
         Command("certs", "create a CA and per-identity TLS certificates for a deployment", "tripilot.services.certs"),
         Command("users", "add, list or remove the dashboard's users (hashed passwords)", "tripilot.services.users_cli"),
     )

@@ -68,9 +68,7 @@ class TlsConfig:
             if not os.path.isfile(path):
                 raise ConfigError(f"{path} does not exist (create it with `tripilot certs`)", field=name)
         if os.stat(self.private_key).st_mode & 0o077:
-            raise ConfigError(
-                f"{self.private_key} is readable by other users: chmod 600 it", field="private_key"
-            )
+            raise ConfigError(f"{self.private_key} is readable by other users: chmod 600 it", field="private_key")
 
 
 def _secure(ep: str) -> bool:

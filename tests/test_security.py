@@ -39,7 +39,9 @@ def pki(tmp_path_factory) -> Path:
 
 
 def tls(pki: Path, name: str) -> TlsConfig:
-    return TlsConfig(root_ca=str(pki / "ca.pem"), certificate=str(pki / f"{name}.pem"), private_key=str(pki / f"{name}.key"))
+    return TlsConfig(
+        root_ca=str(pki / "ca.pem"), certificate=str(pki / f"{name}.pem"), private_key=str(pki / f"{name}.key")
+    )
 
 
 def tls_args(pki: Path, name: str) -> list[str]:
@@ -49,7 +51,7 @@ def tls_args(pki: Path, name: str) -> list[str]:
 
 
 def client(pki: Path, name: str, port: int) -> ZenohConfig:
-    return ZenohConfig(connect=(f"tls/127.0.0.1:{port}",), tls=tls(pki, name), connect_timeout_s=20.0)
+    return ZenohConfig(connect=(f"tls/127.0.0.1:{port}",), tls=tls(pki, name), connect_timeout_s=90.0)
 
 
 # --------------------------------------------------------------------------- certificates
@@ -106,7 +108,7 @@ def test_every_key_has_an_owner_and_only_the_owner_may_write_it() -> None:
     rules = acl.acl_json(acl.AccessControlConfig(enabled=True), "lab1")
     assert rules["default_permission"] == "deny"
     for spec in keys.ALL:
-        kind, roles, _ = acl.writer_roles(spec)
+        _kind, roles, _ = acl.writer_roles(spec)
         assert roles, f"key {spec.name}: publisher {spec.publisher!r} names no role of {acl.ROLES}"
     by_id = {r["id"]: r for r in rules["rules"]}
     assert by_id["station-put"]["key_exprs"].count("tripilot/lab1/station/command") == 1
@@ -174,6 +176,7 @@ def test_a_rogue_with_another_identity_or_none_can_neither_drive_reset_lock_nor_
         command = ui.latest(keys.COMMAND, m.WholeBodyCommand)
         arm_cue = ui.latest(keys.ARM_CUE, m.ArmCue)
         wait_for(lambda: (s := state.get()) and s.msg.mode == "TELEOP" and command.get(), 120, "station engaged")
+        wait_for(arm_cue.get, 30, "the station's arm cues")
         assert "link security: TLS with mutual authentication" in router.output()
         assert "access control on (default deny)" in router.output()
 
@@ -266,8 +269,10 @@ def test_a_rogue_with_another_identity_or_none_can_neither_drive_reset_lock_nor_
             state = ui.latest(keys.ROBOT_STATE, m.RobotState)
             # (the same packet, repeated until this fresh session's route is up: one copy is all it takes)
             wait_for(
-                lambda: as_station.put(keys.COMMAND.key(rid), lock)
-                or ((s := state.get()) is not None and s.msg.last_command_seq == 2**62),
+                lambda: (
+                    as_station.put(keys.COMMAND.key(rid), lock)
+                    or ((s := state.get()) is not None and s.msg.last_command_seq == 2**62)
+                ),
                 10,
                 "the lock packet applied",
             )

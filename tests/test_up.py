@@ -32,7 +32,7 @@ def test_every_shipped_profile_loads_its_services_configs(tmp_path: Path) -> Non
     names = {
         m.group(1)
         for p in (deploy / "profiles").rglob("*.toml")
-        for m in re.finditer(r'certs/([\w-]+)\.pem', p.read_text())
+        for m in re.finditer(r"certs/([\w-]+)\.pem", p.read_text())
     }
     certs.create(deploy / "certs", [certs.Identity(n) for n in sorted(names)])
     profiles = up.list_profiles(deploy)

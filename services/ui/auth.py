@@ -152,7 +152,7 @@ class UserStore:
         user = self.load().get(name)
         record = user["password"] if user else hash_password("x" * 12, salt=b"\0" * 16)
         ok = check_password(password, record)
-        return user["role"] if (ok and user and user.get("role") in ROLES) else None  # type: ignore[no-any-return]
+        return user["role"] if (ok and user and user.get("role") in ROLES) else None
 
 
 # --------------------------------------------------------------------------- sessions and the gate
