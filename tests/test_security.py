@@ -285,3 +285,46 @@ def test_a_rogue_with_another_identity_or_none_can_neither_drive_reset_lock_nor_
         ear.close()  # type: ignore[no-untyped-call]
         rogue.close()  # type: ignore[no-untyped-call]
         ui.close()
+
+
+def test_linked_routers_trust_each_other_and_each_polices_its_own_clients(tmp_path: Path) -> None:
+    """The WAN layout: robot-site and operator-site routers linked over TLS, both with access control."""
+    from tripilot.shared.transport import zenoh_config
+
+    names = [certs.Identity("router-robot", ("127.0.0.1",)), certs.Identity("router-ops", ("127.0.0.1",))]
+    certs.create(tmp_path, [*names, certs.Identity("robot"), certs.Identity("station"), certs.Identity("rogue")])
+    rules = acl.acl_json(acl.AccessControlConfig(enabled=True, router=("router-robot", "router-ops")), "lab1")
+    p1, p2 = free_port(), free_port()
+
+    def router(name: str, listen: int, connect: tuple[str, ...]) -> zenoh.Session:
+        cfg = ZenohConfig(mode="peer", connect=connect, listen=(f"tls/127.0.0.1:{listen}",), tls=tls(tmp_path, name))
+        return zenoh.open(zenoh_config(cfg, "router", rules))
+
+    site = router("router-robot", p1, ())
+    ops = router("router-ops", p2, (f"tls/127.0.0.1:{p1}",))  # the operator site dials out to the robot site
+    robot = open_session(client(tmp_path, "robot", p1), what="robot")
+    station = open_session(client(tmp_path, "station", p2), what="station")
+    rogue = open_session(client(tmp_path, "rogue", p2), what="rogue")
+    try:
+        commands: list[bytes] = []
+        states: list[bytes] = []
+        robot.declare_subscriber("tripilot/lab1/station/command", lambda s: commands.append(s.payload.to_bytes()))
+        station.declare_subscriber("tripilot/lab1/robot/state", lambda s: states.append(s.payload.to_bytes()))
+        robot.declare_queryable("tripilot/lab1/robot/mode", lambda q: q.reply(q.key_expr, b"mode"))
+
+        def across() -> bool:
+            for who, s in (("station", station), ("rogue", rogue)):
+                s.put("tripilot/lab1/station/command", who.encode())
+            robot.put("tripilot/lab1/robot/state", b"robot")
+            return bool(commands and states)
+
+        wait_for(across, 30, "traffic across the linked routers")
+        time.sleep(0.3)
+        assert set(commands) == {b"station"} and set(states) == {b"robot"}
+        assert [r.ok.payload.to_bytes() for r in station.get("tripilot/lab1/robot/mode", timeout=5) if r.ok] == [
+            b"mode"
+        ]
+        assert not [r for r in rogue.get("tripilot/lab1/robot/mode", timeout=1) if r.ok]
+    finally:
+        for s in (rogue, station, robot, ops, site):
+            s.close()
