@@ -41,7 +41,7 @@ from tripilot.shared.errors import ConfigError
 
 log = logging.getLogger("tripilot.up")
 
-PACKAGED = Path(__file__).resolve().parents[1] / "deploy"
+EXIT_CONFIG = 2  # services/cli.py's exit status for a config error
 
 
 def default_deploy_dir() -> Path:
@@ -170,7 +170,7 @@ class Supervisor:
                     if now - c.started_s > 30.0:
                         c.backoff_s = 1.0  # it ran long enough: the next failure starts the backoff again
                     continue
-                if not self.restart:
+                if not self.restart or rc == EXIT_CONFIG:  # a config error does not fix itself by restarting
                     log.error("up: %s exited with status %d; stopping the others", c.service, rc)
                     failed = rc or 1
                     stop.set()

@@ -90,6 +90,10 @@ def test_a_tls_endpoint_without_certificates_is_a_config_error_and_a_readable_ke
 
     with pytest.raises(ConfigError, match="tripilot certs"):
         config_mod.load(ZenohConfig, overrides={"connect": ["tls/127.0.0.1:7447"]})
+    from tripilot.services.router import RouterServiceConfig
+
+    with pytest.raises(ConfigError, match="must be tls/ or quic/"):  # identities come only from certificates
+        config_mod.load(RouterServiceConfig, overrides={"access_control.enabled": True})
     loose = pki / "loose.key"
     loose.write_bytes((pki / "ui.key").read_bytes())
     loose.chmod(0o644)
@@ -99,6 +103,17 @@ def test_a_tls_endpoint_without_certificates_is_a_config_error_and_a_readable_ke
             overrides={"tls.root_ca": str(pki / "ca.pem"), "tls.certificate": str(pki / "ui.pem"),
                        "tls.private_key": str(loose)},
         )  # fmt: skip
+
+
+def test_each_service_names_its_link_security_and_flags_plain_tcp_leaving_the_host(pki: Path) -> None:
+    local = ZenohConfig(connect=("tcp/127.0.0.1:7447",))
+    assert local.security().startswith("plain TCP") and not local.exposed_plain()
+    lan = ZenohConfig(connect=("tcp/10.0.0.2:7447",))
+    assert lan.exposed_plain() == ["tcp/10.0.0.2:7447"]
+    secure = ZenohConfig(connect=("tls/router.lab:7447",), tls=tls(pki, "robot"))
+    assert secure.security().startswith("TLS with mutual authentication") and not secure.exposed_plain()
+    mixed = ZenohConfig(connect=("tls/router.lab:7447",), listen=("tcp/0.0.0.0:7448",), tls=tls(pki, "robot"))
+    assert mixed.security().startswith("mixed") and mixed.exposed_plain() == ["tcp/0.0.0.0:7448"]
 
 
 # --------------------------------------------------------------------------- the rules
