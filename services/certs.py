@@ -140,7 +140,7 @@ def load_or_create_ca(
 
 
 def issue(out: Path, ident: Identity, ca_cert: x509.Certificate, ca_key: Any, *, days: int = HOST_DAYS) -> Path:
-    """Write ``<name>.pem`` (leaf + CA) and ``<name>.key`` for one identity; returns the certificate path."""
+    """Write ``<name>.pem`` and ``<name>.key`` for one identity; returns the certificate path."""
     from cryptography import x509
     from cryptography.hazmat.primitives import hashes, serialization
     from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID

@@ -229,7 +229,10 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"deploy directory {deploy_dir} does not exist (--deploy-dir DIR)")
     if args.list:
         for name in list_profiles(deploy_dir):
-            print(f"{name:24s} {load_profile(deploy_dir, name).description}")
+            try:
+                print(f"{name:24s} {load_profile(deploy_dir, name).description}")
+            except ConfigError as exc:
+                print(f"{name:24s} (unavailable here: {exc})")
         return 0
     if not args.profile:
         raise ConfigError("name a profile: --profile NAME (tripilot up --list shows them)")
