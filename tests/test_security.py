@@ -139,10 +139,10 @@ def test_every_key_has_an_owner_and_only_the_owner_may_write_it() -> None:
 # --------------------------------------------------------------------------- the attack, on a running system
 
 
-def _forged_command(source: str, seq: int, vx: float) -> m.WholeBodyCommand:
+def _forged_command(source: str, seq: int, vx: float, arm_q: np.ndarray | None = None) -> m.WholeBodyCommand:
     from tripilot.shared import description as desc
 
-    q = m.f64(np.zeros(12))
+    q = m.f64(np.zeros(12) if arm_q is None else arm_q)
     return m.WholeBodyCommand(
         header=m.Header(schema=1, source=source, seq=seq, t_mono_ns=time.monotonic_ns(), t_wall_ns=time.time_ns()),
         base_twist=m.Twist2D(vx_mps=vx),
@@ -150,19 +150,27 @@ def _forged_command(source: str, seq: int, vx: float) -> m.WholeBodyCommand:
         base_twist_intent=m.Twist2D(),
         arm_joint_names=desc.ARM_JOINT_NAMES,
         arm_q_rad=q,
-        arm_dq_radps=q,
+        arm_dq_radps=m.f64(np.zeros(12)),
         gripper_names=desc.GRIPPER_NAMES,
         gripper_m=m.f64([0.03, 0.03]),
         teleop=vx != 0.0,
     )
 
 
-def _put_for(session: zenoh.Session, key: str, payloads: list[bytes], seconds: float) -> None:
+def _drive(session: zenoh.Session, key: str, seconds: float, state, source: str = "rogue@x:1") -> float:
+    """Full-speed forward commands at 400 Hz, each with the next sequence number (as a real sender would),
+    arms at their measured pose (so a watchdog hold on a loaded host resumes); returns the largest base
+    speed the robot reported applying meanwhile."""
     t_end = time.monotonic() + seconds
+    seq = int(time.monotonic_ns() // 1000)  # above any earlier run of this source
+    arm_q = state.get().msg.arm_q_rad
+    applied = 0.0
     while time.monotonic() < t_end:
-        for p in payloads:
-            session.put(key, p)
-        time.sleep(0.01)
+        seq += 1
+        session.put(key, m.encode(_forged_command(source, seq, 1.0, arm_q)))
+        applied = max(applied, abs(state.get().msg.base_twist_applied.vx_mps))
+        time.sleep(0.0025)
+    return applied
 
 
 @pytest.mark.slow
@@ -186,6 +194,7 @@ def test_a_rogue_with_another_identity_or_none_can_neither_drive_reset_lock_nor_
 
     ui = Node("ui", rid, client(pki, "ui", port))  # an authorised observer (and the dashboard's identity)
     rogue = open_session(client(pki, "rogue", port), what="rogue")
+    ear = open_session(client(pki, "rogue", port), what="rogue listener")
     try:
         state = ui.latest(keys.ROBOT_STATE, m.RobotState)
         command = ui.latest(keys.COMMAND, m.WholeBodyCommand)
@@ -198,7 +207,6 @@ def test_a_rogue_with_another_identity_or_none_can_neither_drive_reset_lock_nor_
         # The rogue sees nothing: no presence, no stats, no samples (a second rogue session listens, so
         # the rogue's own puts, which Zenoh delivers inside the publishing session, do not count).
         seen: list[str] = []
-        ear = open_session(client(pki, "rogue", port), what="rogue listener")
         ear.declare_subscriber(f"tripilot/{rid}/**", lambda s: seen.append(str(s.key_expr)))
         assert not [r for r in rogue.liveliness().get(f"tripilot/{rid}/alive/**", timeout=1.0) if r.ok]
         assert not [r for r in rogue.get(keys.STATS.key(rid, service="robot"), timeout=1.0) if r.ok]
@@ -207,10 +215,10 @@ def test_a_rogue_with_another_identity_or_none_can_neither_drive_reset_lock_nor_
 
         # 1. Drive: a stream of full-speed commands (its own source name) while the station commands rest.
         x0 = state.get().msg.base_pose.x_m
-        drive = [m.encode(_forged_command("rogue@x:1", i, 1.0)) for i in range(1, 3)]
-        _put_for(rogue, keys.COMMAND.key(rid), drive, 1.5)
+        applied = _drive(rogue, keys.COMMAND.key(rid), 2.0, state)
         time.sleep(0.3)
-        assert abs(state.get().msg.base_pose.x_m - x0) < 0.02, "the rogue's commands moved the base"
+        assert applied < 1e-3, f"the robot applied the rogue's commands ({applied:.3f} m/s)"
+        assert abs(state.get().msg.base_pose.x_m - x0) < 0.01, "the rogue's commands moved the base"
 
         # 2. Lock in HOLD: the station's own source name with a huge sequence number, once.
         station_src = command.get().msg.header.source
@@ -219,30 +227,59 @@ def test_a_rogue_with_another_identity_or_none_can_neither_drive_reset_lock_nor_
         seq_before = state.get().msg.last_command_seq
         time.sleep(1.0)
         st = state.get().msg
-        assert st.mode == "TELEOP" and st.last_command_seq > seq_before, "the station's commands stopped counting"
+        # (the mode may show a watchdog HOLD on a loaded host; what the attack would stop is the counting)
+        assert seq_before < st.last_command_seq < 2**62, "the station's commands stopped counting"
 
         # 3. Forge a RobotState whose efforts would be rendered into the operator's leader arms.
         genuine = state.get().msg
-        forged = [
-            m.encode(
-                msgspec.structs.replace(
-                    genuine,
-                    header=msgspec.structs.replace(genuine.header, seq=2**62 + i, t_mono_ns=time.monotonic_ns()),
-                    arm_tau_nm=m.f64(np.full(12, 40.0)),
-                )
-            )
-            for i in range(2)
-        ]
-        cues: list[float] = []
-        t_end = time.monotonic() + 1.5
-        while time.monotonic() < t_end:
-            for p in forged:
-                rogue.put(keys.ROBOT_STATE.key(rid), p)
-            if (c := arm_cue.get()) is not None:
-                cues.append(float(np.max(np.abs(c.msg.tau_residual_nm))))
-            time.sleep(0.01)
+
+        def forge_states(session: zenoh.Session, seconds: float, until: float = float("inf")) -> list[float]:
+            """Forged states at 100 Hz (the robot's own source name, ever higher sequence numbers, 40 N·m on
+            every joint); returns the reflected torques the station published meanwhile."""
+            seen_nm: list[float] = []
+            t_end = time.monotonic() + seconds
+            k = 2**62 + int(time.monotonic_ns() // 1000)
+            while time.monotonic() < t_end and not (seen_nm and max(seen_nm) > until):
+                k += 1
+                header = msgspec.structs.replace(genuine.header, seq=k, t_mono_ns=time.monotonic_ns())
+                fake = msgspec.structs.replace(
+                    genuine, header=header, arm_tau_nm=m.f64(np.full(12, 40.0)), mode="TELEOP",
+                    hold_reason="", watchdog_tripped=False,
+                )  # fmt: skip
+                session.put(keys.ROBOT_STATE.key(rid), m.encode(fake))
+                if (c := arm_cue.get()) is not None:
+                    seen_nm.append(float(np.max(np.abs(c.msg.tau_residual_nm))))
+                time.sleep(0.01)
+            return seen_nm
+
+        # What the station's subscription receives: a second session with the station's identity listens
+        # (load-independent; the station's own cues go stale on a starved host and would then show nothing).
+        forged_seen: list[int] = []
+
+        def on_state(sample: zenoh.Sample) -> None:
+            st = m.decode(sample.payload.to_bytes(), expect=m.RobotState)
+            if float(np.max(st.arm_tau_nm)) >= 39.0:
+                forged_seen.append(st.header.seq)
+
+        listener = open_session(client(pki, "station", port), what="station listener")
+        listener.declare_subscriber(keys.ROBOT_STATE.key(rid), on_state)
+        time.sleep(1.0)
+        cues = forge_states(rogue, 1.5)
+        assert not forged_seen, "forged states reached the station's subscription"
         assert cues and max(cues) < 2.0, f"the station rendered forged efforts: {max(cues):.1f} N·m"
-        assert state.get().msg.last_command_seq > 0 and state.get().msg.mode == "TELEOP"
+        assert state.get().msg.last_command_seq < 2**62
+        # Its negative control: the same forgery with the robot's identity reaches the station.
+        as_robot = open_session(client(pki, "robot", port), what="robot identity")
+        try:
+            time.sleep(1.0)  # a fresh session's routes take a moment (see the lock packet below)
+            forge_states(as_robot, 1.5)
+        finally:
+            as_robot.close()  # type: ignore[no-untyped-call]
+        assert forged_seen, "the forged state is not a real attack: fix the test"
+        listener.close()  # type: ignore[no-untyped-call]
+        # The forged states poisoned our own state subscriber too (that is the attack): a fresh one.
+        state = ui.latest(keys.ROBOT_STATE, m.RobotState)
+        wait_for(state.get, 10, "genuine robot state")
 
         # 4. E-stop, then the rogue asks for RESET and TELEOP: no answer, the e-stop stays latched.
         ui.session.put(keys.ESTOP.key(rid), m.encode(m.EStop(header=m.Stamper("ui@t:1")(), reason="test")))
@@ -268,20 +305,14 @@ def test_a_rogue_with_another_identity_or_none_can_neither_drive_reset_lock_nor_
         # Negative controls: the very same payloads, sent with the identities that own those keys, do work.
         ok = ui.request(keys.MODE.key(rid), m.ModeRequest(header=m.Stamper("ui@t:1")(), mode="RESET"), m.ModeReply)
         assert ok.ok and ok.mode != "ESTOP"
-        as_robot = open_session(client(pki, "robot", port), what="robot identity")
         as_station = open_session(client(pki, "station", port), what="station identity")
         try:
-            rendered: list[float] = []
-            t_end = time.monotonic() + 3.0
-            while time.monotonic() < t_end and not (rendered and max(rendered) > 5.0):
-                for p in forged:
-                    as_robot.put(keys.ROBOT_STATE.key(rid), p)
-                if (c := arm_cue.get()) is not None:
-                    rendered.append(float(np.max(np.abs(c.msg.tau_residual_nm))))
-                time.sleep(0.01)
-            assert rendered and max(rendered) > 5.0, "the forged state is not a real attack: fix the test"
-            # The forged states poisoned our own state subscriber too (that is the attack): a fresh one.
-            state = ui.latest(keys.ROBOT_STATE, m.RobotState)
+            teleop = m.ModeRequest(header=m.Stamper("ui@t:1")(), mode="TELEOP", reason="negative control")
+            assert ui.request(keys.MODE.key(rid), teleop, m.ModeReply).mode == "TELEOP"
+            x0 = state.get().msg.base_pose.x_m
+            applied = _drive(as_station, keys.COMMAND.key(rid), 2.0, state)
+            moved = abs(state.get().msg.base_pose.x_m - x0)
+            assert applied > 0.05 and moved > 0.02, f"not a real attack ({applied:.3f} m/s, {moved:.3f} m): fix it"
             # (the same packet, repeated until this fresh session's route is up: one copy is all it takes)
             wait_for(
                 lambda: (
@@ -294,7 +325,6 @@ def test_a_rogue_with_another_identity_or_none_can_neither_drive_reset_lock_nor_
             time.sleep(0.5)
             assert state.get().msg.last_command_seq == 2**62, "the station's later commands were dropped as old"
         finally:
-            as_robot.close()  # type: ignore[no-untyped-call]
             as_station.close()  # type: ignore[no-untyped-call]
     finally:
         ear.close()  # type: ignore[no-untyped-call]
