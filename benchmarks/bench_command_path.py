@@ -93,7 +93,7 @@ def measure(
         if delay > 0:
             time.sleep(delay)
     time.sleep(0.3)
-    stats = node.request(keys.STATS.key(robot_id, service="robot"), None, m.ServiceStats)
+    stats = node.request(keys.STATS.key(robot_id, service="robot"), None, m.ServiceStats, timeout_s=10.0)
     node.close()
     with lock:
         raw = list(raw_ms)
