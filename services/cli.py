@@ -96,6 +96,11 @@ COMMANDS: dict[str, Command] = {
             "calibrate the head and wrist cameras (ChArUco board, SE(3) solve) and write the calibration file",
             "tripilot.services.calibrate",
         ),
+        Command(
+            "up", "start this host's services from its deployment profile and supervise them", "tripilot.services.up"
+        ),
+        Command("certs", "create a CA and per-identity TLS certificates for a deployment", "tripilot.services.certs"),
+        Command("users", "add, list or remove the dashboard's users (hashed passwords)", "tripilot.services.users_cli"),
     )
 }
 
@@ -104,6 +109,11 @@ def add_network_arguments(p: argparse.ArgumentParser) -> None:
     """The options every service shares; they override the config file."""
     g = p.add_argument_group("network (override the config file)")
     g.add_argument("--config", metavar="FILE", help="TOML config file for this service (default: built-in defaults)")
+    g.add_argument(
+        "--config-table",
+        metavar="NAME",
+        help="read the config from table NAME of --config (a `tripilot up` profile holds one per service)",
+    )
     g.add_argument("--robot-id", metavar="ID", help="robot id: keys live under tripilot/<ID>/ (default: robot)")
     g.add_argument(
         "--connect",
@@ -158,7 +168,9 @@ def load_service_config(cmd: Command, args: argparse.Namespace, extra: dict[str,
     if hook is not None:
         overrides.update(hook(args))
     overrides.update(extra or {})
-    return config_mod.load(cls, args.config, overrides, label=args.config or f"{cmd.name} config")
+    table = getattr(args, "config_table", None)
+    label = f"{args.config} [{table}]" if table else args.config
+    return config_mod.load(cls, args.config, overrides, label=label or f"{cmd.name} config", table=table)
 
 
 def _run_service(cmd: Command, args: argparse.Namespace) -> int:
