@@ -8,6 +8,7 @@ the network, so starting services on separate hosts needs no config editing::
     tripilot robot   --connect tcp/ROUTER_HOST:7447 --robot-id lab1
     tripilot station --connect tcp/ROUTER_HOST:7447 --robot-id lab1
     tripilot ui      --connect tcp/ROUTER_HOST:7447 --robot-id lab1
+    tripilot recorder --connect tcp/ROUTER_HOST:7447 --robot-id lab1 --dataset data/pick
 
 Errors a user can fix (bad config, unreachable router) print one clear
 message and exit non-zero, without a traceback.
@@ -76,6 +77,21 @@ COMMANDS: dict[str, Command] = {
             service=True,
             config_class="UiServiceConfig",
         ),
+        Command(
+            "recorder",
+            "run the recorder (episodes of every stream, aligned into HDF5)",
+            "tripilot.services.recorder.service",
+            service=True,
+            config_class="RecorderServiceConfig",
+        ),
+        Command("record", "start, stop, discard episodes on the recorder (or single keys)", "tripilot.services.recorder.record_cli"),
+        Command(
+            "episodes",
+            "list, show, validate, delete, recover episodes; export to LeRobot v3",
+            "tripilot.services.recorder.episodes_cli",
+        ),
+        Command("metrics", "teleoperation metrics of a dataset: table, JSON, plots", "tripilot.services.recorder.metrics"),
+        Command("replay", "replay an episode's commands on the MuJoCo robot and report drift", "tripilot.services.recorder.replay"),
         Command(
             "demo",
             "start router, MuJoCo robot, scripted station and dashboard on this machine",

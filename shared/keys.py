@@ -211,6 +211,33 @@ PING_ECHO = KeySpec(
     "raw",
     "Echo of a ping: 8-byte receive time (monotonic ns, little-endian) + the request.",
 )
+CLOCK = KeySpec(
+    "clock",
+    f"{_P}/clock/{{service}}",
+    "ClockReply",
+    "every service (queryable)",
+    "on request",
+    "query",
+    "The service's monotonic and wall clocks at the query, for the recorder's NTP-style offset estimate.",
+)
+RECORDER_CONTROL = KeySpec(
+    "recorder_control",
+    f"{_P}/recorder/control",
+    "RecorderRequest -> RecorderStatus",
+    "recorder (queryable)",
+    "on request",
+    "query",
+    "Episodes: start, stop, discard, rerecord, status; attach a NASA-TLX to a saved episode.",
+)
+RECORDER_STATUS = KeySpec(
+    "recorder_status",
+    f"{_P}/recorder/status",
+    "RecorderStatus",
+    "recorder",
+    "2 Hz",
+    "cue",
+    "Recorder state, current episode, reset countdown and the last episode's summary.",
+)
 ALIVE = KeySpec(
     "alive",
     f"{_P}/alive/{{service}}/{{instance}}",
@@ -239,6 +266,9 @@ ALL: tuple[KeySpec, ...] = (
     STATS,
     PING,
     PING_ECHO,
+    CLOCK,
+    RECORDER_CONTROL,
+    RECORDER_STATUS,
     ALIVE,
 )
 

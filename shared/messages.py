@@ -36,6 +36,7 @@ import msgspec
 import numpy as np
 from msgspec import Meta
 
+from .clock import SYSTEM_CLOCK, Clock
 from .errors import MessageError
 
 MAGIC = "TP"
@@ -196,9 +197,10 @@ class Stamper:
     Safe to call from several threads (the counter is an ``itertools.count``, atomic in CPython).
     """
 
-    def __init__(self, source: str, version: int = 1) -> None:
+    def __init__(self, source: str, version: int = 1, clock: Clock = SYSTEM_CLOCK) -> None:
         self.source = source
         self.version = version
+        self.clock = clock
         self._counter = itertools.count(1)
 
     def __call__(self) -> Header:
@@ -206,8 +208,8 @@ class Stamper:
             schema=self.version,
             source=self.source,
             seq=next(self._counter),
-            t_mono_ns=time.monotonic_ns(),
-            t_wall_ns=time.time_ns(),
+            t_mono_ns=self.clock.mono_ns(),
+            t_wall_ns=self.clock.wall_ns(),
         )
 
 
@@ -219,14 +221,23 @@ def source_name(service: str) -> str:
 _HOST = socket.gethostname()
 
 
+def source_service(source: str) -> str:
+    """The service part of a header's ``service@host:pid`` source."""
+    return source.split("@", 1)[0]
+
+
+def source_host(source: str) -> str:
+    """The host part of a header's ``service@host:pid`` source ("" if it has none)."""
+    return source.split("@", 1)[1].rsplit(":", 1)[0] if "@" in source else ""
+
+
 def same_host(source: str) -> bool:
     """Whether a header's source runs on this host, so its monotonic stamps share our clock.
 
     Latency figures subtract a sender's ``t_mono_ns`` from our own clock; that is only meaningful on one
     host (CLOCK_MONOTONIC is system-wide). Across hosts we never compare clocks.
     """
-    host = source.split("@", 1)[1].rsplit(":", 1)[0] if "@" in source else ""
-    return host == _HOST
+    return source_host(source) == _HOST
 
 
 # --------------------------------------------------------------------------- small value types
@@ -360,6 +371,9 @@ class RobotState(Message, frozen=True):
     clamped_now: tuple[str, ...] = ()
     faults: tuple[str, ...] = ()
     bad_messages: int = 0
+    #: Simulation only: robot-environment contacts now, and the cumulative collision count (0 on hardware).
+    contacts: int = 0
+    collision_events: int = 0
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -438,7 +452,10 @@ class CameraFrame(Message, frozen=True):
 
     Colour is JPEG; depth is uint16 millimetres, row-major, zlib-compressed
     (lossless). ``T_base_camera`` is the camera pose in the base frame at capture
-    time (OpenCV convention: x right, y down, z forward).
+    time (OpenCV convention: x right, y down, z forward). ``capture_t_mono_ns`` is
+    the capture time on the robot's monotonic clock (the header says when it was
+    sent); colour and depth of one capture share it, and recorders align by it.
+    0 means a sender that does not know it.
     """
 
     TYPE: ClassVar[str] = "CameraFrame"
@@ -455,6 +472,7 @@ class CameraFrame(Message, frozen=True):
     cy_px: float
     T_base_camera: np.ndarray
     data: bytes
+    capture_t_mono_ns: Annotated[int, Meta(ge=0)] = 0
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -702,6 +720,109 @@ class ServiceStats(Message, frozen=True):
     bad_messages: dict[str, int]
     counters: dict[str, float]
     latencies_ms: dict[str, tuple[float, float, float, int]]
+
+
+# --------------------------------------------------------------------------- clocks and recording
+
+
+@register
+class ClockReply(Message, frozen=True):
+    """A service's clocks at a clock query: when it received it and when it replied (its monotonic ns).
+
+    The asker keeps its own send and receive times; :mod:`tripilot.shared.clock` turns the four
+    stamps into an offset and a round trip.
+    """
+
+    TYPE: ClassVar[str] = "ClockReply"
+    MAX_BYTES: ClassVar[int] = 2048
+
+    service: str
+    host: str
+    recv_mono_ns: Annotated[int, Meta(ge=0)]
+    recv_wall_ns: Annotated[int, Meta(ge=0)]
+    reply_mono_ns: Annotated[int, Meta(ge=0)]
+
+
+RecorderAction = Literal["status", "start", "stop", "discard", "rerecord", "tlx"]
+RecorderState = Literal["idle", "recording", "finalizing", "resetting", "error"]
+
+#: NASA-TLX subscales (the paper's tab:nasa_tlx), each rated 0-100 (performance: 0 = perfect, 100 = failure).
+TLX_SUBSCALES: tuple[str, ...] = ("mental", "physical", "temporal", "performance", "effort", "frustration")
+
+
+@register
+class RecorderRequest(Message, frozen=True):
+    """Drive the recorder: start, stop, discard or re-record an episode, attach a NASA-TLX, or ask its status.
+
+    ``task``, ``operator`` and ``condition`` (start/rerecord) override the recorder's defaults for
+    that episode; ``success`` (stop) marks the outcome; ``tlx`` maps every subscale of
+    :data:`TLX_SUBSCALES` to 0-100 and goes to ``episode`` (-1: the newest saved one).
+    """
+
+    TYPE: ClassVar[str] = "RecorderRequest"
+    MAX_BYTES: ClassVar[int] = 4096
+
+    action: RecorderAction
+    task: str = ""
+    operator: str = ""
+    condition: str = ""
+    success: bool | None = None
+    episode: int = -1
+    tlx: dict[str, float] | None = None
+    note: str = ""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.tlx is not None:
+            missing = [k for k in TLX_SUBSCALES if k not in self.tlx]
+            extra = [k for k in self.tlx if k not in TLX_SUBSCALES]
+            if missing or extra:
+                raise ValueError(f"tlx needs exactly the subscales {', '.join(TLX_SUBSCALES)}")
+            if not all(0.0 <= float(v) <= 100.0 for v in self.tlx.values()):
+                raise ValueError("tlx ratings must be between 0 and 100")
+
+
+class EpisodeSummary(Struct, frozen=True):
+    """What the recorder says about a saved episode."""
+
+    index: int
+    path: str
+    status: str
+    duration_s: float
+    tuples: int
+    condition: str
+    success: bool | None
+    below_rate: bool
+    achieved_hz: float
+    dropped: dict[str, int]
+    late_tuples: int
+    gaps: int
+    close_ms: float
+
+
+@register
+class RecorderStatus(Message, frozen=True):
+    """The recorder's state, as a reply and on ``recorder/status`` (2 Hz), so dashboards show it live.
+
+    ``reset_remaining_s`` counts the reset phase between episodes down to 0.
+    """
+
+    TYPE: ClassVar[str] = "RecorderStatus"
+    MAX_BYTES: ClassVar[int] = 16 * 1024
+
+    ok: bool
+    detail: str
+    state: RecorderState
+    dataset: str
+    episode: int
+    elapsed_s: float
+    reset_remaining_s: float
+    episodes_saved: int
+    task: str
+    condition: str
+    streams: dict[str, int]
+    error: str = ""
+    last: EpisodeSummary | None = None
 
 
 def iter_fields(msg: Struct) -> Iterator[tuple[str, Any]]:

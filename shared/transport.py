@@ -30,6 +30,7 @@ import zenoh
 
 from . import keys
 from . import messages as m
+from .clock import SYSTEM_CLOCK, Clock
 from .config import setting
 from .errors import ConfigError, MessageError, TransportError
 from .loop import RateLoop, Samples
@@ -202,7 +203,7 @@ class Publisher(Generic[M]):
         self.spec = spec
         self.key = key
         cls = spec.message_type()
-        self._stamp = m.Stamper(node.source, cls.VERSION if cls else 1)
+        self._stamp = m.Stamper(node.source, cls.VERSION if cls else 1, node.clock)
         self._pub = node.session.declare_publisher(key, **_QOS[spec.qos])
         self.sent = 0
 
@@ -296,8 +297,10 @@ class Node:
         *,
         stop: threading.Event | None = None,
         session: zenoh.Session | None = None,
+        clock: Clock = SYSTEM_CLOCK,
     ) -> None:
         self.service = service
+        self.clock = clock
         self.robot_id = keys.check_robot_id(robot_id)
         self.source = m.source_name(service)
         self.t_start = time.monotonic()
@@ -320,6 +323,12 @@ class Node:
             self.session.declare_subscriber(keys.PING.key(self.robot_id, service=service), self._on_ping)
         )
         self.queryable(keys.STATS.key(self.robot_id, service=service), None, self._stats_reply)
+        self._clock_stamp = m.Stamper(self.source, m.ClockReply.VERSION, clock)
+        self._declared.append(
+            self.session.declare_queryable(keys.CLOCK.key(self.robot_id, service=service), self._on_clock)
+        )
+        if clock.offset_ns:
+            log.warning("%s: clock deliberately offset by %+.3f s (testing)", service, clock.offset_ns * 1e-9)
         log.info("%s: up as %s (robot id %s)", service, self.source, self.robot_id)
 
     # -- endpoints -----------------------------------------------------------------
@@ -374,7 +383,7 @@ class Node:
         raise TransportError(f"request to {key} failed: {detail}")
 
     def header_stamper(self, cls: type[m.Message]) -> m.Stamper:
-        return m.Stamper(self.source, cls.VERSION)
+        return m.Stamper(self.source, cls.VERSION, self.clock)
 
     # -- accounting ------------------------------------------------------------------
 
@@ -409,11 +418,25 @@ class Node:
         t = time.monotonic_ns()
         self._ping_echo.put(struct.pack("<q", t) + sample.payload.to_bytes())
 
+    def _on_clock(self, query: zenoh.Query) -> None:
+        """Answer a clock query at once (no decoding first): the receive stamp is what the asker measures."""
+        t2 = self.clock.mono_ns()
+        w2 = self.clock.wall_ns()
+        reply = m.ClockReply(
+            header=self._clock_stamp(),
+            service=self.service,
+            host=m.source_host(self.source),
+            recv_mono_ns=t2,
+            recv_wall_ns=w2,
+            reply_mono_ns=self.clock.mono_ns(),
+        )
+        query.reply(str(query.key_expr), m.encode(reply))
+
     def stats(self) -> m.ServiceStats:
         with self._bad_lock:
             bad = dict(self.bad_counts)
         return m.ServiceStats(
-            header=m.Stamper(self.source)(),
+            header=m.Stamper(self.source, clock=self.clock)(),
             service=self.service,
             uptime_s=time.monotonic() - self.t_start,
             loops=tuple(lp.stats() for lp in self.loops),

@@ -421,6 +421,8 @@ class RobotService:
                 clamped_now=self.filter.clamped_now,
                 faults=sample.faults,
                 bad_messages=self.node.bad_total,
+                contacts=int(sample.contacts),
+                collision_events=int(getattr(self.backend, "collision_events", 0)),
             )
         self._state_pub.put(state)
         c = self.node.counters
@@ -514,6 +516,7 @@ def encode_image(header: m.Header, img: Any, jpeg_quality: int) -> m.CameraFrame
         cy_px=img.cy_px,
         T_base_camera=np.asarray(img.T_base_camera, dtype=np.float64),
         data=data,
+        capture_t_mono_ns=max(0, int(img.t_mono_ns)),
     )
 
 

@@ -115,6 +115,33 @@ class Intrinsics:
     height: int
 
 
+#: A device stamp further than this from the arrival time is not trusted (clock domain confusion).
+MAX_CAPTURE_AGE_NS = 200_000_000
+
+
+def capture_mono_ns(frames: Any, now_mono_ns: int | None = None, now_wall_ns: int | None = None) -> int:
+    """The capture time of a frameset on this host's monotonic clock.
+
+    librealsense stamps frames in milliseconds; in the global-time and system-time domains that is
+    this host's wall clock, so the capture moment is "now" minus how long ago that was. Any other
+    domain (the camera's own hardware clock), a missing stamp or an implausible one falls back to
+    the arrival time, which is late by the USB transfer (a few ms).
+    """
+    mono = time.monotonic_ns() if now_mono_ns is None else now_mono_ns
+    wall = time.time_ns() if now_wall_ns is None else now_wall_ns
+    try:
+        domain = str(frames.get_frame_timestamp_domain()).rsplit(".", 1)[-1]
+        ts_ms = float(frames.get_timestamp())
+    except (AttributeError, RuntimeError, TypeError, ValueError):
+        return mono
+    if domain not in ("global_time", "system_time"):
+        return mono
+    age_ns = wall - int(ts_ms * 1e6)
+    if not 0 <= age_ns <= MAX_CAPTURE_AGE_NS:
+        return mono
+    return mono - age_ns
+
+
 def frames_to_images(
     name: str,
     t_mono_ns: int,
@@ -338,7 +365,7 @@ class _Camera:
                     next_reopen_s = time.monotonic()
                 continue
             last_frame_s = time.monotonic()
-            t_ns = time.monotonic_ns()
+            t_ns = capture_mono_ns(frames)
             if self.align is not None:
                 frames = self.align.process(frames)
             color = frames.get_color_frame()

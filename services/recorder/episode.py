@@ -1,0 +1,387 @@
+"""The native episode file (HDF5, the ACT / Mobile ALOHA layout) and the dataset folder around it.
+
+A dataset is a folder of ``episode_NNNNNN.hdf5`` files (one per episode). While an episode is
+recorded only its raw log ``episode_NNNNNN.tplog`` exists; closing the episode aligns the log
+into ``episode_NNNNNN.hdf5.tmp`` and renames it into place (a crash never leaves a half-written
+``.hdf5``), then removes the log. A log without its ``.hdf5`` is a partial episode:
+``tripilot episodes recover`` converts it (status ``partial``).
+
+Layout (``/tmp/helpers/INTERFACES.md`` pins the first part; readers written against it work)::
+
+    attrs: format="tripilot-episode", format_version=1, sim, rate_hz, task, operator, robot_id,
+           channels (JSON), condition, software_version, start_wall_ns, clock_offsets (JSON),
+           status, success (absent: unknown), camera_names, summary (JSON), gaps (JSON),
+           nasa_tlx (JSON, once the operator filled it in), rig, note
+    /timestamp_s (N,)                       tuple time, s from the episode start
+    /valid (N,) bool                         command and joint state both present (gaps are False, NaN)
+    /observations/qpos|qvel|effort (N,14)   left j1-6, left gripper, right j1-6, right gripper
+    /observations/base_velocity (N,3)        measured v_x, v_y, omega
+    /observations/images/<cam> (N,L) uint8   JPEG, zero-padded; /compress_len (n_cams,N)
+    /observations/images_valid (N,n_cams)    False: no frame within the camera window
+    /observations/images_t_s (N,n_cams)      capture time of the frame used (NaN: missing)
+    /observations/depth/<cam> (M,L) uint8    zlib uint16 mm, each capture once; depth_len/<cam> (M,)
+    /observations/depth_index (N,n_cams)     row of depth/<cam> for each tuple, -1: none
+    /action (N,14), /base_action (N,3)       commanded joints + grippers, fused base twist
+    /command/*, /cues/<pedal|arm|guidance|status>/*, /cues/channels (N,3), /clearance/*,
+    /lidar/angles_rad (B,), /lidar/ranges_m (S,B), /lidar/t_s (S,), /lidar/index (N,),
+    /state/*, /sim/contacts, /sim/collision_events
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import os
+import re
+import subprocess
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from tripilot.shared import messages as m
+
+from .align import AlignConfig, Aligned, LoadedEpisode, align, load
+
+log = logging.getLogger(__name__)
+
+FORMAT = "tripilot-episode"
+FORMAT_VERSION = 1
+_NAME = re.compile(r"^episode_(\d{6})\.(hdf5|tplog)$")
+
+
+def episode_path(dataset: Path, index: int, suffix: str = "hdf5") -> Path:
+    return dataset / f"episode_{index:06d}.{suffix}"
+
+
+def episode_index(path: Path) -> int | None:
+    mt = _NAME.match(path.name)
+    return int(mt.group(1)) if mt else None
+
+
+def next_index(dataset: Path) -> int:
+    """One past the highest index in the folder (saved or partial)."""
+    seen = [episode_index(p) for p in dataset.glob("episode_*")]
+    nums = [i for i in seen if i is not None]
+    return max(nums) + 1 if nums else 0
+
+
+def list_episodes(dataset: Path) -> list[tuple[int, Path]]:
+    """Saved episodes and partial logs (a log whose .hdf5 exists is a leftover of a finished close)."""
+    out: dict[int, Path] = {}
+    for p in sorted(dataset.glob("episode_*")):
+        i = episode_index(p)
+        if i is None:
+            continue
+        if p.suffix == ".hdf5" or i not in out:
+            out[i] = p
+    return sorted(out.items())
+
+
+def software_version() -> str:
+    """The package version, and the git commit when running from a checkout."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        v = version("tripilot-ff")
+    except PackageNotFoundError:
+        v = "unknown"
+    here = Path(__file__).resolve().parent
+    with contextlib.suppress(OSError, subprocess.SubprocessError):
+        out = subprocess.run(
+            ["git", "-C", str(here), "describe", "--always", "--dirty"], capture_output=True, text=True, timeout=2
+        )
+        if out.returncode == 0 and out.stdout.strip():
+            v += "+" + out.stdout.strip()
+    return v
+
+
+# --------------------------------------------------------------------------- writing
+
+
+@dataclass(frozen=True)
+class CloseResult:
+    path: Path
+    summary: dict[str, Any]
+    close_ms: float
+
+
+def _padded(blobs: list[bytes]) -> tuple[np.ndarray, np.ndarray]:
+    lens = np.asarray([len(b) for b in blobs], dtype=np.int32)
+    width = max(1, int(lens.max()) if lens.size else 1)
+    out = np.zeros((len(blobs), width), dtype=np.uint8)
+    for i, b in enumerate(blobs):
+        if b:
+            out[i, : len(b)] = np.frombuffer(b, dtype=np.uint8)
+    return out, lens
+
+
+def _frame_data(f: Any, offset: int, length: int) -> bytes:
+    f.seek(offset)
+    payload = f.read(length)
+    frame = m.decode(payload, expect=m.CameraFrame)
+    return frame.data
+
+
+def write_hdf5(
+    out: Path,
+    ep: LoadedEpisode,
+    al: Aligned,
+    cameras: tuple[str, ...],
+    *,
+    status: str,
+    extra_attrs: dict[str, Any] | None = None,
+) -> None:
+    """Write the aligned episode to ``out`` (callers write to a temporary name and rename)."""
+    import h5py
+
+    meta = ep.meta
+    stop = ep.stop or {}
+    n = al.t_ns.size
+    with h5py.File(out, "w") as h, open(ep.path, "rb") as logf:
+        a = h.attrs
+        a["format"] = FORMAT
+        a["format_version"] = FORMAT_VERSION
+        states = ep.streams.get("state", [])
+        a["sim"] = states[0].msg.backend == "mujoco" if states else bool(meta.get("sim", False))
+        a["backend"] = states[0].msg.backend if states else str(meta.get("backend", ""))
+        a["start_mono_ns"] = int(ep.t_start_ns)
+        a["rate_hz"] = float(al.summary["rate_hz"])
+        for key in ("task", "operator", "robot_id", "condition", "software_version", "rig", "dataset_note"):
+            a[key] = str(meta.get(key, ""))
+        a["channels"] = json.dumps(meta.get("channels", {}), sort_keys=True)
+        a["start_wall_ns"] = int(meta.get("start_wall_ns", 0))
+        a["clock_offsets"] = json.dumps(ep.clock_info, sort_keys=True)
+        a["status"] = status
+        success = stop.get("success")
+        if success is not None:
+            a["success"] = bool(success)
+        a["success_source"] = str(stop.get("success_source", ""))
+        a["note"] = str(stop.get("note", ""))
+        a["camera_names"] = json.dumps(list(cameras))
+        a["summary"] = json.dumps(al.summary, sort_keys=True)
+        a["gaps"] = json.dumps(al.gaps)
+        a["episode_index"] = int(meta.get("episode", -1))
+        a["stop_reason"] = str(stop.get("reason", "" if stop else "recorder killed before the episode closed"))
+        for path, arr in al.arrays.items():
+            h.create_dataset(path, data=arr)
+        # Cameras: per tuple JPEG (ACT layout), depth once per capture.
+        obs = h.require_group("observations")
+        compress_len = np.zeros((len(cameras), n), dtype=np.int32)
+        images_valid = np.zeros((n, len(cameras)), dtype=bool)
+        images_t = np.full((n, len(cameras)), np.nan, dtype=np.float64)
+        depth_index = np.full((n, len(cameras)), -1, dtype=np.int32)
+        for ci, cam in enumerate(cameras):
+            refs = ep.frames.get((cam, "color"), [])
+            choice = al.frame_choice.get((cam, "color"), np.full(n, -1))
+            cache: dict[int, bytes] = {}
+            blobs: list[bytes] = []
+            for k in range(n):
+                i = int(choice[k])
+                if i < 0:
+                    blobs.append(b"")
+                    continue
+                if i not in cache:
+                    cache[i] = _frame_data(logf, refs[i].offset, refs[i].length)
+                blobs.append(cache[i])
+                images_valid[k, ci] = True
+                images_t[k, ci] = (refs[i].t_ns - ep.t_start_ns) * 1e-9
+            pad, lens = _padded(blobs)
+            obs.create_dataset(f"images/{cam}", data=pad, chunks=(1, pad.shape[1]))
+            compress_len[ci] = lens
+            drefs = ep.frames.get((cam, "depth"), [])
+            dchoice = al.frame_choice.get((cam, "depth"))
+            if drefs and dchoice is not None:
+                used = sorted({int(i) for i in dchoice if i >= 0})
+                row = {i: r for r, i in enumerate(used)}
+                dblobs = [_frame_data(logf, drefs[i].offset, drefs[i].length) for i in used]
+                dpad, dlens = _padded(dblobs) if dblobs else (np.zeros((0, 1), np.uint8), np.zeros(0, np.int32))
+                obs.create_dataset(f"depth/{cam}", data=dpad, chunks=(1, dpad.shape[1]) if len(dblobs) else None)
+                obs.create_dataset(f"depth_len/{cam}", data=dlens)
+                depth_index[:, ci] = [row[int(i)] if i >= 0 else -1 for i in dchoice]
+        h.create_dataset("compress_len", data=compress_len)
+        obs.create_dataset("images_valid", data=images_valid)
+        obs.create_dataset("images_t_s", data=images_t)
+        obs.create_dataset("depth_index", data=depth_index)
+        # Depth metadata (size) from any one frame, so a reader can inflate without the log.
+        for cam in cameras:
+            drefs = ep.frames.get((cam, "depth"), [])
+            if drefs:
+                logf.seek(drefs[0].offset)
+                fr = m.decode(logf.read(drefs[0].length), expect=m.CameraFrame)
+                obs[f"depth/{cam}"].attrs["shape"] = (fr.height, fr.width)
+                obs[f"depth/{cam}"].attrs["encoding"] = fr.encoding
+        # Lidar: every scan used once, indexed per tuple.
+        scans = ep.streams["lidar"]
+        used = sorted({int(i) for i in al.lidar_choice if i >= 0})
+        row = {i: r for r, i in enumerate(used)}
+        lid = h.require_group("lidar")
+        if used:
+            lid.create_dataset("angles_rad", data=np.asarray(scans[used[0]].msg.angles_rad, dtype=np.float32))
+            lid.create_dataset(
+                "ranges_m",
+                data=np.stack([np.asarray(scans[i].msg.ranges_m, dtype=np.float32) for i in used]),
+            )
+            lid.create_dataset(
+                "t_s", data=np.asarray([(scans[i].t_ns - ep.t_start_ns) * 1e-9 for i in used], dtype=np.float64)
+            )
+        lid.create_dataset("index", data=np.asarray([row[int(i)] if i >= 0 else -1 for i in al.lidar_choice]))
+        for k, v in (extra_attrs or {}).items():
+            a[k] = v
+
+
+def close_log(
+    log_path: Path,
+    cfg: AlignConfig,
+    cameras: tuple[str, ...],
+    *,
+    status: str | None = None,
+    keep_raw: bool = False,
+) -> CloseResult:
+    """Align a raw log into its episode file (atomically) and remove the log. Raises ValueError if empty."""
+    t0 = time.perf_counter()
+    ep = load(log_path)
+    al = align(ep, cfg, cameras)
+    if status is None:
+        status = str((ep.stop or {}).get("status", "partial")) if ep.stop else "partial"
+    out = log_path.with_suffix(".hdf5")
+    tmp = out.with_name(out.name + ".tmp")
+    try:
+        write_hdf5(tmp, ep, al, cameras, status=status)
+        with open(tmp, "rb") as f:
+            os.fsync(f.fileno())
+        os.replace(tmp, out)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise
+    if not keep_raw:
+        log_path.unlink()
+    ms = (time.perf_counter() - t0) * 1e3
+    log.info(
+        "recorder: %s: %d tuples (%.1f s, %.1f Hz%s), status %s, closed in %.0f ms",
+        out.name,
+        al.summary["tuples"],
+        al.summary["duration_s"],
+        al.summary["achieved_hz"],
+        ", BELOW RATE" if al.summary["below_rate"] else "",
+        status,
+        ms,
+    )
+    return CloseResult(out, al.summary, ms)
+
+
+# --------------------------------------------------------------------------- reading
+
+
+def read_attrs(path: Path) -> dict[str, Any]:
+    """The root attributes of an episode, JSON ones decoded."""
+    import h5py
+
+    with h5py.File(path, "r") as h:
+        return _attrs(h)
+
+
+def _attrs(h: Any) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in h.attrs.items():
+        if isinstance(v, bytes):
+            v = v.decode()
+        if isinstance(v, np.generic):
+            v = v.item()
+        if k in ("channels", "clock_offsets", "summary", "gaps", "camera_names", "nasa_tlx") and isinstance(v, str):
+            with contextlib.suppress(json.JSONDecodeError):
+                v = json.loads(v)
+        out[k] = v
+    return out
+
+
+def set_tlx(path: Path, tlx: dict[str, float]) -> None:
+    """Store a NASA-TLX with the episode (raw TLX = mean of the six subscales)."""
+    import h5py
+
+    ratings = {k: float(tlx[k]) for k in m.TLX_SUBSCALES}
+    ratings["raw_tlx"] = float(np.mean([ratings[k] for k in m.TLX_SUBSCALES]))
+    with h5py.File(path, "a") as h:
+        h.attrs["nasa_tlx"] = json.dumps(ratings, sort_keys=True)
+
+
+REQUIRED = (
+    "timestamp_s",
+    "observations/qpos",
+    "observations/qvel",
+    "observations/effort",
+    "observations/base_velocity",
+    "action",
+    "base_action",
+    "compress_len",
+    "observations/images_valid",
+)
+
+
+def validate(path: Path) -> list[str]:
+    """Problems with an episode file (empty: it is well-formed)."""
+    import h5py
+
+    if path.suffix == ".tplog":
+        return ["partial episode (raw log only): run `tripilot episodes recover` to convert it"]
+    problems: list[str] = []
+    try:
+        h = h5py.File(path, "r")
+    except OSError as exc:
+        return [f"cannot open as HDF5: {exc}"]
+    with h:
+        a = _attrs(h)
+        if a.get("format") != FORMAT:
+            problems.append(f"format is {a.get('format')!r}, expected {FORMAT!r}")
+        if a.get("format_version") != FORMAT_VERSION:
+            problems.append(f"format_version {a.get('format_version')!r}, expected {FORMAT_VERSION}")
+        for k in REQUIRED:
+            if k not in h:
+                problems.append(f"missing dataset /{k}")
+        if problems:
+            return problems
+        n = h["timestamp_s"].shape[0]
+        for k, width in (
+            ("observations/qpos", 14),
+            ("observations/qvel", 14),
+            ("observations/effort", 14),
+            ("action", 14),
+            ("observations/base_velocity", 3),
+            ("base_action", 3),
+        ):
+            if h[k].shape != (n, width):
+                problems.append(f"/{k} has shape {h[k].shape}, expected ({n}, {width})")
+        t = h["timestamp_s"][:]
+        if n and np.any(np.diff(t) <= 0):
+            problems.append("/timestamp_s is not strictly increasing")
+        cams = a.get("camera_names", [])
+        if h["compress_len"].shape != (len(cams), n):
+            problems.append(f"/compress_len has shape {h['compress_len'].shape}, expected ({len(cams)}, {n})")
+        else:
+            cl = h["compress_len"][:]
+            valid = h["observations/images_valid"][:]
+            for ci, cam in enumerate(cams):
+                key = f"observations/images/{cam}"
+                if key not in h:
+                    problems.append(f"missing /{key}")
+                    continue
+                if h[key].shape[0] != n:
+                    problems.append(f"/{key} has {h[key].shape[0]} rows, expected {n}")
+                if np.any((cl[ci] > 0) != valid[:, ci]):
+                    problems.append(f"{cam}: compress_len and images_valid disagree")
+                if np.any(cl[ci] > h[key].shape[1]):
+                    problems.append(f"{cam}: compress_len exceeds the padded width")
+                k = int(np.argmax(cl[ci] > 0)) if np.any(cl[ci] > 0) else -1
+                if k >= 0 and bytes(h[key][k, :2]) != b"\xff\xd8":
+                    problems.append(f"{cam}: frame {k} is not a JPEG")
+        valid_rows = h["valid"][:] if "valid" in h else np.ones(n, dtype=bool)
+        q = h["observations/qpos"][:]
+        if np.any(~np.isfinite(q[valid_rows])):
+            problems.append("non-finite qpos in tuples marked valid")
+        if a.get("status") not in ("complete", "partial", "stopped_on_error"):
+            problems.append(f"status {a.get('status')!r} unknown")
+    return problems
