@@ -71,6 +71,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--router-port", type=int, default=0, help="router TCP port on 127.0.0.1 (default: a free one)")
     p.add_argument("--ui-port", type=int, default=8080, help="dashboard port on 127.0.0.1 (default: 8080)")
     p.add_argument("--log-dir", type=Path, help="write each service's log here (default: a temporary folder)")
+    p.add_argument(
+        "--record",
+        type=Path,
+        metavar="DATASET",
+        help="also run the recorder, saving episodes to this folder (drive it with `tripilot record --robot-id "
+        "demo`); the operator script then loops, so every episode has someone driving",
+    )
 
 
 def camera_rate_hz(requested: float | None, cores: int | None = None) -> float:
@@ -202,12 +209,19 @@ class Demo:
         station = ["station", *net, "--set", f"operator.script={a.script}", "--set", f"operator_source={a.operator}"]
         for ch in CHANNELS:
             station += ["--set", f"channels.{ch}={'true' if ch in self.channels else 'false'}"]
+        if a.record is not None:
+            station += ["--set", "operator.loop=true"]
         self._spawn("station", station)
+        if a.record is not None:
+            rig = f"simulation: MuJoCo scene {a.scene}, script {a.script}"
+            self._spawn("recorder", ["recorder", *net, "--dataset", str(a.record), "--set", f"recording.rig={rig}"])
         if not a.headless:
             self._spawn("ui", ["ui", *net, "--set", f"ui.port={a.ui_port}"])
 
     def wait_ready(self, node: Node, timeout_s: float = 60.0) -> None:
         wanted = {"router", "robot", "station"} | (set() if self.args.headless else {"ui"})
+        if self.args.record is not None:
+            wanted.add("recorder")
         seen: set[str] = set()
         lock = threading.Lock()
 
@@ -258,7 +272,7 @@ class Demo:
 
     def shutdown(self) -> dict[str, int]:
         codes: dict[str, int] = {}
-        order = ["station", "ui", "robot", "router"]
+        order = ["recorder", "station", "ui", "robot", "router"]
         for name in order:
             for c in self.children:
                 if c.name != name:

@@ -483,3 +483,48 @@ def test_metrics_table_json_and_plots(rig, tmp_path, capsys):
     assert cond["full"]["nasa_tlx"]["n"] == 1 and cond["full"]["nasa_tlx"]["mean"] == 50.0
     assert (out / "conditions.png").stat().st_size > 1000
     assert len(list(out.glob("timeline_*.png"))) == 3
+
+
+# --------------------------------------------------------------------------- replay
+
+
+def test_drift_is_zero_for_an_identical_trajectory_and_measures_offsets():
+    from tripilot.services.recorder.replay import drift
+
+    t = np.linspace(0, 2, 101)
+    q = np.stack([np.sin(t + j) for j in range(12)], axis=1)
+    pose = np.stack([0.3 * t, 0.1 * t, 0.2 * t], axis=1)
+    same = drift(t, q, pose, t, q, pose + [5.0, -2.0, 0.0])  # another start pose: same relative path
+    assert same.joint_max_rad < 1e-9 and same.base_max_m < 1e-9
+    off = drift(t, q, pose, t, q + 0.01, pose * [1.1, 1.0, 1.0])
+    assert abs(off.joint_rms_rad - 0.01) < 1e-9 and abs(off.base_end_m - 0.06) < 1e-6
+
+
+@pytest.mark.slow
+def test_replay_drives_the_mujoco_robot_along_the_recorded_commands(tmp_path):
+    import argparse
+
+    from tripilot.services.recorder.replay import replay
+    from tripilot.services.station.operator import POSES
+
+    n = 150  # 3 s at 50 Hz: hold the ready pose, drive forward at 0.2 m/s for 2 s, stop
+    t = np.arange(n) / 50.0
+    ready = np.asarray(POSES["ready"])
+    grip = np.asarray([0.05, 0.05])
+    act = np.concatenate([ready[:6], grip[:1], ready[6:], grip[1:]])
+    base = np.zeros((n, 3))
+    base[(t >= 0.5) & (t < 2.5), 0] = 0.2
+    x = np.concatenate([[0.0], np.cumsum(base[:-1, 0]) / 50.0])
+    path = tmp_path / "episode_000000.hdf5"
+    with h5py.File(path, "w") as h:
+        h["timestamp_s"] = t
+        h["valid"] = np.ones(n, dtype=bool)
+        h["action"] = np.tile(act, (n, 1)).astype(np.float32)
+        h["base_action"] = base.astype(np.float32)
+        h["observations/qpos"] = np.tile(act, (n, 1)).astype(np.float32)
+        h["state/base_pose"] = np.stack([x, np.zeros(n), np.zeros(n)], axis=1).astype(np.float32)
+    args = argparse.Namespace(connect=None, robot_id="replaytest", scene="empty", lead_in=1.5, cameras=False, json=None)
+    d = replay(path, args)
+    assert d.tuples > 100
+    assert d.joint_rms_rad < 0.1
+    assert d.base_end_m < 0.1 and d.base_max_m < 0.15
