@@ -738,7 +738,64 @@ def test_mode_buttons_come_from_one_registry(ui: UiUnderTest) -> None:
 
     assert tuple(ui.dash.mode_buttons.options) == tuple(c.label for c in MODE_CHOICES.values())
     assert "POLICY" not in MODE_CHOICES
-    assert not RECORDING_ACTIONS  # no recorder yet: no recording buttons
+    assert not RECORDING_ACTIONS  # no extra recording hooks: the recorder's own buttons only
+    from tripilot.services.ui.controls import RECORDER_BUTTONS
+
+    assert list(ui.dash.recording_buttons) == [b.label for b in RECORDER_BUTTONS.values()]
+
+
+def test_recording_controls_drive_the_recorder_over_zenoh_and_take_a_nasa_tlx(ui: UiUnderTest, tmp_path) -> None:
+    from tripilot.services.recorder.episode import read_attrs
+    from tripilot.services.recorder.service import Recorder, RecorderServiceConfig, RecordingConfig
+    from tripilot.services.recorder.synthetic import SyntheticStation
+    from tripilot.services.ui.controls import RECORDER_BUTTONS
+    from tripilot.shared.loop import RateLoop
+
+    dash = ui.dash
+    # The recorder and a command source share the harness's session (the harness has no commands of its own).
+    session = ui.harness.robot.session
+    rec_node = Node("recorder", "robot", ZenohConfig(), session=session)
+    st_node = Node("commands", "robot", ZenohConfig(), session=session)
+    station = SyntheticStation(st_node)
+    cfg = RecorderServiceConfig(recording=RecordingConfig(dataset=str(tmp_path / "ds"), reset_s=30.0, cameras=()))
+    recorder = Recorder(cfg, rec_node)
+    stop = threading.Event()
+    loop = RateLoop("recorder.test", 25.0, warn_overruns=False)
+
+    def body(now: float) -> None:
+        station.command_tick(now)
+        recorder.tick(now)
+        recorder.publish_status()
+
+    th = threading.Thread(target=loop.run, args=(body, stop), daemon=True)
+    th.start()
+    browser = _Browser()
+    press = lambda key: dash._recording_callback(dash.recorder.bind(RECORDER_BUTTONS[key]))(  # noqa: E731
+        Ev(client_id=4, target=None, client=browser)
+    )
+    try:
+        wait_for(lambda: "Ready" in dash.recording_text.content, 10.0, "recorder status in the dashboard")
+        press("start")
+        wait_for(lambda: "REC" in dash.recording_text.content, 10.0, "recording shown")
+        time.sleep(1.0)
+        press("stop_success")
+        wait_for(lambda: "Reset" in dash.recording_text.content, 30.0, "reset countdown shown")
+        assert "next episode in" in dash.recording_text.content
+        press("start")  # refused during the reset phase: the browser is told why
+        assert browser.notes and "reset phase" in browser.notes[-1][1]
+        for k, slider in dash.tlx_sliders.items():
+            slider._impl.value = 30.0 if k == "mental" else 60.0
+        dash._on_tlx(Ev(client_id=4, target=None, client=browser))
+        saved = sorted((tmp_path / "ds").glob("*.hdf5"))
+        assert len(saved) == 1
+        a = read_attrs(saved[0])
+        assert a["success"] is True and a["nasa_tlx"]["mental"] == 30.0 and a["nasa_tlx"]["effort"] == 60.0
+    finally:
+        stop.set()
+        th.join(5)
+        recorder.close()
+        st_node.close()
+        rec_node.close()
 
 
 def test_virtual_operator_publishes_ik_targets_and_pedal(ui: UiUnderTest) -> None:

@@ -114,22 +114,108 @@ MODE_CHOICES: dict[str, ModeChoice] = {
 
 @dataclass(frozen=True)
 class RecordingAction:
-    """A recording control (start, stop, discard), registered by the recorder when it exists."""
+    """A recording control bound to what runs it: a button in the Recording folder."""
 
     label: str
     run: Callable[[int | None], str]
     hint: str = ""
 
 
-#: Recording controls; empty until the recording issue registers its actions, so the UI shows no dead buttons.
+@dataclass(frozen=True)
+class RecorderButton:
+    """A button that sends one request to the recorder's ``recorder/control`` queryable."""
+
+    label: str
+    action: str
+    hint: str
+    success: bool | None = None
+
+
+#: The recorder's buttons, in order; the dashboard binds each to its :class:`RecorderCommander`.
+RECORDER_BUTTONS: dict[str, RecorderButton] = {
+    "start": RecorderButton("Start episode", "start", "Start recording an episode"),
+    "stop_success": RecorderButton("Stop: success", "stop", "Stop and save the episode, marked a success", True),
+    "stop_failure": RecorderButton("Stop: failure", "stop", "Stop and save the episode, marked a failure", False),
+    "discard": RecorderButton("Discard", "discard", "Drop the episode being recorded, or delete the last saved one"),
+    "rerecord": RecorderButton("Re-record", "rerecord", "Discard as above and record that episode again"),
+}
+
+#: Further recording controls other code may add (each becomes a button after the recorder's own).
 RECORDING_ACTIONS: dict[str, RecordingAction] = {}
 
 
 def register_recording_action(name: str, action: RecordingAction) -> None:
-    """The hook for the recorder: each registered action becomes a button in the Recording folder."""
+    """Add a recording button of your own; the recorder's are :data:`RECORDER_BUTTONS`."""
     if name in RECORDING_ACTIONS:
         raise ValueError(f"recording action {name!r} already registered")
     RECORDING_ACTIONS[name] = action
+
+
+class RecorderCommander:
+    """The recorder's queryable and status stream, for the dashboard (free of viser)."""
+
+    def __init__(self, node: Node, timeout_s: float) -> None:
+        self._node = node
+        self._timeout_s = timeout_s
+        self._key = keys.RECORDER_CONTROL.key(node.robot_id)
+        self._stamp = node.header_stamper(m.RecorderRequest)
+        self.status = node.latest(keys.RECORDER_STATUS, m.RecorderStatus)
+        self.last_reply: m.RecorderStatus | None = None
+
+    def request(self, client_id: int | None, action: str, **fields: object) -> ControlResult:
+        req = m.RecorderRequest(header=self._stamp(), action=action, **fields)  # type: ignore[arg-type]
+        try:
+            reply = self._node.request(self._key, req, m.RecorderStatus, timeout_s=self._timeout_s)
+        except TransportError as exc:
+            log.warning("recorder %s: %s", action, exc)
+            return ControlResult(False, f"Recorder: no answer ({exc})")
+        self.last_reply = reply
+        log.info("recorder %s by client %s: %s", action, client_id, reply.detail)
+        return ControlResult(reply.ok, f"Recorder: {reply.detail}")
+
+    def bind(self, button: RecorderButton) -> RecordingAction:
+        def run(client_id: int | None) -> str:
+            fields = {"success": button.success} if button.action == "stop" else {}
+            res = self.request(client_id, button.action, **fields)
+            if not res.ok:
+                raise RecorderRefused(res.text)
+            return res.text
+
+        return RecordingAction(button.label, run, button.hint)
+
+    def submit_tlx(self, client_id: int | None, ratings: dict[str, float]) -> ControlResult:
+        require(client_id, "recording: NASA-TLX")
+        return self.request(client_id, "tlx", tlx=dict(ratings))
+
+
+class RecorderRefused(Exception):
+    """The recorder answered but refused (its reason is the message)."""
+
+
+def recorder_markdown(st: m.RecorderStatus | None, age_s: float) -> str:
+    """The Recording folder's status line: state, episode time or reset countdown, the last summary."""
+    if st is None:
+        return "*recorder not heard yet* (`tripilot recorder` or `tripilot demo --record DIR`)"
+    if age_s > 3.0:
+        return f"*recorder silent for {age_s:.0f} s*"
+    head = {
+        "recording": f"**REC** episode {st.episode}: {st.elapsed_s:.1f} s ({st.condition or 'condition from channels'})",
+        "resetting": f"**Reset**: next episode in **{st.reset_remaining_s:.1f} s**",
+        "finalizing": "Saving the episode...",
+        "idle": f"Ready: {st.episodes_saved} saved",
+        "error": "**Recorder error**",
+    }[st.state]
+    lines = [head]
+    if st.error:
+        lines.append(f"⚠ {st.error}")
+    if st.last is not None:
+        s = st.last
+        flag = " **below rate**" if s.below_rate else ""
+        lines.append(
+            f"Last: episode {s.index}, {s.duration_s:.1f} s, {s.achieved_hz:.0f} Hz{flag}, success {s.success}, "
+            f"dropped {sum(s.dropped.values())}, late {s.late_tuples}, gaps {s.gaps}"
+        )
+    return "  \n".join(lines)
 
 
 CHANNELS: tuple[str, ...] = ("pedal", "force", "guidance")

@@ -46,11 +46,15 @@ from .config import UiConfig
 from .controls import (
     CHANNELS,
     MODE_CHOICES,
+    RECORDER_BUTTONS,
     RECORDING_ACTIONS,
     Commander,
     ControlResult,
     NotAuthorizedError,
+    RecorderCommander,
+    RecorderRefused,
     RecordingAction,
+    recorder_markdown,
     VirtualOperator,
     authorize,
     require,
@@ -63,6 +67,24 @@ from .plots import Plots, default_plots
 from .scene import DashboardScene, HandState
 
 log = logging.getLogger(__name__)
+
+#: NASA-TLX subscales as the questionnaire names them (the paper's tab:nasa_tlx), with the question asked.
+TLX_LABELS = {
+    "mental": "Mental demand",
+    "physical": "Physical demand",
+    "temporal": "Temporal demand",
+    "performance": "Performance",
+    "effort": "Effort",
+    "frustration": "Frustration",
+}
+TLX_HINTS = {
+    "mental": "How mentally demanding was the task? (0 very low, 100 very high)",
+    "physical": "How physically demanding was the task?",
+    "temporal": "How hurried or rushed was the pace of the task?",
+    "performance": "How successful were you? (0 perfect, 100 failure)",
+    "effort": "How hard did you have to work to reach your level of performance?",
+    "frustration": "How insecure, discouraged, irritated, stressed and annoyed were you?",
+}
 
 FIELD_VIEWS = ("off", "slice", "volume")
 
@@ -181,6 +203,7 @@ class Dashboard:
         self.presence = Presence(node, cfg.expected_services)
         self.stats = StatsPoller(node, self.presence, cfg.rates.stats_period_s, cfg.request_timeout_s)
         self.commander = Commander(node, cfg.request_timeout_s)
+        self.recorder = RecorderCommander(node, cfg.request_timeout_s)
         self.pinger = Pinger(node, cfg.expected_services, cfg.rates.ping_hz)
         self.pedal_cfg = cfg.pedal
         op = cfg.operator
@@ -263,10 +286,21 @@ class Dashboard:
                 for name, box in self.channel_boxes.items():
                     box.on_update(self._channel_callback(name))
                 self.channels_text = gui.add_markdown("*station not heard yet*")
-            if RECORDING_ACTIONS:
-                with gui.add_folder("Recording"):
-                    for action in RECORDING_ACTIONS.values():
-                        gui.add_button(action.label, hint=action.hint).on_click(self._recording_callback(action))
+            with gui.add_folder("Recording"):
+                self.recording_text = gui.add_markdown(recorder_markdown(None, 0.0))
+                actions = [self.recorder.bind(b) for b in RECORDER_BUTTONS.values()] + list(RECORDING_ACTIONS.values())
+                self.recording_buttons = {}
+                for action in actions:
+                    button = gui.add_button(action.label, hint=action.hint)
+                    button.on_click(self._recording_callback(action))
+                    self.recording_buttons[action.label] = button
+                with gui.add_folder("NASA-TLX (after an episode)", expand_by_default=False):
+                    self.tlx_sliders = {
+                        k: gui.add_slider(TLX_LABELS[k], 0.0, 100.0, 5.0, 50.0, hint=TLX_HINTS[k])
+                        for k in m.TLX_SUBSCALES
+                    }
+                    self.tlx_button = gui.add_button("Submit NASA-TLX", hint="Store the ratings with the last episode")
+                    self.tlx_button.on_click(self._on_tlx)
             with gui.add_folder("View"):
                 self.show_lidar = gui.add_checkbox("Lidar points", True)
                 self.show_clearance = gui.add_checkbox("Clearance ring", True)
@@ -412,12 +446,19 @@ class Dashboard:
     def _recording_callback(self, action: RecordingAction) -> Callable[[Any], None]:
         def run(cid: int | None) -> ControlResult:
             require(cid, f"recording: {action.label}")
-            return ControlResult(True, action.run(cid))
+            try:
+                return ControlResult(True, action.run(cid))
+            except RecorderRefused as exc:
+                return ControlResult(False, str(exc))
 
         def cb(event: Any) -> None:
             self._run_control(event, run)
 
         return cb
+
+    def _on_tlx(self, event: Any) -> None:
+        ratings = {k: float(s.value) for k, s in self.tlx_sliders.items()}
+        self._run_control(event, lambda cid: self.recorder.submit_tlx(cid, ratings))
 
     def _channel_callback(self, name: str) -> Callable[[Any], None]:
         def cb(event: Any) -> None:
@@ -683,6 +724,8 @@ class Dashboard:
             ping_one_way_ms={s: self.pinger.one_way_ms(s) for s in self.pinger.services},
         )
         self.status_html.content = status_html(snap)
+        rec = self.recorder.status.get()
+        self.recording_text.content = recorder_markdown(rec.msg if rec else None, rec.age_s(now_ns) if rec else 0.0)
         if rs is not None:
             mode = rs.msg.mode
             self.mode_text.content = f"Mode: **{mode}**" + (f" ({rs.msg.hold_reason})" if rs.msg.hold_reason else "")
