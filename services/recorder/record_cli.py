@@ -245,9 +245,17 @@ def _require_last(st: m.RecorderStatus) -> m.EpisodeSummary:
     return st.last
 
 
-def _set_channels(node: Node, channels: dict[str, bool], timeout_s: float) -> m.ChannelsReply:
-    req = m.ChannelsRequest(header=node.header_stamper(m.ChannelsRequest)(), **channels)
-    return node.request(keys.CHANNELS.key(node.robot_id), req, m.ChannelsReply, timeout_s=timeout_s)
+def _set_channels(node: Node, channels: dict[str, bool], timeout_s: float, tries: int = 3) -> m.ChannelsReply:
+    """Switch the station's channels; a starved station may miss one request, so ask up to ``tries`` times."""
+    for attempt in range(1, tries + 1):
+        req = m.ChannelsRequest(header=node.header_stamper(m.ChannelsRequest)(), **channels)
+        try:
+            return node.request(keys.CHANNELS.key(node.robot_id), req, m.ChannelsReply, timeout_s=timeout_s)
+        except TransportError:
+            if attempt == tries:
+                raise
+            log.warning("station did not answer the channel switch (try %d of %d); asking again", attempt, tries)
+    raise AssertionError("unreachable")
 
 
 def _auto(client: Client, args: argparse.Namespace) -> int:

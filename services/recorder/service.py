@@ -301,7 +301,9 @@ class Recorder:
     def _on_request(self, req: m.RecorderRequest) -> m.RecorderStatus:
         handler = _ACTIONS[req.action]
         ok, detail = handler(self, req)
-        if ok:
+        if req.action == "status":
+            log.debug("recorder: status: %s", detail)
+        elif ok:
             log.info("recorder: %s: %s", req.action, detail)
         else:
             log.warning("recorder: %s refused: %s", req.action, detail)
