@@ -86,8 +86,21 @@ def main() -> int:
     station = SyntheticStation(station_node, rates)
     rec = Proc(
         "bench-recorder",
-        ["recorder", "--connect", f"tcp/127.0.0.1:{port}", "--robot-id", rid, "--dataset", str(ds),
-         "--set", "recording.reset_s=0", "--set", "recording.keep_raw=true", "--log-level", "WARNING"],
+        [
+            "recorder",
+            "--connect",
+            f"tcp/127.0.0.1:{port}",
+            "--robot-id",
+            rid,
+            "--dataset",
+            str(ds),
+            "--set",
+            "recording.reset_s=0",
+            "--set",
+            "recording.keep_raw=true",
+            "--log-level",
+            "WARNING",
+        ],
     )
     client = Client(client_node, timeout_s=10.0)
     try:
@@ -103,8 +116,10 @@ def main() -> int:
         robot.start()
         station.start()
         time.sleep(2.0)
-        print(f"frames: colour JPEG {len(robot.jpeg) / 1e3:.0f} kB, depth zlib {len(robot.depth) / 1e3:.0f} kB "
-              f"({args.width}x{args.height}); load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
+        print(
+            f"frames: colour JPEG {len(robot.jpeg) / 1e3:.0f} kB, depth zlib {len(robot.depth) / 1e3:.0f} kB "
+            f"({args.width}x{args.height}); load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores"
+        )
 
         # -- throughput
         sent0 = dict(robot.sent)
@@ -127,8 +142,10 @@ def main() -> int:
             received = json.loads(h.attrs["summary"])["received"]
         raw = Path(last.path).with_suffix(".tplog")
         raw_mb = raw.stat().st_size / 1e6 if raw.exists() else float("nan")
-        print(f"\nthroughput: {args.seconds:.0f} s episode, {last.tuples} tuples at {last.achieved_hz:.1f} Hz "
-              f"(below rate: {last.below_rate})")
+        print(
+            f"\nthroughput: {args.seconds:.0f} s episode, {last.tuples} tuples at {last.achieved_hz:.1f} Hz "
+            f"(below rate: {last.below_rate})"
+        )
         print(f"  {'stream':<26}{'published':>10}{'logged':>10}{'dropped':>9}")
         total_drop_cam = 0
         for k in sorted(sent):
@@ -139,13 +156,19 @@ def main() -> int:
             if k.startswith("camera/"):
                 total_drop_cam += drop
             print(f"  {k:<26}{sent[k]:>10}{got:>10}{drop:>9}")
-        print(f"  {'command':<26}{station.sent - cmd0:>10}{received.get('command', 0):>10}"
-              f"{max(0, station.sent - cmd0 - received.get('command', 0)):>9}")
-        print(f"  camera frames dropped in total: {total_drop_cam}; recorder's own queue drops: "
-              f"{sum(v for k, v in last.dropped.items() if k.startswith('camera'))} (sequence gaps included)")
-        print(f"  recorder CPU: {100 * cpu / wall:.0f} % of one core; raw log {raw_mb:.0f} MB = "
-              f"{raw_mb / args.seconds:.1f} MB/s written; episode closed in {last.close_ms:.0f} ms "
-              f"(HDF5 {Path(last.path).stat().st_size / 1e6:.0f} MB)")
+        print(
+            f"  {'command':<26}{station.sent - cmd0:>10}{received.get('command', 0):>10}"
+            f"{max(0, station.sent - cmd0 - received.get('command', 0)):>9}"
+        )
+        print(
+            f"  camera frames dropped in total: {total_drop_cam}; recorder's own queue drops: "
+            f"{sum(v for k, v in last.dropped.items() if k.startswith('camera'))} (sequence gaps included)"
+        )
+        print(
+            f"  recorder CPU: {100 * cpu / wall:.0f} % of one core; raw log {raw_mb:.0f} MB = "
+            f"{raw_mb / args.seconds:.1f} MB/s written; episode closed in {last.close_ms:.0f} ms "
+            f"(HDF5 {Path(last.path).stat().st_size / 1e6:.0f} MB)"
+        )
 
         # -- close time
         closes: list[float] = []
@@ -166,10 +189,14 @@ def main() -> int:
                 os.fsync(f.fileno())
             copies.append((time.perf_counter() - t_c) * 1e3)
             (work / "copy.tplog").unlink()
-        print(f"\nclosing a {args.close_seconds:.0f} s episode ({args.close_episodes} episodes): "
-              f"median {pct(closes, 50):.0f} ms, p99 {pct(closes, 99):.0f} ms (stop request -> HDF5 saved)")
-        print(f"  baseline, copying its raw log once (+fsync): median {pct(copies, 50):.0f} ms, "
-              f"p99 {pct(copies, 99):.0f} ms; LeRobot's recorder: reported 30000-40000 ms")
+        print(
+            f"\nclosing a {args.close_seconds:.0f} s episode ({args.close_episodes} episodes): "
+            f"median {pct(closes, 50):.0f} ms, p99 {pct(closes, 99):.0f} ms (stop request -> HDF5 saved)"
+        )
+        print(
+            f"  baseline, copying its raw log once (+fsync): median {pct(copies, 50):.0f} ms, "
+            f"p99 {pct(copies, 99):.0f} ms; LeRobot's recorder: reported 30000-40000 ms"
+        )
 
         # -- export
         from tripilot.services.recorder.lerobot import _decode_jpeg, export
@@ -189,8 +216,10 @@ def main() -> int:
                             n_dec += 1
         dec_s = time.perf_counter() - t_d
         cams = 3
-        print(f"\nLeRobot v3 export ({res.codec}): {res.frames} frames x {cams} cameras in {res.seconds:.1f} s = "
-              f"{res.fps:.1f} frames/s ({res.fps * cams:.0f} camera images/s)")
+        print(
+            f"\nLeRobot v3 export ({res.codec}): {res.frames} frames x {cams} cameras in {res.seconds:.1f} s = "
+            f"{res.fps:.1f} frames/s ({res.fps * cams:.0f} camera images/s)"
+        )
         print(f"  baseline, decoding the same JPEGs only: {n_dec / dec_s:.0f} camera images/s")
     finally:
         robot.close()

@@ -84,14 +84,24 @@ COMMANDS: dict[str, Command] = {
             service=True,
             config_class="RecorderServiceConfig",
         ),
-        Command("record", "start, stop, discard episodes on the recorder (or single keys)", "tripilot.services.recorder.record_cli"),
+        Command(
+            "record",
+            "start, stop, discard episodes on the recorder (or single keys)",
+            "tripilot.services.recorder.record_cli",
+        ),
         Command(
             "episodes",
             "list, show, validate, delete, recover episodes; export to LeRobot v3",
             "tripilot.services.recorder.episodes_cli",
         ),
-        Command("metrics", "teleoperation metrics of a dataset: table, JSON, plots", "tripilot.services.recorder.metrics"),
-        Command("replay", "replay an episode's commands on the MuJoCo robot and report drift", "tripilot.services.recorder.replay"),
+        Command(
+            "metrics", "teleoperation metrics of a dataset: table, JSON, plots", "tripilot.services.recorder.metrics"
+        ),
+        Command(
+            "replay",
+            "replay an episode's commands on the MuJoCo robot and report drift",
+            "tripilot.services.recorder.replay",
+        ),
         Command(
             "demo",
             "start router, MuJoCo robot, scripted station and dashboard on this machine",

@@ -28,7 +28,6 @@ import itertools
 import math
 import os
 import socket
-import time
 from collections.abc import Iterator
 from typing import Annotated, Any, ClassVar, Literal, TypeVar
 

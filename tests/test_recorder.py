@@ -313,9 +313,12 @@ def test_unwritable_dataset_refuses_to_start_with_a_clear_error(router, tmp_path
     blocker.write_text("x")
     ro = tmp_path / "ro"
     ro.mkdir()
-    mounted = os.geteuid() == 0 and not subprocess.run(
-        ["mount", "-t", "tmpfs", "-o", "ro,size=1m", "tmpfs", str(ro)], capture_output=True
-    ).returncode
+    mounted = (
+        os.geteuid() == 0
+        and not subprocess.run(
+            ["mount", "-t", "tmpfs", "-o", "ro,size=1m", "tmpfs", str(ro)], capture_output=True
+        ).returncode
+    )
     if not mounted:
         ro.chmod(0o500)
     rig = Rig(router, ro)
@@ -341,8 +344,17 @@ def test_sigkill_mid_episode_loses_at_most_a_second_and_is_recoverable(router, t
     station.start()
     rec = Proc(
         "recorder-kill",
-        ["recorder", "--connect", f"tcp/127.0.0.1:{router}", "--robot-id", rid, "--dataset", str(ds),
-         "--set", "recording.reset_s=0"],
+        [
+            "recorder",
+            "--connect",
+            f"tcp/127.0.0.1:{router}",
+            "--robot-id",
+            rid,
+            "--dataset",
+            str(ds),
+            "--set",
+            "recording.reset_s=0",
+        ],
     )
     try:
         client = Client(client_node, timeout_s=5.0)
@@ -363,7 +375,9 @@ def test_sigkill_mid_episode_loses_at_most_a_second_and_is_recoverable(router, t
         assert len(logs) == 1
         assert ep_mod.validate(ds / "episode_000000.hdf5") == []
         out = subprocess.run(
-            ["python", "-m", "tripilot.services.cli", "episodes", "recover", str(ds)], capture_output=True, text=True,
+            ["python", "-m", "tripilot.services.cli", "episodes", "recover", str(ds)],
+            capture_output=True,
+            text=True,
             timeout=120,
         )
         assert out.returncode == 0, out.stdout + out.stderr
@@ -494,7 +508,7 @@ def test_drift_is_zero_for_an_identical_trajectory_and_measures_offsets():
     t = np.linspace(0, 2, 101)
     q = np.stack([np.sin(t + j) for j in range(12)], axis=1)
     pose = np.stack([0.3 * t, 0.1 * t, 0.2 * t], axis=1)
-    same = drift(t, q, pose, t, q, pose + [5.0, -2.0, 0.0])  # another start pose: same relative path
+    same = drift(t, q, pose, t, q, pose + np.array([5.0, -2.0, 0.0]))  # another start pose: same relative path
     assert same.joint_max_rad < 1e-9 and same.base_max_m < 1e-9
     off = drift(t, q, pose, t, q + 0.01, pose * [1.1, 1.0, 1.0])
     assert abs(off.joint_rms_rad - 0.01) < 1e-9 and abs(off.base_end_m - 0.06) < 1e-6

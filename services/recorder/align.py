@@ -324,7 +324,9 @@ def _gaps(valid: np.ndarray, t_rel_s: np.ndarray, stream: str) -> list[dict[str,
             j = k
             while j < n and not valid[j]:
                 j += 1
-            out.append({"stream": stream, "start_s": float(t_rel_s[k]), "end_s": float(t_rel_s[j - 1]), "tuples": j - k})
+            out.append(
+                {"stream": stream, "start_s": float(t_rel_s[k]), "end_s": float(t_rel_s[j - 1]), "tuples": j - k}
+            )
             k = j
         else:
             k += 1
@@ -387,7 +389,8 @@ def align(ep: LoadedEpisode, cfg: AlignConfig, cameras: tuple[str, ...]) -> Alig
             a = np.stack([np.asarray(get(x), dtype=np.float64) for x in sm])
             v = a[lo] * (1 - w) + a[hi] * w
             v[~st_valid] = np.nan
-            return v.astype(np.float32)
+            out: np.ndarray = v.astype(np.float32)
+            return out
 
         def qorder(q: np.ndarray, g: np.ndarray) -> np.ndarray:
             return np.concatenate([q[:6], g[:1], q[6:12], g[1:2]])
@@ -396,13 +399,13 @@ def align(ep: LoadedEpisode, cfg: AlignConfig, cameras: tuple[str, ...]) -> Alig
         arrays["observations/qvel"] = interp(lambda x: qorder(x.arm_dq_radps, np.zeros(2)))
         arrays["observations/effort"] = interp(lambda x: qorder(x.arm_tau_nm, x.gripper_effort_nm))
         arrays["observations/base_velocity"] = interp(lambda x: x.base_twist.as_array())
-        arrays["state/base_pose"] = interp(lambda x: np.asarray([x.base_pose.x_m, x.base_pose.y_m, x.base_pose.yaw_rad]))
+        arrays["state/base_pose"] = interp(
+            lambda x: np.asarray([x.base_pose.x_m, x.base_pose.y_m, x.base_pose.yaw_rad])
+        )
         arrays["state/arm_q_target_rad"] = interp(lambda x: x.arm_q_target_rad)
         arrays["state/base_twist_applied"] = interp(lambda x: x.base_twist_applied.as_array())
         newest = np.where(st_valid, _newest_index(ts, t_q, st_gap + period_ns, period_ns), -1)
-        arrays["state/mode"] = np.asarray(
-            [m.MODES.index(sm[i].mode) if i >= 0 else -1 for i in newest], dtype=np.int8
-        )
+        arrays["state/mode"] = np.asarray([m.MODES.index(sm[i].mode) if i >= 0 else -1 for i in newest], dtype=np.int8)
         arrays["state/watchdog_tripped"] = _stack([np.asarray(x.watchdog_tripped) for x in sm], newest)
         arrays["state/command_age_ms"] = _stack([np.asarray(x.command_age_ms) for x in sm], newest)
         arrays["state/fault_active"] = _stack([np.asarray(bool(x.faults)) for x in sm], newest)
@@ -444,9 +447,7 @@ def align(ep: LoadedEpisode, cfg: AlignConfig, cameras: tuple[str, ...]) -> Alig
                 if all(fname in f and f[fname].shape == fields[0][fname].shape for f in fields):
                     arrays[f"{spec.group}/{fname}"] = _stack([f[fname] for f in fields], idx)
         if name == "cue_status" and items:
-            chans = [
-                np.asarray([c in x.msg.channels_enabled for c in ("pedal", "force", "guidance")]) for x in items
-            ]
+            chans = [np.asarray([c in x.msg.channels_enabled for c in ("pedal", "force", "guidance")]) for x in items]
             arrays["cues/channels"] = _stack(chans, idx)
         gaps += _gaps(valid | ~cmd_valid, t_rel, name)
     if "clearance/clearance_m" in arrays:

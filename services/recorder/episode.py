@@ -229,8 +229,8 @@ def write_hdf5(
                 "t_s", data=np.asarray([(scans[i].t_ns - ep.t_start_ns) * 1e-9 for i in used], dtype=np.float64)
             )
         lid.create_dataset("index", data=np.asarray([row[int(i)] if i >= 0 else -1 for i in al.lidar_choice]))
-        for k, v in (extra_attrs or {}).items():
-            a[k] = v
+        for name, value in (extra_attrs or {}).items():
+            a[name] = value
 
 
 def close_log(
@@ -375,9 +375,9 @@ def validate(path: Path) -> list[str]:
                     problems.append(f"{cam}: compress_len and images_valid disagree")
                 if np.any(cl[ci] > h[key].shape[1]):
                     problems.append(f"{cam}: compress_len exceeds the padded width")
-                k = int(np.argmax(cl[ci] > 0)) if np.any(cl[ci] > 0) else -1
-                if k >= 0 and bytes(h[key][k, :2]) != b"\xff\xd8":
-                    problems.append(f"{cam}: frame {k} is not a JPEG")
+                first = int(np.argmax(cl[ci] > 0)) if np.any(cl[ci] > 0) else -1
+                if first >= 0 and bytes(h[key][first, :2]) != b"\xff\xd8":
+                    problems.append(f"{cam}: frame {first} is not a JPEG")
         valid_rows = h["valid"][:] if "valid" in h else np.ones(n, dtype=bool)
         q = h["observations/qpos"][:]
         if np.any(~np.isfinite(q[valid_rows])):

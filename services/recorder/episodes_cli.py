@@ -103,8 +103,10 @@ def _list(args: argparse.Namespace) -> int:
     if not rows:
         print(f"{args.dataset}: no episodes")
         return 0
-    print(f"{'ep':>4} {'status':<10} {'len s':>6} {'tuples':>6} {'Hz':>5} {'condition':<14} {'success':<7} "
-          f"{'TLX':>5} {'drop':>5} {'late':>5} {'gaps':>4}")
+    print(
+        f"{'ep':>4} {'status':<10} {'len s':>6} {'tuples':>6} {'Hz':>5} {'condition':<14} {'success':<7} "
+        f"{'TLX':>5} {'drop':>5} {'late':>5} {'gaps':>4}"
+    )
     for r in rows:
         if "tuples" not in r:
             print(f"{r['index']!s:>4} {r['status']}")
@@ -193,8 +195,10 @@ def _recover(args: argparse.Namespace) -> int:
             print(f"{lp.name}: cannot recover: {exc}")
             continue
         s = res.summary
-        print(f"{lp.name} -> {res.path.name}: {s['tuples']} tuples, {s['duration_s']:.1f} s, status "
-              f"{read_attrs(res.path)['status']}")
+        print(
+            f"{lp.name} -> {res.path.name}: {s['tuples']} tuples, {s['duration_s']:.1f} s, status "
+            f"{read_attrs(res.path)['status']}"
+        )
     return 1 if failed else 0
 
 
@@ -224,8 +228,10 @@ def _export(args: argparse.Namespace) -> int:
             continue
         eps.append(p)
     res = export(eps, args.out, overwrite=args.overwrite, progress=sys.stderr.isatty())
-    print(f"{res.out}: {res.episodes} episodes, {res.frames} frames in {res.seconds:.1f} s "
-          f"({res.fps:.0f} frames/s, video codec {res.codec})")
+    print(
+        f"{res.out}: {res.episodes} episodes, {res.frames} frames in {res.seconds:.1f} s "
+        f"({res.fps:.0f} frames/s, video codec {res.codec})"
+    )
     return 0
 
 

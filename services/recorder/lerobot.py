@@ -28,7 +28,7 @@ import time
 from dataclasses import dataclass
 from fractions import Fraction
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -78,8 +78,8 @@ class _Video:
         import av
 
         path.parent.mkdir(parents=True, exist_ok=True)
-        self.container = av.open(str(path), "w")
-        self.stream = self.container.add_stream(codec, rate=fps)
+        self.container: Any = av.open(str(path), "w")
+        self.stream = cast(Any, self.container.add_stream(codec, rate=fps))
         self.stream.width = width
         self.stream.height = height
         self.stream.pix_fmt = "yuv420p"
@@ -174,7 +174,9 @@ def export(episodes: list[Path], out: Path, *, overwrite: bool = False, progress
             n = int(rows.size)
             task = str(a.get("task", "")) or "task"
             ti = tasks.setdefault(task, len(tasks))
-            cols["action"] += list(np.concatenate([h["base_action"][:], h["action"][:]], axis=1)[rows].astype(np.float32))
+            cols["action"] += list(
+                np.concatenate([h["base_action"][:], h["action"][:]], axis=1)[rows].astype(np.float32)
+            )
             cols["observation.state"] += list(h["observations/qpos"][:][rows].astype(np.float32))
             cols["observation.effort"] += list(h["observations/effort"][:][rows].astype(np.float32))
             cols["observation.base_velocity"] += list(h["observations/base_velocity"][:][rows].astype(np.float32))
@@ -211,7 +213,9 @@ def export(episodes: list[Path], out: Path, *, overwrite: bool = False, progress
                     k = int(first_valid[0])
                     img0 = _decode_jpeg(bytes(ds[k, : cl[ci, k]]))
                     shape[cam] = (img0.shape[0], img0.shape[1])
-                    videos[key] = _Video(out / "videos" / key / "chunk-000" / "file-000.mp4", fps, img0.shape[1], img0.shape[0], codec)
+                    videos[key] = _Video(
+                        out / "videos" / key / "chunk-000" / "file-000.mp4", fps, img0.shape[1], img0.shape[0], codec
+                    )
                 vid = videos[key]
                 row[f"videos/{key}/chunk_index"] = 0
                 row[f"videos/{key}/file_index"] = 0
@@ -260,15 +264,13 @@ def export(episodes: list[Path], out: Path, *, overwrite: bool = False, progress
     pq.write_table(table, out / "data" / "chunk-000" / "file-000.parquet")
     (out / "meta" / "episodes" / "chunk-000").mkdir(parents=True, exist_ok=True)
     pq.write_table(pa.Table.from_pylist(ep_rows), out / "meta" / "episodes" / "chunk-000" / "file-000.parquet")
-    pq.write_table(
-        pa.table({"task_index": list(tasks.values()), "task": list(tasks)}), out / "meta" / "tasks.parquet"
-    )
+    pq.write_table(pa.table({"task_index": list(tasks.values()), "task": list(tasks)}), out / "meta" / "tasks.parquet")
     stats: dict[str, Any] = {
         k: _stats(np.asarray(cols[k]))
         for k in ("action", "observation.state", "observation.effort", "observation.base_velocity")
     }
-    for k in ("timestamp", "frame_index", "episode_index", "index", "task_index"):
-        stats[k] = _stats(np.asarray(cols[k], dtype=np.float64)[:, None])
+    for name in ("timestamp", "frame_index", "episode_index", "index", "task_index"):
+        stats[name] = _stats(np.asarray(cols[name], dtype=np.float64)[:, None])
     for cam, samples in image_samples.items():
         px = np.concatenate(samples) if samples else np.zeros((1, 3))
         s = _stats(px)

@@ -49,7 +49,7 @@ def episode_metrics(path: Path, cfg: MetricsConfig) -> dict[str, Any]:
     import h5py
 
     a = read_attrs(path)
-    summary = a.get("summary") if isinstance(a.get("summary"), dict) else {}
+    summary: dict[str, Any] = a["summary"] if isinstance(a.get("summary"), dict) else {}
     with h5py.File(path, "r") as h:
         t = h["timestamp_s"][:]
         n = t.size
@@ -298,9 +298,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-plots", action="store_true", help="table and JSON only")
     d = MetricsConfig()
     p.add_argument("--m-min", type=float, default=d.m_min, help=f"low-manipulability threshold (default {d.m_min})")
-    p.add_argument(
-        "--low-clearance-m", type=float, default=d.low_clearance_m, help=f"default {d.low_clearance_m} m"
-    )
+    p.add_argument("--low-clearance-m", type=float, default=d.low_clearance_m, help=f"default {d.low_clearance_m} m")
     p.add_argument(
         "--collision-clearance-m",
         type=float,

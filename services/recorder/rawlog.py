@@ -47,7 +47,7 @@ Opener = Callable[[Path], BinaryIO]
 
 
 def _default_open(path: Path) -> BinaryIO:
-    return open(path, "xb", buffering=0)  # noqa: SIM115 - the writer thread owns it
+    return open(path, "xb", buffering=0)
 
 
 def encode_record(key: str, t_recv_ns: int, payload: bytes) -> bytes:

@@ -26,6 +26,8 @@ import threading
 import time
 from typing import Any
 
+import msgspec
+
 from tripilot.shared import keys
 from tripilot.shared import messages as m
 from tripilot.shared.errors import ConfigError, TransportError, TripilotError
@@ -38,7 +40,9 @@ log = logging.getLogger(__name__)
 
 def add_client_arguments(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("network")
-    g.add_argument("--connect", metavar="ENDPOINT", action="append", help="router endpoint (default tcp/127.0.0.1:7447)")
+    g.add_argument(
+        "--connect", metavar="ENDPOINT", action="append", help="router endpoint (default tcp/127.0.0.1:7447)"
+    )
     g.add_argument("--robot-id", default="robot", help="robot id (default: robot; the demo uses demo)")
     g.add_argument("--mode", choices=("client", "peer"), default="client", help="client (behind a router) or peer")
     g.add_argument("--timeout", type=float, default=10.0, metavar="S", help="wait this long for answers (default 10)")
@@ -316,7 +320,7 @@ def run(args: argparse.Namespace) -> int:
         if action == "status":
             st = client.request("status")
             if args.json:
-                print(json.dumps(m.msgspec.to_builtins(st, enc_hook=m._enc_hook), indent=2, default=str))
+                print(json.dumps(msgspec.to_builtins(st), indent=2, default=str))
             else:
                 print(format_status(st))
                 if st.last is not None:

@@ -52,7 +52,9 @@ class Drift:
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("episode", help="episode_NNNNNN.hdf5, or DATASET:N")
-    p.add_argument("--connect", metavar="ENDPOINT", help="router to run on (to watch in the dashboard); default: private")
+    p.add_argument(
+        "--connect", metavar="ENDPOINT", help="router to run on (to watch in the dashboard); default: private"
+    )
     p.add_argument("--robot-id", default="replay", help="robot id of the replayed robot (default: replay)")
     p.add_argument("--scene", default="room", help="MuJoCo scene (default: room, the demo's)")
     p.add_argument("--lead-in", type=float, default=2.0, metavar="S", help="time to reach the first pose (default 2)")
@@ -69,8 +71,14 @@ def _relative(pose: np.ndarray) -> np.ndarray:
     return np.stack([c * dx + s * dy, -s * dx + c * dy, yaw], axis=1)
 
 
-def drift(t_rec: np.ndarray, q_rec: np.ndarray, pose_rec: np.ndarray, t_rep: np.ndarray, q_rep: np.ndarray,
-          pose_rep: np.ndarray) -> Drift:
+def drift(
+    t_rec: np.ndarray,
+    q_rec: np.ndarray,
+    pose_rec: np.ndarray,
+    t_rep: np.ndarray,
+    q_rep: np.ndarray,
+    pose_rep: np.ndarray,
+) -> Drift:
     """Compare a replay (its own times from its first tuple) with the recording on the recording's times."""
     ok = np.isfinite(q_rec).all(axis=1) & np.isfinite(pose_rec).all(axis=1) & (t_rec <= t_rep[-1]) & (t_rec >= t_rep[0])
     t = t_rec[ok]

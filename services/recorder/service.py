@@ -194,7 +194,12 @@ class Recorder:
         cam_key = keys.CAMERA.key(node.robot_id, camera="*", stream="*")
         self._subs.append(node.session.declare_subscriber(cam_key, self._on_camera))
         node.queryable(keys.RECORDER_CONTROL.key(node.robot_id), m.RecorderRequest, self._on_request)
-        log.info("recorder: dataset %s, tuples at %.0f Hz, reset phase %.1f s", self.dataset, self.rc.rate_hz, self.rc.reset_s)
+        log.info(
+            "recorder: dataset %s, tuples at %.0f Hz, reset phase %.1f s",
+            self.dataset,
+            self.rc.rate_hz,
+            self.rc.reset_s,
+        )
 
     # -- streams ---------------------------------------------------------------------
 

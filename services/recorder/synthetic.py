@@ -207,7 +207,9 @@ class SyntheticRobot:
 class SyntheticStation:
     """WholeBodyCommand (the same joint signal as the robot's state), cues and cue status."""
 
-    def __init__(self, node: Node, rates: Rates | None = None, channels: tuple[str, ...] = ("pedal", "force", "guidance")) -> None:
+    def __init__(
+        self, node: Node, rates: Rates | None = None, channels: tuple[str, ...] = ("pedal", "force", "guidance")
+    ) -> None:
         self.node = node
         self.rates = rates or Rates()
         self.channels = channels

@@ -178,7 +178,7 @@ class RecorderCommander:
             fields = {"success": button.success} if button.action == "stop" else {}
             res = self.request(client_id, button.action, **fields)
             if not res.ok:
-                raise RecorderRefused(res.text)
+                raise RecorderRefusedError(res.text)
             return res.text
 
         return RecordingAction(button.label, run, button.hint)
@@ -188,7 +188,7 @@ class RecorderCommander:
         return self.request(client_id, "tlx", tlx=dict(ratings))
 
 
-class RecorderRefused(Exception):
+class RecorderRefusedError(Exception):
     """The recorder answered but refused (its reason is the message)."""
 
 
@@ -199,7 +199,7 @@ def recorder_markdown(st: m.RecorderStatus | None, age_s: float) -> str:
     if age_s > 3.0:
         return f"*recorder silent for {age_s:.0f} s*"
     head = {
-        "recording": f"**REC** episode {st.episode}: {st.elapsed_s:.1f} s ({st.condition or 'condition from channels'})",
+        "recording": f"**REC** episode {st.episode}: {st.elapsed_s:.1f} s ({st.condition or 'from the channels'})",
         "resetting": f"**Reset**: next episode in **{st.reset_remaining_s:.1f} s**",
         "finalizing": "Saving the episode...",
         "idle": f"Ready: {st.episodes_saved} saved",

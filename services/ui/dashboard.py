@@ -52,11 +52,11 @@ from .controls import (
     ControlResult,
     NotAuthorizedError,
     RecorderCommander,
-    RecorderRefused,
+    RecorderRefusedError,
     RecordingAction,
-    recorder_markdown,
     VirtualOperator,
     authorize,
+    recorder_markdown,
     require,
 )
 from .feeds import Feeds, Pinger, Presence, StatsPoller
@@ -448,7 +448,7 @@ class Dashboard:
             require(cid, f"recording: {action.label}")
             try:
                 return ControlResult(True, action.run(cid))
-            except RecorderRefused as exc:
+            except RecorderRefusedError as exc:
                 return ControlResult(False, str(exc))
 
         def cb(event: Any) -> None:
