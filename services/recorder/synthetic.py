@@ -14,7 +14,6 @@ from __future__ import annotations
 import io
 import math
 import threading
-import time
 import zlib
 from dataclasses import dataclass
 
@@ -28,6 +27,11 @@ from tripilot.shared.transport import Node, Publisher
 
 ARM_NAMES = tuple(desc.ARM_JOINT_NAMES)
 GRIPPER_NAMES = tuple(desc.GRIPPER_NAMES)
+
+
+def true_time_s(node: Node, header: m.Header) -> float:
+    """The true time (this host's monotonic clock) of a header stamped on ``node``'s possibly offset clock."""
+    return (header.t_mono_ns - node.clock.offset_ns) * 1e-9
 
 
 def joint_signal(t_s: float) -> np.ndarray:
@@ -101,13 +105,14 @@ class SyntheticRobot:
         self.sent[name] = self.sent.get(name, 0) + 1
 
     def state_tick(self, _now: float) -> None:
-        t = time.monotonic()
+        h = self._state.header()
+        t = true_time_s(self.node, h)  # the signal at the stamp's instant, however late this thread runs
         q = joint_signal(t)
         b = base_signal(t)
         n = len(ARM_NAMES)
         self._state.put(
             m.RobotState(
-                header=self._state.header(),
+                header=h,
                 backend=self.backend,
                 mode="TELEOP",
                 hold_reason="",
@@ -224,12 +229,13 @@ class SyntheticStation:
         self.sent = 0
 
     def command_tick(self, _now: float) -> None:
-        t = time.monotonic()
+        h = self._cmd.header()
+        t = true_time_s(self.node, h)
         q = joint_signal(t)
         b = base_signal(t)
         self._cmd.put(
             m.WholeBodyCommand(
-                header=self._cmd.header(),
+                header=h,
                 base_twist=m.Twist2D.from_array(b),
                 base_twist_pedal=m.Twist2D.from_array(b),
                 base_twist_intent=m.Twist2D(),
