@@ -41,6 +41,7 @@ class Rig:
     """Synthetic robot and station (clocks offset on purpose) and an in-process recorder."""
 
     def __init__(self, port: int, dataset: Path, rid: str = "rec", opener=None, rates: Rates | None = None, **rc):
+        self.port = port
         self.robot_node = Node("robot", rid, zenoh_cfg(port), clock=Clock(ROBOT_OFFSET_NS))
         self.station_node = Node("station", rid, zenoh_cfg(port), clock=Clock(STATION_OFFSET_NS))
         self.rec_node = Node("recorder", rid, zenoh_cfg(port))
@@ -542,3 +543,84 @@ def test_replay_drives_the_mujoco_robot_along_the_recorded_commands(tmp_path):
     assert d.tuples > 100
     assert d.joint_rms_rad < 0.1
     assert d.base_end_m < 0.1 and d.base_max_m < 0.15
+
+
+# --------------------------------------------------------------------------- capture stamps and the CLI
+
+
+def test_camera_frames_carry_their_capture_time():
+    from tripilot.services.robot.service import encode_image
+    from tripilot.shared.devices import CameraImage
+
+    img = CameraImage(
+        camera="head",
+        stream="color",
+        t_mono_ns=123_456_789,
+        pixels=np.zeros((8, 8, 3), dtype=np.uint8),
+        fx_px=1.0,
+        fy_px=1.0,
+        cx_px=4.0,
+        cy_px=4.0,
+        T_base_camera=np.eye(4),
+    )
+    header = m.Stamper("robot@h:1", m.CameraFrame.VERSION)()
+    frame = m.decode(m.encode(encode_image(header, img, 80)), expect=m.CameraFrame)
+    assert frame.capture_t_mono_ns == 123_456_789 and frame.header.t_mono_ns != 123_456_789
+
+
+def test_realsense_capture_stamp_from_the_host_clock_domain_else_arrival():
+    from tripilot.shared.hardware.realsense import capture_mono_ns
+
+    class Frames:
+        def __init__(self, domain: str, ts_ms: float) -> None:
+            self.domain, self.ts_ms = domain, ts_ms
+
+        def get_frame_timestamp_domain(self):
+            return f"timestamp_domain.{self.domain}"
+
+        def get_timestamp(self):
+            return self.ts_ms
+
+    mono, wall = 50_000_000_000, 1_700_000_000_000_000_000
+    # Captured 30 ms ago on the host's clock: the stamp is 30 ms before now on the monotonic clock.
+    got = capture_mono_ns(Frames("global_time", (wall - 30_000_000) / 1e6), mono, wall)
+    assert abs(got - (mono - 30_000_000)) < 1_000  # librealsense's stamps are float milliseconds
+    assert capture_mono_ns(Frames("hardware_clock", 12345.0), mono, wall) == mono  # the camera's own clock
+    assert capture_mono_ns(Frames("system_time", (wall - 5_000_000_000) / 1e6), mono, wall) == mono  # implausible
+
+
+def test_record_cli_actions_and_single_keys(rig, capsys):
+    from tripilot.services.cli import main
+
+    net = ["--connect", f"tcp/127.0.0.1:{rig.port}", "--robot-id", "rec"]
+    assert main(["record", *net, "start", "--task", "wipe"]) == 0
+    assert "recording" in capsys.readouterr().out
+    time.sleep(0.5)
+    assert main(["record", *net, "stop", "--fail"]) == 0
+    out = capsys.readouterr().out
+    assert "success False" in out and "saved in" in out
+    assert main(["record", *net, "status"]) == 0
+    assert "1 saved" in capsys.readouterr().out
+    # Single keys from a pipe (a terminal gets cbreak mode; the keys are the same).
+    p = subprocess.Popen(
+        ["python", "-m", "tripilot.services.cli", "record", *net],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    try:
+        p.stdin.write(" ")
+        p.stdin.flush()
+        wait_for(lambda: rig.recorder.state == "recording", 30.0, "space started an episode")
+        time.sleep(0.5)
+        p.stdin.write("s")
+        p.stdin.flush()
+        wait_for(lambda: rig.recorder.saved == 2, 30.0, "s stopped it as a success")
+        p.stdin.write("q")
+        p.stdin.flush()
+        out, _ = p.communicate(timeout=30)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode == 0 and "success True" in out, out
