@@ -70,6 +70,7 @@ def main() -> int:
     ap.add_argument("--close-seconds", type=float, default=15.0, help="their length (default 15, LeRobot's figure)")
     ap.add_argument("--width", type=int, default=640)
     ap.add_argument("--height", type=int, default=480)
+    ap.add_argument("--depth", choices=("raw_log", "hdf5", "off"), default="raw_log", help="recording.depth")
     ap.add_argument("--dir", type=Path, help="dataset folder (default: a temporary one, removed afterwards)")
     args = ap.parse_args()
 
@@ -130,17 +131,19 @@ def main() -> int:
         st = client.request("stop")
         wall = time.monotonic() - t0
         cpu = children_cpu_s(rec.p.pid) - cpu0
+        sent_at_stop = dict(robot.sent)
+        cmd_at_stop = station.sent
         st = _wait_saved(client, 0)
         last = st.last
         assert last is not None, st.error
-        sent = {k: robot.sent.get(k, 0) - sent0.get(k, 0) for k in robot.sent}
+        sent = {k: sent_at_stop.get(k, 0) - sent0.get(k, 0) for k in sent_at_stop}
         import json
 
         import h5py
 
         with h5py.File(last.path, "r") as h:
             received = json.loads(h.attrs["summary"])["received"]
-        raw = Path(last.path).with_suffix(".tplog")
+        raw = Path(last.path).with_suffix(".raw")
         raw_mb = raw.stat().st_size / 1e6 if raw.exists() else float("nan")
         print(
             f"\nthroughput: {args.seconds:.0f} s episode, {last.tuples} tuples at {last.achieved_hz:.1f} Hz "
@@ -182,7 +185,7 @@ def main() -> int:
             st = _wait_saved(client, before)
             closes.append((time.perf_counter() - t_stop) * 1e3)
             assert st.last is not None
-            log_path = Path(st.last.path).with_suffix(".tplog")
+            log_path = Path(st.last.path).with_suffix(".raw")
             t_c = time.perf_counter()
             shutil.copyfile(log_path, work / "copy.tplog")
             with open(work / "copy.tplog", "rb") as f:

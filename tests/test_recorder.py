@@ -179,6 +179,11 @@ def test_episode_aligns_streams_from_offset_clocks_onto_one_timeline(rig, tmp_pa
             assert h[g][:][valid].mean() > 0.9, g
         assert h["cues/guidance/m_hat"].shape == (t.size, 2)
         assert h["lidar/ranges_m"].shape[1] == 360
+    # Depth stays in the raw log kept beside the episode; the episode points at each capture.
+    import zlib
+
+    depth = ep_mod.read_depth_mm(path, cams[1], int(di[k, 1]))
+    assert depth.shape == (rig.robot.height, rig.robot.width) and depth.tobytes() == zlib.decompress(rig.robot.depth)
     s = last
     assert s.tuples == t.size and not s.below_rate and s.close_ms < 5000
     assert set(s.dropped) >= {"command", "state"}
@@ -223,7 +228,10 @@ def test_control_actions_reset_countdown_and_discard(router, tmp_path):
         time.sleep(0.3)
         d = rig.client.request("discard")
         assert d.ok and "discarded" in d.detail
-        assert sorted(p.name for p in (tmp_path / "ds").iterdir()) == [Path(first.path).name]
+        assert sorted(p.name for p in (tmp_path / "ds").iterdir()) == [
+            Path(first.path).name,
+            Path(first.path).with_suffix(".raw").name,  # its raw log, where its depth frames stay
+        ]
         wait_for(lambda: rig.client.request("status").state == "idle", 10.0, "reset after discard")
         # Re-record the saved episode: same index, a fresh recording.
         r = rig.client.request("rerecord")

@@ -80,6 +80,11 @@ def camera_stream(camera: str, stream: str) -> str:
     return f"{CAMERA_PREFIX}{camera}/{stream}"
 
 
+def frame_key(stream_key: str, capture_ns: int, seq: int, source: str) -> str:
+    """A camera record's key in the raw log: ``camera/<cam>/<stream>|capture_ns|seq|source``."""
+    return f"{stream_key}|{capture_ns}|{seq}|{source}"
+
+
 def numeric_fields(msg: Any, prefix: str = "") -> dict[str, np.ndarray]:
     """The fixed-shape numeric fields of a message (arrays, floats, ints, bools, twists, poses)."""
     out: dict[str, np.ndarray] = {}
@@ -164,14 +169,14 @@ def load(path: Path) -> LoadedEpisode:
     clocks: dict[str, ClockEstimate] = {}
     clock_info: dict[str, dict[str, Any]] = {}
     raw: dict[str, list[tuple[int, Any]]] = {name: [] for name in STREAMS}
-    frames_raw: dict[tuple[str, str], list[tuple[int, int, int, str, int, int, int]]] = {}
+    frames_raw: dict[tuple[str, str], list[tuple[int, int, int, str, int, int]]] = {}
     stats: dict[str, StreamStats] = {}
     bad = 0
     t_first = t_last = 0
     header_only = msgspec.msgpack.Decoder(tuple[str, str, int, msgspec.Raw])
     cam_head = msgspec.msgpack.Decoder(_CameraHead)
 
-    for rec in read_log(path):
+    for rec in read_log(path, with_payload=lambda k: not (k.startswith(CAMERA_PREFIX) and "|" in k)):
         t_last = rec.t_recv_ns
         if not t_first:
             t_first = rec.t_recv_ns
@@ -191,29 +196,23 @@ def load(path: Path) -> LoadedEpisode:
                         clock_info[svc] = {"host": est.get("host", ""), **e.as_dict()}
             continue
         if rec.key.startswith(CAMERA_PREFIX):
-            cam, stream = rec.key[len(CAMERA_PREFIX) :].split("/", 1)
-            try:
-                _magic, type_name, _v, body = header_only.decode(rec.payload)
-                if type_name != "CameraFrame":
-                    raise MessageError("unexpected_type", type_name)
-                head = cam_head.decode(body)
-            except (msgspec.DecodeError, MessageError):
-                bad += 1
-                continue
-            st = stats.setdefault(rec.key, StreamStats())
-            st.see(head.header.source, head.header.seq)
-            cap = head.capture_t_mono_ns or head.header.t_mono_ns
-            frames_raw.setdefault((cam, stream), []).append(
-                (
-                    cap,
-                    rec.t_recv_ns,
-                    head.header.seq,
-                    head.header.source,
-                    rec.offset,
-                    len(rec.payload),
-                    head.header.t_mono_ns,
-                )
-            )
+            stream_key, *index = rec.key.split("|", 3)
+            cam, stream = stream_key[len(CAMERA_PREFIX) :].split("/", 1)
+            if len(index) == 3:  # the index travels in the key: the image itself is not read
+                cap, seq, source = int(index[0]), int(index[1]), index[2]
+            else:
+                try:
+                    _magic, type_name, _v, body = header_only.decode(rec.payload)
+                    if type_name != "CameraFrame":
+                        raise MessageError("unexpected_type", type_name)
+                    head = cam_head.decode(body)
+                except (msgspec.DecodeError, MessageError):
+                    bad += 1
+                    continue
+                cap = head.capture_t_mono_ns or head.header.t_mono_ns
+                seq, source = head.header.seq, head.header.source
+            stats.setdefault(stream_key, StreamStats()).see(source, seq)
+            frames_raw.setdefault((cam, stream), []).append((cap, rec.t_recv_ns, seq, source, rec.offset, rec.length))
             continue
         spec = STREAMS.get(rec.key)
         if spec is None:
@@ -241,7 +240,7 @@ def load(path: Path) -> LoadedEpisode:
     for cs, items2 in frames_raw.items():
         refs = [
             FrameRef(to_local(src, cap, t_recv), to_local(src, cap, t_recv), seq, src, off, n)
-            for cap, t_recv, seq, src, off, n, _hdr in items2
+            for cap, t_recv, seq, src, off, n in items2
         ]
         refs.sort(key=lambda r: r.t_ns)
         frames[cs] = refs
@@ -307,11 +306,11 @@ def _stack(values: list[np.ndarray], idx: np.ndarray) -> np.ndarray:
     kind = first.dtype.kind
     fill: Any = np.nan if kind == "f" else (False if kind == "b" else -1)
     dtype = np.float32 if kind == "f" else (bool if kind == "b" else np.int64)
-    out = np.full((idx.size, *first.shape), fill, dtype=dtype)
-    for k in np.nonzero(idx >= 0)[0]:
-        v = np.asarray(values[idx[k]])
-        if v.shape == first.shape:
-            out[k] = v
+    rows = [np.asarray(v) for v in values]
+    if any(r.shape != first.shape for r in rows):  # a sender changed a shape mid-episode: keep the first's
+        rows = [r if r.shape == first.shape else np.full(first.shape, fill) for r in rows]
+    out = np.stack(rows)[np.clip(idx, 0, None)].astype(dtype)
+    out[idx < 0] = fill
     return out
 
 

@@ -43,6 +43,7 @@ from typing import Any
 import numpy as np
 
 from tripilot.shared import messages as m
+from tripilot.shared.errors import MessageError
 
 from .align import AlignConfig, Aligned, LoadedEpisode, align, load
 
@@ -120,10 +121,38 @@ def _padded(blobs: list[bytes]) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _frame_data(f: Any, offset: int, length: int) -> bytes:
+    """The image bytes of a logged frame (b"" if the record is unreadable: the tuple then misses it)."""
     f.seek(offset)
     payload = f.read(length)
-    frame = m.decode(payload, expect=m.CameraFrame)
+    try:
+        frame = m.decode(payload, expect=m.CameraFrame)
+    except MessageError:
+        return b""
     return frame.data
+
+
+RAW_SUFFIX = "raw"
+
+
+def read_depth_mm(episode: Path, camera: str, row: int) -> np.ndarray:
+    """Depth frame ``row`` of ``/observations/depth_index`` for ``camera`` as (H, W) uint16 mm."""
+    import zlib
+
+    import h5py
+
+    with h5py.File(episode, "r") as h:
+        obs = h["observations"]
+        if f"depth/{camera}" in obs:
+            n = int(obs[f"depth_len/{camera}"][row])
+            data = bytes(obs[f"depth/{camera}"][row, :n])
+            hh, ww = (int(v) for v in obs[f"depth/{camera}"].attrs["shape"])
+        else:
+            off, n = (int(v) for v in obs[f"depth_ref/{camera}"][row])
+            with open(episode.with_name(str(h.attrs["raw_log"])), "rb") as f:
+                f.seek(off)
+                frame = m.decode(f.read(n), expect=m.CameraFrame)
+            data, hh, ww = frame.data, frame.height, frame.width
+    return np.frombuffer(zlib.decompress(data), dtype="<u2").reshape(hh, ww)
 
 
 def write_hdf5(
@@ -134,6 +163,7 @@ def write_hdf5(
     *,
     status: str,
     extra_attrs: dict[str, Any] | None = None,
+    depth: str = "raw_log",
 ) -> None:
     """Write the aligned episode to ``out`` (callers write to a temporary name and rename)."""
     import h5py
@@ -194,22 +224,30 @@ def write_hdf5(
             compress_len[ci] = lens
             drefs = ep.frames.get((cam, "depth"), [])
             dchoice = al.frame_choice.get((cam, "depth"))
-            if drefs and dchoice is not None:
+            if drefs and dchoice is not None and depth != "off":
                 used = sorted({int(i) for i in dchoice if i >= 0})
                 row = {i: r for r, i in enumerate(used)}
-                dblobs = [_frame_data(logf, drefs[i].offset, drefs[i].length) for i in used]
-                dpad, dlens = _padded(dblobs) if dblobs else (np.zeros((0, 1), np.uint8), np.zeros(0, np.int32))
-                obs.create_dataset(f"depth/{cam}", data=dpad, chunks=(1, dpad.shape[1]) if len(dblobs) else None)
-                obs.create_dataset(f"depth_len/{cam}", data=dlens)
+                if depth == "hdf5":
+                    dblobs = [_frame_data(logf, drefs[i].offset, drefs[i].length) for i in used]
+                    empty = (np.zeros((0, 1), np.uint8), np.zeros(0, np.int32))
+                    dpad, dlens = _padded(dblobs) if dblobs else empty
+                    obs.create_dataset(f"depth/{cam}", data=dpad, chunks=(1, dpad.shape[1]) if len(dblobs) else None)
+                    obs.create_dataset(f"depth_len/{cam}", data=dlens)
+                else:  # the frames stay where they are, in the raw log kept beside the episode
+                    refs = np.asarray([[drefs[i].offset, drefs[i].length] for i in used], dtype=np.int64)
+                    obs.create_dataset(f"depth_ref/{cam}", data=refs.reshape(-1, 2))
                 depth_index[:, ci] = [row[int(i)] if i >= 0 else -1 for i in dchoice]
         h.create_dataset("compress_len", data=compress_len)
         obs.create_dataset("images_valid", data=images_valid)
         obs.create_dataset("images_t_s", data=images_t)
         obs.create_dataset("depth_index", data=depth_index)
+        a["depth"] = depth
+        if depth == "raw_log":
+            a["raw_log"] = ep.path.with_suffix("." + RAW_SUFFIX).name
         # Depth metadata (size) from any one frame, so a reader can inflate without the log.
         for cam in cameras:
             drefs = ep.frames.get((cam, "depth"), [])
-            if drefs:
+            if drefs and depth == "hdf5" and f"depth/{cam}" in obs:
                 logf.seek(drefs[0].offset)
                 fr = m.decode(logf.read(drefs[0].length), expect=m.CameraFrame)
                 obs[f"depth/{cam}"].attrs["shape"] = (fr.height, fr.width)
@@ -240,6 +278,7 @@ def close_log(
     *,
     status: str | None = None,
     keep_raw: bool = False,
+    depth: str = "raw_log",
 ) -> CloseResult:
     """Align a raw log into its episode file (atomically) and remove the log. Raises ValueError if empty."""
     t0 = time.perf_counter()
@@ -250,7 +289,7 @@ def close_log(
     out = log_path.with_suffix(".hdf5")
     tmp = out.with_name(out.name + ".tmp")
     try:
-        write_hdf5(tmp, ep, al, cameras, status=status)
+        write_hdf5(tmp, ep, al, cameras, status=status, depth=depth)
         with open(tmp, "rb") as f:
             os.fsync(f.fileno())
         os.replace(tmp, out)
@@ -258,7 +297,9 @@ def close_log(
         with contextlib.suppress(OSError):
             tmp.unlink()
         raise
-    if not keep_raw:
+    if keep_raw or depth == "raw_log":
+        os.replace(log_path, log_path.with_suffix("." + RAW_SUFFIX))
+    else:
         log_path.unlink()
     ms = (time.perf_counter() - t0) * 1e3
     log.info(
@@ -378,6 +419,8 @@ def validate(path: Path) -> list[str]:
                 first = int(np.argmax(cl[ci] > 0)) if np.any(cl[ci] > 0) else -1
                 if first >= 0 and bytes(h[key][first, :2]) != b"\xff\xd8":
                     problems.append(f"{cam}: frame {first} is not a JPEG")
+        if a.get("depth") == "raw_log" and not path.with_name(str(a.get("raw_log", ""))).exists():
+            problems.append(f"depth frames are in {a.get('raw_log')}, which is missing")
         valid_rows = h["valid"][:] if "valid" in h else np.ones(n, dtype=bool)
         q = h["observations/qpos"][:]
         if np.any(~np.isfinite(q[valid_rows])):

@@ -167,6 +167,7 @@ def _delete(args: argparse.Namespace) -> int:
             return 1
     for p in eps:
         p.unlink()
+        p.with_suffix(".raw").unlink(missing_ok=True)  # its raw log (depth frames), if kept
         print(f"deleted {p}")
     return 0
 
@@ -189,7 +190,7 @@ def _recover(args: argparse.Namespace) -> int:
             meta = _meta(lp)
             cfg = AlignConfig(**meta.get("align", {"rate_hz": float(meta.get("rate_hz", 50.0))}))
             cams = tuple(meta.get("cameras", CAMERA_NAMES))
-            res = close_log(lp, cfg, cams, keep_raw=args.keep_raw)
+            res = close_log(lp, cfg, cams, keep_raw=args.keep_raw, depth=str(meta.get("depth", "raw_log")))
         except (ValueError, OSError) as exc:
             failed += 1
             print(f"{lp.name}: cannot recover: {exc}")

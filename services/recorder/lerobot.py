@@ -45,7 +45,8 @@ STATE_NAMES = (
     + ["right_gripper"]
 )
 ACTION_NAMES = ["base_vx", "base_vy", "base_omega", *STATE_NAMES]
-CODECS = ("libsvtav1", "libx264", "h264", "mpeg4")
+#: Preferred encoders: H.264 first (fast to write, decoded everywhere; LeRobot reads it), then AV1 (LeRobot's default).
+CODECS = ("libx264", "libsvtav1", "h264", "mpeg4")
 
 
 @dataclass(frozen=True)

@@ -61,7 +61,9 @@ class Record:
     key: str
     t_recv_ns: int
     offset: int  # of the payload in the file
-    payload: bytes
+    payload: bytes  # empty when skipped
+    length: int  # of the payload
+    crc: int  # of key + payload
 
 
 def read_log(path: Path, *, with_payload: Callable[[str], bool] | None = None) -> Iterator[Record]:
@@ -96,7 +98,7 @@ def read_log(path: Path, *, with_payload: Callable[[str], bool] | None = None) -
             else:
                 f.seek(n, os.SEEK_CUR)
                 payload = b""
-            yield Record(key, t_ns, off, payload)
+            yield Record(key, t_ns, off, payload, n, crc)
             pos = off + n
 
 

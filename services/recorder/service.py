@@ -26,7 +26,7 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import zenoh
 
@@ -40,7 +40,7 @@ from tripilot.shared.loop import Every, RateLoop
 from tripilot.shared.runtime import ServiceBase
 from tripilot.shared.transport import Node
 
-from .align import CAMERA_PREFIX, STREAMS, AlignConfig, camera_stream
+from .align import CAMERA_PREFIX, STREAMS, AlignConfig, camera_stream, frame_key
 from .episode import close_log, episode_path, next_index, set_tlx, software_version
 from .rawlog import LogWriter, Opener
 
@@ -75,7 +75,12 @@ class RecordingConfig:
     flush_s: float = setting(0.25, "Raw log reaches the OS at least this often (SIGKILL loses at most this)", min=0.01)
     fsync_s: float = setting(1.0, "Raw log reaches the disk (fsync) at least this often", min=0.05, max=1.0, unit="s")
     max_queue_mb: float = setting(512.0, "Camera frames are dropped (and counted) beyond this much unwritten", min=8)
-    keep_raw: bool = setting(False, "Keep each episode's raw log beside its HDF5 file")
+    keep_raw: bool = setting(False, "Keep each episode's raw log beside its HDF5 file (as episode_NNNNNN.raw)")
+    depth: Literal["raw_log", "hdf5", "off"] = setting(
+        "raw_log",
+        "Depth frames: stay in the episode's raw log, kept as episode_NNNNNN.raw and referenced from the HDF5 "
+        "(closing copies nothing: fast); copied into the HDF5 (self-contained, slower to close); or not recorded",
+    )
     clock_probes: int = setting(8, "Clock exchanges per service per estimate (the smallest round trip wins)", min=1)
     clock_every_s: float = setting(10.0, "Re-estimate clock offsets this often", min=0.5, unit="s")
     status_hz: float = setting(2.0, "recorder/status publish rate", min=0.2, max=50.0, unit="Hz")
@@ -177,7 +182,7 @@ class Recorder:
         self.received: dict[str, int] = {}
         #: The newest message of every stream: an episode starts with them, so its first tuple already has
         #: the scan, cues and the state before it (to interpolate from) instead of a gap.
-        self._newest: dict[str, tuple[int, bytes]] = {}
+        self._newest: dict[str, tuple[int, bytes, str]] = {}
         self._status_stamp = node.header_stamper(m.RecorderStatus)
         self._status_pub = node.publisher(keys.RECORDER_STATUS)
         self._pending_start: m.RecorderRequest | None = None
@@ -217,7 +222,7 @@ class Recorder:
                 self._channels = {c: c in msg.channels_enabled for c in CHANNEL_NAMES}
             elif isinstance(msg, m.RobotState):
                 self._backend = msg.backend
-            self._newest[name] = (t_ns, payload)
+            self._newest[name] = (t_ns, payload, name)
             ep = self.episode
             if ep is not None:
                 ep.writer.append(name, t_ns, payload)
@@ -231,7 +236,11 @@ class Recorder:
         if len(parts) < 6:
             return
         cam, stream = parts[-2], parts[-1]
-        if cam not in self.rc.cameras or stream not in ("color", "depth"):
+        if (
+            cam not in self.rc.cameras
+            or stream not in ("color", "depth")
+            or (stream == "depth" and self.rc.depth == "off")
+        ):
             return
         payload = sample.payload.to_bytes()
         try:
@@ -241,10 +250,14 @@ class Recorder:
             return
         key = camera_stream(cam, stream)
         self._seen(key, msg)
-        self._newest[key] = (t_ns, payload)
+        # The record's key carries the frame's index (capture stamp, sequence, sender), so closing an
+        # episode never reads the images it does not copy.
+        h = msg.header
+        rec_key = frame_key(key, msg.capture_t_mono_ns or h.t_mono_ns, h.seq, h.source)
+        self._newest[key] = (t_ns, payload, rec_key)
         ep = self.episode
         if ep is not None:
-            ep.writer.append(key, t_ns, payload, droppable=True)
+            ep.writer.append(rec_key, t_ns, payload, droppable=True)
             ep.received[key] = ep.received.get(key, 0) + 1
 
     def _seen(self, name: str, msg: m.Message) -> None:
@@ -360,6 +373,7 @@ class Recorder:
             "t_start_ns": t0,
             "rate_hz": self.rc.rate_hz,
             "cameras": list(self.rc.cameras),
+            "depth": self.rc.depth,
             "align": dataclasses.asdict(self.rc.align_config()),
             "recorder": self.node.source,
             "note": req.note,
@@ -367,8 +381,8 @@ class Recorder:
         writer.append_json("#meta", t0, meta)
         if self.clocks:
             writer.append_json("#clock", t0, self._clock_record(self.clocks))
-        for key, (t_ns, payload) in sorted(self._newest.items(), key=lambda kv: kv[1][0]):
-            writer.append(key, t_ns, payload)
+        for t_ns, payload, rec_key in sorted(self._newest.values(), key=lambda v: v[0]):
+            writer.append(rec_key, t_ns, payload)
         self.episode = _Episode(idx, path, writer, t0, task, condition, channels, {})
         self.state = "recording"
         self.error = ""
@@ -413,7 +427,13 @@ class Recorder:
             self._fail_episode(ep, ep.writer.error)
             return
         try:
-            res = close_log(ep.log_path, self.rc.align_config(), tuple(self.rc.cameras), keep_raw=self.rc.keep_raw)
+            res = close_log(
+                ep.log_path,
+                self.rc.align_config(),
+                tuple(self.rc.cameras),
+                keep_raw=self.rc.keep_raw,
+                depth=self.rc.depth,
+            )
         except (OSError, ValueError) as exc:
             with self._lock:
                 self.error = f"saving episode {ep.index} failed: {exc}; its raw log stays at {ep.log_path}"
@@ -475,6 +495,7 @@ class Recorder:
             if self._last_saved is not None and self._last_saved.exists():
                 path, self._last_saved = self._last_saved, None
                 path.unlink()
+                path.with_suffix(".raw").unlink(missing_ok=True)
                 self.saved = max(0, self.saved - 1)
                 self.last = None
                 return True, f"{path.name} deleted"
