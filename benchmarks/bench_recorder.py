@@ -160,8 +160,8 @@ def main() -> int:
                 total_drop_cam += drop
             print(f"  {k:<26}{sent[k]:>10}{got:>10}{drop:>9}")
         print(
-            f"  {'command':<26}{station.sent - cmd0:>10}{received.get('command', 0):>10}"
-            f"{max(0, station.sent - cmd0 - received.get('command', 0)):>9}"
+            f"  {'command':<26}{cmd_at_stop - cmd0:>10}{received.get('command', 0):>10}"
+            f"{max(0, cmd_at_stop - cmd0 - received.get('command', 0)):>9}"
         )
         print(
             f"  camera frames dropped in total: {total_drop_cam}; recorder's own queue drops: "
