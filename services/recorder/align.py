@@ -309,7 +309,7 @@ def _stack(values: list[np.ndarray], idx: np.ndarray) -> np.ndarray:
     rows = [np.asarray(v) for v in values]
     if any(r.shape != first.shape for r in rows):  # a sender changed a shape mid-episode: keep the first's
         rows = [r if r.shape == first.shape else np.full(first.shape, fill) for r in rows]
-    out = np.stack(rows)[np.clip(idx, 0, None)].astype(dtype)
+    out: np.ndarray = np.stack(rows)[np.clip(idx, 0, None)].astype(dtype)
     out[idx < 0] = fill
     return out
 

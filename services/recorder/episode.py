@@ -234,8 +234,8 @@ def write_hdf5(
                     obs.create_dataset(f"depth/{cam}", data=dpad, chunks=(1, dpad.shape[1]) if len(dblobs) else None)
                     obs.create_dataset(f"depth_len/{cam}", data=dlens)
                 else:  # the frames stay where they are, in the raw log kept beside the episode
-                    refs = np.asarray([[drefs[i].offset, drefs[i].length] for i in used], dtype=np.int64)
-                    obs.create_dataset(f"depth_ref/{cam}", data=refs.reshape(-1, 2))
+                    where = np.asarray([[drefs[i].offset, drefs[i].length] for i in used], dtype=np.int64)
+                    obs.create_dataset(f"depth_ref/{cam}", data=where.reshape(-1, 2))
                 depth_index[:, ci] = [row[int(i)] if i >= 0 else -1 for i in dchoice]
         h.create_dataset("compress_len", data=compress_len)
         obs.create_dataset("images_valid", data=images_valid)
