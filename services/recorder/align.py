@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import json
 import logging
+import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -162,42 +163,125 @@ def _service_of(source: str) -> str:
     return m.source_service(source)
 
 
+class Collector:
+    """Builds a :class:`LoadedEpisode` record by record: from a raw log (:func:`load`), or live.
+
+    Live, the recorder feeds it the messages it has already decoded and validated, with each
+    record's payload offset in the log, so closing an episode decodes nothing a second time.
+    """
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.meta: dict[str, Any] = {}
+        self.stop: dict[str, Any] | None = None
+        self.clocks: dict[str, ClockEstimate] = {}
+        self.clock_info: dict[str, dict[str, Any]] = {}
+        self.raw: dict[str, list[tuple[int, Any]]] = {name: [] for name in STREAMS}
+        self.frames_raw: dict[tuple[str, str], list[tuple[int, int, int, str, int, int]]] = {}
+        self.stats: dict[str, StreamStats] = {}
+        self.bad = 0
+        self.t_first = self.t_last = 0
+        self._lock = threading.Lock()
+
+    def _time(self, t_recv_ns: int) -> None:
+        self.t_last = max(self.t_last, t_recv_ns)
+        if not self.t_first:
+            self.t_first = t_recv_ns
+
+    def note(self, key: str, t_recv_ns: int, obj: Any) -> None:
+        """One of the recorder's own records (#meta, #clock, #stop)."""
+        with self._lock:
+            self._time(t_recv_ns)
+            if key == "#meta":
+                self.meta = obj
+            elif key == "#stop":
+                self.stop = obj
+            elif key == "#clock":
+                for svc, est in obj.items():
+                    e = ClockEstimate(
+                        int(est["offset_ns"]),
+                        int(est["rtt_ns"]),
+                        int(est["samples"]),
+                        int(est.get("wall_offset_ns", 0)),
+                    )
+                    prev = self.clocks.get(svc)
+                    if prev is None or e.rtt_ns <= prev.rtt_ns:
+                        self.clocks[svc] = e
+                        self.clock_info[svc] = {"host": est.get("host", ""), **e.as_dict()}
+
+    def message(self, name: str, t_recv_ns: int, msg: Any) -> None:
+        with self._lock:
+            self._time(t_recv_ns)
+            self.stats.setdefault(name, StreamStats()).see(msg.header.source, msg.header.seq)
+            self.raw[name].append((t_recv_ns, msg))
+
+    def frame(
+        self, stream_key: str, t_recv_ns: int, capture_ns: int, seq: int, source: str, offset: int, length: int
+    ) -> None:
+        cam, stream = stream_key[len(CAMERA_PREFIX) :].split("/", 1)
+        with self._lock:
+            self._time(t_recv_ns)
+            self.stats.setdefault(stream_key, StreamStats()).see(source, seq)
+            self.frames_raw.setdefault((cam, stream), []).append((capture_ns, t_recv_ns, seq, source, offset, length))
+
+    def finish(self, recorder_dropped: dict[str, int] | None = None) -> LoadedEpisode:
+        with self._lock:
+            clocks = dict(self.clocks)
+            clock_info = dict(self.clock_info)
+
+            def to_local(source: str, stamp_ns: int, t_recv_ns: int) -> int:
+                est = clocks.get(_service_of(source))
+                return est.to_local_ns(stamp_ns) if est is not None else t_recv_ns
+
+            streams: dict[str, list[Timed]] = {}
+            for name, items in self.raw.items():
+                spec = STREAMS[name]
+                timed = [Timed(to_local(x.header.source, spec.stamp(x), t), t, x) for t, x in items]
+                timed.sort(key=lambda x: x.t_ns)
+                streams[name] = timed
+            frames: dict[tuple[str, str], list[FrameRef]] = {}
+            for cs, items2 in self.frames_raw.items():
+                refs = []
+                for cap, t_recv, seq, src, off, n in items2:
+                    t_local = to_local(src, cap, t_recv)
+                    refs.append(FrameRef(t_local, t_local, seq, src, off, n))
+                refs.sort(key=lambda r: r.t_ns)
+                frames[cs] = refs
+            for svc in {_service_of(x) for st in self.stats.values() for x in st.sources}:
+                if svc not in clocks:
+                    clock_info[svc] = {"method": "receive_time", "note": "no clock reply: aligned on arrival times"}
+            stop = self.stop
+            t_start = int(self.meta.get("t_start_ns", self.t_first))
+            t_end = int(stop["t_stop_ns"]) if stop and "t_stop_ns" in stop else self.t_last
+            dropped = dict((stop or {}).get("recorder_dropped", {}))
+            dropped.update(recorder_dropped or {})
+            return LoadedEpisode(
+                path=self.path,
+                meta=dict(self.meta),
+                stop=stop,
+                clocks=clocks,
+                clock_info=clock_info,
+                streams=streams,
+                frames=frames,
+                stats=dict(self.stats),
+                t_start_ns=t_start,
+                t_end_ns=t_end,
+                bad_records=self.bad,
+                recorder_dropped=dropped,
+            )
+
+
 def load(path: Path) -> LoadedEpisode:
     """Read a raw log (complete or torn) into timed streams; camera payloads stay on disk."""
-    meta: dict[str, Any] = {}
-    stop: dict[str, Any] | None = None
-    clocks: dict[str, ClockEstimate] = {}
-    clock_info: dict[str, dict[str, Any]] = {}
-    raw: dict[str, list[tuple[int, Any]]] = {name: [] for name in STREAMS}
-    frames_raw: dict[tuple[str, str], list[tuple[int, int, int, str, int, int]]] = {}
-    stats: dict[str, StreamStats] = {}
-    bad = 0
-    t_first = t_last = 0
+    c = Collector(path)
     header_only = msgspec.msgpack.Decoder(tuple[str, str, int, msgspec.Raw])
     cam_head = msgspec.msgpack.Decoder(_CameraHead)
-
     for rec in read_log(path, with_payload=lambda k: not (k.startswith(CAMERA_PREFIX) and "|" in k)):
-        t_last = rec.t_recv_ns
-        if not t_first:
-            t_first = rec.t_recv_ns
         if rec.key.startswith("#"):
-            obj = json.loads(rec.payload)
-            if rec.key == "#meta":
-                meta = obj
-            elif rec.key == "#stop":
-                stop = obj
-            elif rec.key == "#clock":
-                for svc, est in obj.items():
-                    e = ClockEstimate(int(est["offset_ns"]), int(est["rtt_ns"]), int(est["samples"]))
-                    e = ClockEstimate(e.offset_ns, e.rtt_ns, e.samples, int(est.get("wall_offset_ns", 0)))
-                    prev = clocks.get(svc)
-                    if prev is None or e.rtt_ns <= prev.rtt_ns:
-                        clocks[svc] = e
-                        clock_info[svc] = {"host": est.get("host", ""), **e.as_dict()}
+            c.note(rec.key, rec.t_recv_ns, json.loads(rec.payload))
             continue
         if rec.key.startswith(CAMERA_PREFIX):
             stream_key, *index = rec.key.split("|", 3)
-            cam, stream = stream_key[len(CAMERA_PREFIX) :].split("/", 1)
             if len(index) == 3:  # the index travels in the key: the image itself is not read
                 cap, seq, source = int(index[0]), int(index[1]), index[2]
             else:
@@ -207,12 +291,11 @@ def load(path: Path) -> LoadedEpisode:
                         raise MessageError("unexpected_type", type_name)
                     head = cam_head.decode(body)
                 except (msgspec.DecodeError, MessageError):
-                    bad += 1
+                    c.bad += 1
                     continue
                 cap = head.capture_t_mono_ns or head.header.t_mono_ns
                 seq, source = head.header.seq, head.header.source
-            stats.setdefault(stream_key, StreamStats()).see(source, seq)
-            frames_raw.setdefault((cam, stream), []).append((cap, rec.t_recv_ns, seq, source, rec.offset, rec.length))
+            c.frame(stream_key, rec.t_recv_ns, cap, seq, source, rec.offset, rec.length)
             continue
         spec = STREAMS.get(rec.key)
         if spec is None:
@@ -220,49 +303,10 @@ def load(path: Path) -> LoadedEpisode:
         try:
             msg = m.decode(rec.payload, expect=spec.cls)
         except MessageError:
-            bad += 1
+            c.bad += 1
             continue
-        st = stats.setdefault(rec.key, StreamStats())
-        st.see(msg.header.source, msg.header.seq)
-        raw[rec.key].append((rec.t_recv_ns, msg))
-
-    def to_local(source: str, stamp_ns: int, t_recv_ns: int) -> int:
-        est = clocks.get(_service_of(source))
-        return est.to_local_ns(stamp_ns) if est is not None else t_recv_ns
-
-    streams: dict[str, list[Timed]] = {}
-    for name, items in raw.items():
-        spec = STREAMS[name]
-        timed = [Timed(to_local(msg.header.source, spec.stamp(msg), t_recv), t_recv, msg) for t_recv, msg in items]
-        timed.sort(key=lambda x: x.t_ns)
-        streams[name] = timed
-    frames: dict[tuple[str, str], list[FrameRef]] = {}
-    for cs, items2 in frames_raw.items():
-        refs = [
-            FrameRef(to_local(src, cap, t_recv), to_local(src, cap, t_recv), seq, src, off, n)
-            for cap, t_recv, seq, src, off, n in items2
-        ]
-        refs.sort(key=lambda r: r.t_ns)
-        frames[cs] = refs
-    for svc in {_service_of(s) for st in stats.values() for s in st.sources}:
-        if svc not in clocks:
-            clock_info[svc] = {"method": "receive_time", "note": "no clock reply: aligned on arrival times"}
-    t_start = int(meta.get("t_start_ns", t_first))
-    t_end = int(stop["t_stop_ns"]) if stop and "t_stop_ns" in stop else t_last
-    return LoadedEpisode(
-        path=path,
-        meta=meta,
-        stop=stop,
-        clocks=clocks,
-        clock_info=clock_info,
-        streams=streams,
-        frames=frames,
-        stats=stats,
-        t_start_ns=t_start,
-        t_end_ns=t_end,
-        bad_records=bad,
-        recorder_dropped=dict((stop or {}).get("recorder_dropped", {})),
-    )
+        c.message(rec.key, rec.t_recv_ns, msg)
+    return c.finish()
 
 
 class _CameraHead(msgspec.Struct, frozen=True, kw_only=True):
@@ -377,7 +421,9 @@ def align(ep: LoadedEpisode, cfg: AlignConfig, cameras: tuple[str, ...]) -> Alig
         hi = np.clip(j, 0, ts.size - 1)
         span = ts[hi] - ts[lo]
         inside = (j > 0) & (j < ts.size) & (span <= st_gap)
-        at_end = (np.abs(t_q - ts[lo]) <= period_ns) | (np.abs(ts[hi] - t_q) <= period_ns)
+        # Before the first or after the last state only a state at the very instant counts: holding the
+        # last value would be a stale fill.
+        at_end = (np.abs(t_q - ts[lo]) <= 2e6) | (np.abs(ts[hi] - t_q) <= 2e6)
         edge = ((j == 0) | (j == ts.size)) & at_end
         st_valid = (inside | edge) & cmd_valid
         w = np.where(span > 0, (t_q - ts[lo]) / np.where(span > 0, span, 1.0), 0.0)

@@ -279,10 +279,15 @@ def close_log(
     status: str | None = None,
     keep_raw: bool = False,
     depth: str = "raw_log",
+    loaded: LoadedEpisode | None = None,
 ) -> CloseResult:
-    """Align a raw log into its episode file (atomically) and remove the log. Raises ValueError if empty."""
+    """Align a raw log into its episode file (atomically), then keep it as .raw or remove it.
+
+    ``loaded`` is what the recorder collected live (the log is then only read for the images);
+    without it the log is read in full (recovery). Raises ValueError if there is nothing to align.
+    """
     t0 = time.perf_counter()
-    ep = load(log_path)
+    ep = loaded if loaded is not None else load(log_path)
     al = align(ep, cfg, cameras)
     if status is None:
         status = str((ep.stop or {}).get("status", "partial")) if ep.stop else "partial"

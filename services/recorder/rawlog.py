@@ -132,6 +132,7 @@ class LogWriter:
         self.bytes_written = 0
         self.records = 0
         self.dropped: dict[str, int] = {}
+        self._end = len(MAGIC)  # where the next record will start
         self._f = (opener or _default_open)(path)  # raises at once if the folder is unwritable
         try:
             self._f.write(MAGIC)
@@ -142,20 +143,29 @@ class LogWriter:
         self._thread = threading.Thread(target=self._main, name=f"log-{path.name}", daemon=True)
         self._thread.start()
 
-    def append(self, key: str, t_recv_ns: int, payload: bytes, *, droppable: bool = False) -> bool:
-        """Queue one record; False if refused (writer failed or closed, or a droppable one over the limit)."""
+    def append(self, key: str, t_recv_ns: int, payload: bytes, *, droppable: bool = False, tally: str = "") -> int:
+        """Queue one record; its payload's offset in the file, or -1 if refused.
+
+        Refused: the writer failed or is closed, or a ``droppable`` record would take the queue past
+        ``max_queue_bytes`` (counted in ``dropped`` under ``tally`` or the key). Records reach the file in
+        the order their offsets were given out (both happen under one lock).
+        """
         if self.error is not None or self._closed:
-            return False
+            return -1
         n = len(payload)
+        k = len(key.encode())
         with self._lock:
             if droppable and self._queued + n > self.max_queue_bytes:
-                self.dropped[key] = self.dropped.get(key, 0) + 1
-                return False
+                name = tally or key
+                self.dropped[name] = self.dropped.get(name, 0) + 1
+                return -1
             self._queued += n
-        self._q.put((key, t_recv_ns, payload))
-        return True
+            offset = self._end + _REC.size + k
+            self._end = offset + n
+            self._q.put((key, t_recv_ns, payload))
+        return offset
 
-    def append_json(self, key: str, t_recv_ns: int, obj: Any) -> bool:
+    def append_json(self, key: str, t_recv_ns: int, obj: Any) -> int:
         return self.append(key, t_recv_ns, json.dumps(obj, sort_keys=True).encode())
 
     def _main(self) -> None:

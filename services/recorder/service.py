@@ -40,7 +40,7 @@ from tripilot.shared.loop import Every, RateLoop
 from tripilot.shared.runtime import ServiceBase
 from tripilot.shared.transport import Node
 
-from .align import CAMERA_PREFIX, STREAMS, AlignConfig, camera_stream, frame_key
+from .align import CAMERA_PREFIX, STREAMS, AlignConfig, Collector, camera_stream, frame_key
 from .episode import close_log, episode_path, next_index, set_tlx, software_version
 from .rawlog import LogWriter, Opener
 
@@ -146,6 +146,7 @@ class _Episode:
     index: int
     log_path: Path
     writer: LogWriter
+    collector: Collector
     t_start_ns: int
     task: str
     condition: str
@@ -182,7 +183,7 @@ class Recorder:
         self.received: dict[str, int] = {}
         #: The newest message of every stream: an episode starts with them, so its first tuple already has
         #: the scan, cues and the state before it (to interpolate from) instead of a gap.
-        self._newest: dict[str, tuple[int, bytes, str]] = {}
+        self._newest: dict[str, tuple[int, bytes, str, Any]] = {}
         self._status_stamp = node.header_stamper(m.RecorderStatus)
         self._status_pub = node.publisher(keys.RECORDER_STATUS)
         self._pending_start: m.RecorderRequest | None = None
@@ -222,10 +223,10 @@ class Recorder:
                 self._channels = {c: c in msg.channels_enabled for c in CHANNEL_NAMES}
             elif isinstance(msg, m.RobotState):
                 self._backend = msg.backend
-            self._newest[name] = (t_ns, payload, name)
+            self._newest[name] = (t_ns, payload, name, msg)
             ep = self.episode
-            if ep is not None:
-                ep.writer.append(name, t_ns, payload)
+            if ep is not None and ep.writer.append(name, t_ns, payload) >= 0:
+                ep.collector.message(name, t_ns, msg)
                 ep.received[name] = ep.received.get(name, 0) + 1
 
         return on_sample
@@ -254,10 +255,16 @@ class Recorder:
         # episode never reads the images it does not copy.
         h = msg.header
         rec_key = frame_key(key, msg.capture_t_mono_ns or h.t_mono_ns, h.seq, h.source)
-        self._newest[key] = (t_ns, payload, rec_key)
+        self._newest[key] = (t_ns, payload, rec_key, msg)
         ep = self.episode
         if ep is not None:
-            ep.writer.append(rec_key, t_ns, payload, droppable=True)
+            self._log_frame(ep, key, rec_key, t_ns, payload, msg)
+
+    def _log_frame(self, ep: _Episode, key: str, rec_key: str, t_ns: int, payload: bytes, msg: m.CameraFrame) -> None:
+        off = ep.writer.append(rec_key, t_ns, payload, droppable=True, tally=key)
+        if off >= 0:
+            h = msg.header
+            ep.collector.frame(key, t_ns, msg.capture_t_mono_ns or h.t_mono_ns, h.seq, h.source, off, len(payload))
             ep.received[key] = ep.received.get(key, 0) + 1
 
     def _seen(self, name: str, msg: m.Message) -> None:
@@ -297,7 +304,9 @@ class Recorder:
             self.clocks.update(out)
             ep = self.episode
         if ep is not None and out:
-            ep.writer.append_json("#clock", self.node.clock.mono_ns(), self._clock_record(out))
+            t_ns, record = self.node.clock.mono_ns(), self._clock_record(out)
+            if ep.writer.append_json("#clock", t_ns, record) >= 0:
+                ep.collector.note("#clock", t_ns, record)
         for svc, e in out.items():
             log.debug("recorder: clock of %s: offset %+.3f ms, rtt %.3f ms", svc, e.offset_ns * 1e-6, e.rtt_ns * 1e-6)
         return out
@@ -378,12 +387,19 @@ class Recorder:
             "recorder": self.node.source,
             "note": req.note,
         }
+        ep = _Episode(idx, path, writer, Collector(path), t0, task, condition, channels, {})
         writer.append_json("#meta", t0, meta)
+        ep.collector.note("#meta", t0, meta)
         if self.clocks:
-            writer.append_json("#clock", t0, self._clock_record(self.clocks))
-        for t_ns, payload, rec_key in sorted(self._newest.values(), key=lambda v: v[0]):
-            writer.append(rec_key, t_ns, payload)
-        self.episode = _Episode(idx, path, writer, t0, task, condition, channels, {})
+            record = self._clock_record(self.clocks)
+            writer.append_json("#clock", t0, record)
+            ep.collector.note("#clock", t0, record)
+        for key, (t_ns, payload, rec_key, msg) in sorted(self._newest.items(), key=lambda kv: kv[1][0]):
+            if key.startswith(CAMERA_PREFIX):
+                self._log_frame(ep, key, rec_key, t_ns, payload, msg)
+            elif writer.append(key, t_ns, payload) >= 0:
+                ep.collector.message(key, t_ns, msg)
+        self.episode = ep
         self.state = "recording"
         self.error = ""
         self._probe_now.set()
@@ -403,20 +419,18 @@ class Recorder:
             self.episode = None
             self.state = "finalizing"
             t_stop = self.node.clock.mono_ns()
-            success_source = "operator" if req.success is not None else ""
-            ep.writer.append_json(
-                "#stop",
-                t_stop,
-                {
-                    "t_stop_ns": t_stop,
-                    "status": "complete",
-                    "success": req.success,
-                    "success_source": req.note.split(":", 1)[0] if req.note.startswith("auto") else success_source,
-                    "reason": reason,
-                    "note": req.note,
-                    "recorder_dropped": dict(ep.writer.dropped),
-                },
-            )
+            source = "" if req.success is None else ("auto" if req.note.startswith("auto") else "operator")
+            record = {
+                "t_stop_ns": t_stop,
+                "status": "complete",
+                "success": req.success,
+                "success_source": source,
+                "reason": reason,
+                "note": req.note,
+                "recorder_dropped": dict(ep.writer.dropped),
+            }
+            ep.writer.append_json("#stop", t_stop, record)
+            ep.collector.note("#stop", t_stop, record)
             self._closing = threading.Thread(target=self._close, args=(ep,), name="recorder-close", daemon=True)
             self._closing.start()
         return True, f"episode {ep.index} stopped; saving {ep.log_path.with_suffix('.hdf5').name}"
@@ -433,6 +447,7 @@ class Recorder:
                 tuple(self.rc.cameras),
                 keep_raw=self.rc.keep_raw,
                 depth=self.rc.depth,
+                loaded=ep.collector.finish(dict(ep.writer.dropped)),
             )
         except (OSError, ValueError) as exc:
             with self._lock:
