@@ -249,9 +249,11 @@ def _require_last(st: m.RecorderStatus) -> m.EpisodeSummary:
     return st.last
 
 
-def _set_channels(node: Node, channels: dict[str, bool], timeout_s: float, tries: int = 3) -> m.ChannelsReply:
-    """Switch the station's channels; a starved station may miss one request, so ask up to ``tries`` times."""
+def _set_channels(node: Node, channels: dict[str, bool], timeout_s: float, tries: int = 5) -> m.ChannelsReply:
+    """Switch the station's channels; a starved or still starting station may miss a request: ask again."""
     for attempt in range(1, tries + 1):
+        if attempt > 1:
+            time.sleep(2.0)
         req = m.ChannelsRequest(header=node.header_stamper(m.ChannelsRequest)(), **channels)
         try:
             return node.request(keys.CHANNELS.key(node.robot_id), req, m.ChannelsReply, timeout_s=timeout_s)
