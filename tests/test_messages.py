@@ -216,6 +216,37 @@ def examples() -> list[m.Message]:
             counters={"a": 1.0},
             latencies_ms={"x": (1.0, 2.0, 3.0, 4)},
         ),
+        m.ClockReply(header=h(), service="robot", host="h", recv_mono_ns=5, recv_wall_ns=6, reply_mono_ns=7),
+        m.RecorderRequest(header=h(), action="tlx", tlx=dict.fromkeys(m.TLX_SUBSCALES, 50.0)),
+        m.RecorderStatus(
+            header=h(),
+            ok=True,
+            detail="idle",
+            state="idle",
+            dataset="d",
+            episode=-1,
+            elapsed_s=0.0,
+            reset_remaining_s=0.0,
+            episodes_saved=1,
+            task="t",
+            condition="full",
+            streams={"state": 3},
+            last=m.EpisodeSummary(
+                index=0,
+                path="p",
+                status="complete",
+                duration_s=1.0,
+                tuples=50,
+                condition="full",
+                success=None,
+                below_rate=False,
+                achieved_hz=50.0,
+                dropped={"state": 0},
+                late_tuples=0,
+                gaps=0,
+                close_ms=10.0,
+            ),
+        ),
     ]
 
 
@@ -328,3 +359,11 @@ def test_fuzz_single_byte_corruption_of_a_valid_command(pos, value):
 def test_fuzz_round_trip_of_arbitrary_finite_joint_vectors(values):
     cmd = command(np.array(values))
     np.testing.assert_array_equal(m.decode(m.encode(cmd)).arm_q_rad, cmd.arm_q_rad)
+
+
+def test_a_nasa_tlx_needs_all_six_ratings_in_range():
+    h = m.Stamper("t")
+    with pytest.raises(ValueError, match="subscales"):
+        m.RecorderRequest(header=h(), action="tlx", tlx={"mental": 10.0})
+    with pytest.raises(ValueError, match="between 0 and 100"):
+        m.RecorderRequest(header=h(), action="tlx", tlx=dict.fromkeys(m.TLX_SUBSCALES, 101.0))
