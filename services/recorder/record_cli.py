@@ -75,6 +75,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="comma-separated: full, none, or no_<channel>[_<channel>] (default full,no_pedal,no_guidance,none)",
     )
     au.add_argument("--task", default="", help="task name (default: the recorder's)")
+    au.add_argument(
+        "--keep-channels",
+        action="store_true",
+        help="do not switch the station's channels: record the condition the station runs (e.g. one `tripilot demo "
+        "--channels ...` per condition, for a station too loaded to answer switch requests)",
+    )
 
 
 def channels_for(condition: str) -> dict[str, bool]:
@@ -266,7 +272,7 @@ def _set_channels(node: Node, channels: dict[str, bool], timeout_s: float, tries
 
 def _auto(client: Client, args: argparse.Namespace) -> int:
     conditions = [c.strip() for c in args.conditions.split(",") if c.strip()]
-    plan = [(c, channels_for(c)) for c in conditions]
+    plan = [("", None)] if args.keep_channels else [(c, channels_for(c)) for c in conditions]
     if args.episodes < 1 or args.seconds <= 0:
         raise ConfigError("--episodes must be >= 1 and --seconds > 0")
     state: Latest[m.RobotState] = client.node.latest(keys.ROBOT_STATE, m.RobotState)
@@ -277,8 +283,9 @@ def _auto(client: Client, args: argparse.Namespace) -> int:
         for i in range(args.episodes):
             cond, chans = plan[i % len(plan)]
             client.wait_state(lambda st: st.state in ("idle", "error"), timeout_s=300.0)
-            _set_channels(client.node, chans, client.timeout_s)
-            time.sleep(0.5)  # the station's cue status carries the new channels within 0.1 s
+            if chans is not None:
+                _set_channels(client.node, chans, client.timeout_s)
+                time.sleep(0.5)  # the station's cue status carries the new channels within 0.1 s
             before = state.get()
             c0 = before.msg.collision_events if before is not None else 0
             st = client.request("start", condition=cond, task=args.task)
@@ -294,8 +301,9 @@ def _auto(client: Client, args: argparse.Namespace) -> int:
             bar.update(1)
     finally:
         bar.close()
-        with contextlib.suppress(TripilotError):
-            _set_channels(client.node, dict.fromkeys(CHANNEL_NAMES, True), client.timeout_s)
+        if not args.keep_channels:
+            with contextlib.suppress(TripilotError):
+                _set_channels(client.node, dict.fromkeys(CHANNEL_NAMES, True), client.timeout_s, tries=1)
     return 0
 
 
