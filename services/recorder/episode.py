@@ -182,7 +182,20 @@ def write_hdf5(
         a["rate_hz"] = float(al.summary["rate_hz"])
         for key in ("task", "operator", "robot_id", "condition", "software_version", "rig", "dataset_note"):
             a[key] = str(meta.get(key, ""))
-        a["channels"] = json.dumps(meta.get("channels", {}), sort_keys=True)
+        channels = meta.get("channels") or {}
+        if not channels and "cues/channels" in al.arrays and "cues/status/valid" in al.arrays:
+            # The recorder had not heard the station's channels when the episode started: take the set the
+            # cue status reported during most of it.
+            rows = al.arrays["cues/channels"][al.arrays["cues/status/valid"]]
+            if rows.size:
+                sets, counts = np.unique(rows, axis=0, return_counts=True)
+                best = sets[int(np.argmax(counts))]
+                channels = {c: bool(v) for c, v in zip(("pedal", "force", "guidance"), best, strict=True)}
+                if str(meta.get("condition", "unknown")) == "unknown":
+                    from .service import condition_name
+
+                    a["condition"] = condition_name(channels)
+        a["channels"] = json.dumps(channels, sort_keys=True)
         a["start_wall_ns"] = int(meta.get("start_wall_ns", 0))
         a["clock_offsets"] = json.dumps(ep.clock_info, sort_keys=True)
         a["status"] = status

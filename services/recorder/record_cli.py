@@ -78,7 +78,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     au.add_argument(
         "--keep-channels",
         action="store_true",
-        help="do not switch the station's channels: record the condition the station runs (e.g. one `tripilot demo "
+        help="do not switch the station's channels, only label the episodes with --conditions (one `tripilot demo "
         "--channels ...` per condition, for a station too loaded to answer switch requests)",
     )
 
@@ -272,7 +272,9 @@ def _set_channels(node: Node, channels: dict[str, bool], timeout_s: float, tries
 
 def _auto(client: Client, args: argparse.Namespace) -> int:
     conditions = [c.strip() for c in args.conditions.split(",") if c.strip()]
-    plan = [("", None)] if args.keep_channels else [(c, channels_for(c)) for c in conditions]
+    for c in conditions:
+        channels_for(c)  # a typo fails before anything is recorded
+    plan = [(c, None if args.keep_channels else channels_for(c)) for c in conditions]
     if args.episodes < 1 or args.seconds <= 0:
         raise ConfigError("--episodes must be >= 1 and --seconds > 0")
     state: Latest[m.RobotState] = client.node.latest(keys.ROBOT_STATE, m.RobotState)
