@@ -279,7 +279,12 @@ def plot_conditions(conds: dict[str, Any], out: Path) -> None:
     for ax, (key, label, scale) in zip(axes.ravel(), BARS, strict=True):
         means = [conds[c][key]["mean"] * scale for c in names]
         cis = [0.0 if math.isnan(conds[c][key]["ci95"]) else conds[c][key]["ci95"] * scale for c in names]
-        ax.bar(names, np.nan_to_num(means), yerr=cis, capsize=4, color="tab:blue", alpha=0.8)
+        labels = [f"{c}\n(n={conds[c][key]['n']})" for c in names]
+        ax.bar(labels, np.nan_to_num(means), yerr=cis, capsize=4, color="tab:blue", alpha=0.8)
+        if all(conds[c][key]["n"] == 0 for c in names):
+            ax.text(0.5, 0.5, "no data", transform=ax.transAxes, ha="center", va="center", color="gray")
+        if scale == 100.0:
+            ax.set_ylim(bottom=min(0.0, ax.get_ylim()[0]), top=max(100.0, float(np.nanmax(np.nan_to_num(means)))))
         ax.set_title(label, fontsize=10)
         ax.tick_params(axis="x", rotation=30, labelsize=8)
         ax.grid(axis="y", alpha=0.3)
