@@ -168,6 +168,10 @@ def test_episode_aligns_streams_from_offset_clocks_onto_one_timeline(rig, tmp_pa
         assert abs(np.median(np.diff(t)) - 0.02) < 0.003
         true_t = a["start_mono_ns"] * 1e-9 + t[valid]
         truth = np.stack([joint_signal(x) for x in true_t])
+        # A tuple that repeats a command (none came since the last tuple) holds it: the action in force,
+        # as the station sent it at its own stamp.
+        cmd_t = a["start_mono_ns"] * 1e-9 + h["command/stamp_s"][:][valid]
+        cmd_truth = np.stack([joint_signal(x) for x in cmd_t])
         qpos = h["observations/qpos"][:][valid]
         action = h["action"][:][valid]
         order = [*range(6), *range(7, 13)]
@@ -175,7 +179,7 @@ def test_episode_aligns_streams_from_offset_clocks_onto_one_timeline(rig, tmp_pa
         # the signal's slope (1.26 rad/s at most) times the clock bound, plus interpolation across 100 ms.
         slope = 0.4 * 2 * np.pi * 0.5
         assert np.max(np.abs(qpos[:, order] - truth)) < 0.01 + slope * bound_s["robot"]
-        assert np.max(np.abs(action[:, order] - truth)) < 0.01 + slope * bound_s["station"]
+        assert np.max(np.abs(action[:, order] - cmd_truth)) < 0.01 + slope * bound_s["station"]
         assert h["base_action"].shape == (t.size, 3) and h["observations/base_velocity"].shape == (t.size, 3)
         # Cameras: nearest earlier frame within 50 ms, the exact bytes the robot sent.
         cams = a["camera_names"]

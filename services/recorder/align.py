@@ -410,6 +410,9 @@ def align(ep: LoadedEpisode, cfg: AlignConfig, cameras: tuple[str, ...]) -> Alig
     arrays["command/teleop"] = _stack([np.asarray(bool(x.teleop)) for x in cm], cidx)
     arrays["command/valid"] = cmd_valid
     arrays["command/age_ms"] = np.where(cmd_valid, age_ns * 1e-6, np.nan).astype(np.float32)
+    # When the station sent the tuple's command (a tuple that repeats one sits on its grid time instead).
+    stamp = (tc[np.clip(cidx, 0, None)] - float(ep.t_start_ns)) * 1e-9
+    arrays["command/stamp_s"] = np.where(cmd_valid, stamp, np.nan)
 
     # -- joint state, linearly interpolated; discrete fields from the newest state.
     states = ep.streams["state"]
