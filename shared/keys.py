@@ -232,6 +232,7 @@ RECORDER_CONTROL = KeySpec(
     "on request",
     "query",
     "Episodes: start, stop, discard, rerecord, status; attach a NASA-TLX to a saved episode.",
+    callers=("ui", "recorder"),  # the dashboard, and `tripilot record` run with the recorder's identity
 )
 RECORDER_STATUS = KeySpec(
     "recorder_status",
