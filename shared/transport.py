@@ -76,6 +76,9 @@ def _zerror(exc: BaseException) -> str:
 
 
 _PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws", "unixsock-stream")
+_LABEL = r"[A-Za-z0-9_](?:[A-Za-z0-9_-]*[A-Za-z0-9_])?"
+#: A DNS name, an IPv4 address, or an IPv6 address in brackets (no slashes, spaces or empty labels).
+_HOST_RE = re.compile(rf"\[[0-9A-Fa-f:.]+(?:%[\w.-]+)?\]|{_LABEL}(?:\.{_LABEL})*\.?")
 
 
 def check_endpoint(ep: str, *, listen: bool) -> None:
@@ -88,6 +91,12 @@ def check_endpoint(ep: str, *, listen: bool) -> None:
     host, colon, port = rest.split("#", 1)[0].rpartition(":")
     if not colon or not host:
         raise ValueError(f"endpoint {ep!r} needs a host and a port, e.g. {proto}/127.0.0.1:7447")
+    if not _HOST_RE.fullmatch(host):
+        # e.g. "tcp//127.0.0.1:7447": zenoh would take "/127.0.0.1" for a host name and retry it forever.
+        raise ValueError(
+            f"endpoint {ep!r}: {host!r} is not a host name or address; write {proto}/HOST:PORT, "
+            f"e.g. {proto}/127.0.0.1:7447 or {proto}/[::1]:7447"
+        )
     lowest = 0 if listen else 1
     if not port.isdigit() or not lowest <= int(port) <= 65535:
         raise ValueError(f"endpoint {ep!r}: port must be a number from {lowest} to 65535")

@@ -97,3 +97,14 @@ def test_one_value_for_a_list_field_is_a_list_of_one():
 
     cfg = config.load(RobotServiceConfig, overrides={"zenoh.connect": "tcp/10.0.0.2:7447"})
     assert cfg.zenoh.connect == ("tcp/10.0.0.2:7447",)
+
+
+def test_an_endpoint_with_a_slash_for_a_colon_is_rejected():
+    """`tcp//127.0.0.1:7447` (a typo) must not pass as a host named "/127.0.0.1" and be retried forever."""
+    from tripilot.services.robot.service import RobotServiceConfig
+
+    for bad in ("tcp//127.0.0.1:7447", "tcp/127.0.0.1/x:7447", "tcp/a..b:7447", "tcp/ lab:7447"):
+        with pytest.raises(ConfigError, match=r"- zenoh.connect: .* is not a host name or address"):
+            config.load(RobotServiceConfig, overrides={"zenoh.connect": [bad]})
+    for good in ("tcp/127.0.0.1:7447", "tcp/router.lab:7447", "tcp/[::1]:7447", "udp/localhost:7447"):
+        assert config.load(RobotServiceConfig, overrides={"zenoh.connect": [good]}).zenoh.connect == (good,)
