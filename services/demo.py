@@ -30,7 +30,7 @@ from typing import Any
 from tripilot.shared import keys
 from tripilot.shared import messages as m
 from tripilot.shared.errors import ConfigError, TransportError, TripilotError
-from tripilot.shared.runtime import install_stop_signals, setup_logging
+from tripilot.shared.runtime import install_stop_signals, port_in_use, setup_logging
 from tripilot.shared.transport import Node, ZenohConfig
 
 log = logging.getLogger("tripilot.demo")
@@ -84,15 +84,6 @@ def camera_rate_hz(requested: float | None, cores: int | None = None) -> float:
         log.info("demo: %d CPU cores: cameras at 10 Hz so the control loops keep their rates (--camera-hz 30)", n)
         return 10.0
     return 30.0
-
-
-def _port_free(port: int) -> bool:
-    with socket.socket() as s:
-        try:
-            s.bind(("127.0.0.1", port))
-        except OSError:
-            return False
-    return True
 
 
 def _free_port() -> int:
@@ -281,7 +272,7 @@ def run(args: argparse.Namespace) -> int:
     install_stop_signals(stop)
     if args.duration is not None and args.duration <= 0:
         raise ConfigError(f"--duration must be a positive number of seconds, got {args.duration:g}")
-    if not args.headless and not _port_free(args.ui_port):
+    if not args.headless and port_in_use("127.0.0.1", args.ui_port):
         raise ConfigError(
             f"--ui-port {args.ui_port}: something on this machine already listens there; "
             "pick another (--ui-port 8090) or stop it"

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import logging
 import signal
+import socket
 import sys
 import threading
 from dataclasses import dataclass
@@ -67,3 +68,23 @@ def install_stop_signals(stop: threading.Event) -> None:
 
     signal.signal(signal.SIGINT, handler)
     signal.signal(signal.SIGTERM, handler)
+
+
+def port_in_use(host: str, port: int) -> bool:
+    """Something on this machine already listens on ``host:port`` (TCP).
+
+    The probe sets SO_REUSEADDR like the servers do, so a port that a stopped server left in
+    TIME_WAIT counts as free; a listener counts as in use.
+    """
+    try:
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE)
+    except socket.gaierror:
+        return False  # an unknown host is the server's own error to report
+    for family, kind, proto, _name, addr in infos:
+        with socket.socket(family, kind, proto) as s:
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            try:
+                s.bind(addr)
+            except OSError:
+                return True
+    return False

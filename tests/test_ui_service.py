@@ -1242,6 +1242,25 @@ def test_page_is_up_while_the_router_is_not() -> None:
     assert result == [0]
 
 
+def test_a_busy_port_is_refused_with_a_clear_message_not_moved() -> None:
+    """The README says open 8080: a dashboard that quietly took 8081 instead would be one nobody finds."""
+    import socket
+
+    from tripilot.services.ui.service import UiServiceConfig, run
+    from tripilot.shared.config import load
+    from tripilot.shared.errors import ConfigError
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        hport = taken.getsockname()[1]
+        net = {"zenoh.connect": [f"tcp/127.0.0.1:{free_port()}"], "zenoh.connect_timeout_s": 2.0}
+        cfg = load(UiServiceConfig, None, {**net, "ui.port": hport})
+        with pytest.raises(ConfigError, match=rf"port {hport} on 127.0.0.1 is already in use.*--port {hport + 1}"):
+            run(cfg, threading.Event())
+        assert not page_served(hport + 1)  # nothing was started on the next port either
+
+
 def test_geometry_turns_geoms_into_posed_primitive_instances() -> None:
     """Box, cylinder, sphere, capsule (a cylinder and two end spheres) and mesh, posed from MuJoCo's kinematics."""
     import mujoco

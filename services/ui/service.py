@@ -23,8 +23,8 @@ from typing import Any
 import viser
 
 from tripilot.shared.config import section
-from tripilot.shared.errors import TransportError
-from tripilot.shared.runtime import ServiceBase
+from tripilot.shared.errors import ConfigError, TransportError
+from tripilot.shared.runtime import ServiceBase, port_in_use
 from tripilot.shared.transport import Node
 
 from .config import UiConfig
@@ -58,6 +58,13 @@ def overrides_from_args(args: argparse.Namespace) -> dict[str, Any]:
     return out
 
 
+def _busy(cfg: UiServiceConfig) -> str:
+    return (
+        f"port {cfg.ui.port} on {cfg.ui.host} is already in use (another dashboard, or `tripilot demo`?): "
+        f"stop it, or serve on another port with --port {cfg.ui.port + 1 if cfg.ui.port < 65535 else 8090}"
+    )
+
+
 def run(cfg: UiServiceConfig, stop: threading.Event) -> int:
     """Serve the dashboard until ``stop`` is set.
 
@@ -70,7 +77,13 @@ def run(cfg: UiServiceConfig, stop: threading.Event) -> int:
             cfg.ui.host,
             cfg.ui.port,
         )
+    # viser would quietly serve the next free port instead (8081 while the README says 8080): refuse.
+    if port_in_use(cfg.ui.host, cfg.ui.port):
+        raise ConfigError(_busy(cfg))
     server = viser.ViserServer(host=cfg.ui.host, port=cfg.ui.port, label=cfg.ui.title, verbose=False)
+    if server.get_port() != cfg.ui.port:  # taken between the check and the bind
+        server.stop()
+        raise ConfigError(_busy(cfg))
     log.info("ui: dashboard at http://%s:%d/ (robot id %s)", cfg.ui.host, server.get_port(), cfg.robot_id)
     waiting = server.gui.add_markdown(
         f"**Waiting for the Zenoh network** at {', '.join(cfg.zenoh.connect) or 'peers'} "
