@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import re
 import sys
 import threading
 from collections.abc import Callable
@@ -169,6 +170,34 @@ def _run_service(cmd: Command, args: argparse.Namespace) -> int:
     return result
 
 
+_ROLE = re.compile(r":[a-z]+(?::[a-z]+)?:`(~?)([^`<]*?)(?:\s*<[^`>]*>)?`")
+
+
+def plain_text(doc: str) -> str:
+    """A module docstring as a terminal shows it: without reST roles, double backquotes or literal-block colons.
+
+    Module docstrings are written for Sphinx-style readers (``:func:`x```, ````x````, ``text::``); ``--help``
+    prints them as the description, so the markup is turned into the plain words it stands for.
+    """
+
+    def role(match: re.Match[str]) -> str:
+        tilde, target = match.group(1), match.group(2).strip()
+        return target.rsplit(".", 1)[-1] if tilde else target
+
+    text = _ROLE.sub(role, doc)
+    text = re.sub(r"``(.+?)``", r"\1", text, flags=re.S)
+    text = re.sub(r"\*\*(\S.*?)\*\*", r"\1", text)
+    lines = []
+    for line in text.splitlines():
+        stripped = line.rstrip()
+        if stripped.strip() == "::":
+            continue
+        if stripped.endswith("::"):
+            stripped = stripped[:-1]  # "as follows::" introduces the block below: one colon in plain text
+        lines.append(stripped)
+    return "\n".join(lines)
+
+
 def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="tripilot",
@@ -187,7 +216,7 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
                 module = importlib.import_module(cmd.module)
             except ImportError as exc:  # an optional extra is not installed on this host
                 missing = f"{exc.name or exc}"
-        doc = (module.__doc__ if module is not None else None) or cmd.help
+        doc = plain_text((module.__doc__ if module is not None else None) or cmd.help)
         if missing:
             doc += f"\n\nUnavailable on this host: module {missing!r} is missing (pip install 'tripilot-ff[ui]'?)."
         p = sub.add_parser(

@@ -88,3 +88,40 @@ def test_the_example_service_configs_in_deploy_are_valid():
         cls = getattr(importlib.import_module(cmd.module), cmd.config_class)
         cfg = config.load(cls, REPO / "deploy" / f"{name}.toml")
         assert cfg.robot_id == "lab1"
+
+
+def test_every_subcommand_help_is_plain_text_not_docstring_markup(capsys):
+    """`tripilot robot --help` prints the module docstring: no reST roles, ``literals`` or `::` blocks in it."""
+    import re
+
+    import pytest
+
+    from tripilot.services.cli import COMMANDS, main
+
+    markup = re.compile(r"``|:[a-z]+:`|::\s*$|\*\*", re.M)
+    for name in COMMANDS:
+        with pytest.raises(SystemExit) as done:
+            main([name, "--help"])
+        assert done.value.code == 0, name
+        text = capsys.readouterr().out
+        assert text.startswith(f"usage: tripilot {name}"), name
+        found = sorted({m.group(0).strip() for m in markup.finditer(text)})
+        assert not found, f"`tripilot {name} --help` shows docstring markup {found}"
+
+
+def test_readme_and_docs_link_only_to_files_inside_the_repository():
+    """A clone has only the repository: every relative link, and every path in backquotes that points up and
+    out of it (`../shared/...`), must name a file that exists inside it."""
+    import re
+
+    docs = [REPO / "README.md", *sorted((REPO / "docs").glob("*.md"))]
+    link = re.compile(r"\]\(([^)#\s]+)(?:#[^)]*)?\)")
+    quoted = re.compile(r"`(\.\./[^`\s]+)`")
+    for doc in docs:
+        text = doc.read_text()
+        for target in [m.group(1) for m in link.finditer(text)] + [m.group(1) for m in quoted.finditer(text)]:
+            if re.match(r"[a-z]+:", target):  # https:, mailto:
+                continue
+            path = (doc.parent / target).resolve()
+            assert path.is_relative_to(REPO), f"{doc.name} points outside the repository: {target}"
+            assert path.exists(), f"{doc.name} links to a missing file: {target}"

@@ -87,7 +87,7 @@ def test_gravity_is_physical(arm_model: ArmModel) -> None:
     qs = random_arm_q(rng, 500)
     g = np.array([arm_model.gravity(q) for q in qs])
     assert np.abs(g[:, 0]).max() < 1e-9  # joint 1 turns about the vertical
-    # Stretched horizontally, joint 2 carries the whole arm: ~11-12 N·m (design-notes.md).
+    # Stretched horizontally, joint 2 carries the whole arm: ~11-12 N·m (docs/design.md).
     assert 10.0 < np.abs(g[:, 1]).max() < 14.0
     assert np.abs(g).max(axis=0)[3:].max() < 1.5  # the wrist carries only the gripper
 

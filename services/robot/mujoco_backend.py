@@ -6,8 +6,8 @@ as a MuJoCo ``general`` actuator (gain 1, affine bias ``(0, -kp, -kd)``, see
 (``implicitfast``) and stays stable at 1 ms. Torque is clamped to the joint limit.
 
 Gains. ``kp``/``kd`` arrive as PiPER MIT *wire* values (tab:app_control: follower Kp 7.0,
-Kd 0.8). Read as joint-side N·m/rad they could not hold the arm up (design-notes.md, "A
-trap in the appendix gains": 12 N·m of gravity on joint 2 / 7 N·m/rad = 1.7 rad of sag),
+Kd 0.8). Read as joint-side N·m/rad they could not hold the arm up (docs/design.md, "What
+the appendix's follower gains mean": 12 N·m of gravity on joint 2 / 7 N·m/rad = 1.7 rad of sag),
 yet the real follower tracks tightly. The backend maps wire gains to joint gains with a
 per-joint scale (``MujocoBackendConfig.kp_scale``/``kd_scale``):
 

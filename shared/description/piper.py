@@ -359,7 +359,7 @@ class PiperSpec:
     armature_kgm2: np.ndarray = field(default_factory=lambda: _ro([0.03, 0.03, 0.03, 0.01, 0.01, 0.01]))
     #: The one wire-to-joint MIT gain mapping of every simulated PiPER (MuJoCo followers, simulated leaders,
     #: simulated firmware): joint kp [N·m/rad] = wire kp x mit_kp_scale, joint kd = wire kd x mit_kd_scale.
-    #: Why and how it was chosen: services/robot/mujoco_backend.py (design-notes "A trap in the appendix gains").
+    #: Why and how it was chosen: services/robot/mujoco_backend.py and docs/design.md (the appendix's follower gains).
     mit_kp_scale: tuple[float, ...] = (100.0, 200.0, 100.0, 15.0, 15.0, 15.0)
     mit_kd_scale: tuple[float, ...] = (45.0, 60.0, 25.0, 2.5, 2.5, 2.5)
     damping_nms: np.ndarray = field(default_factory=lambda: _ro([0.1, 0.1, 0.1, 0.02, 0.02, 0.02]))

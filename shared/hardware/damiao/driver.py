@@ -7,7 +7,7 @@ steady rate from its own thread (500 Hz by default, configurable) and treats a
 motor whose replies stop for ``feedback_timeout_s`` as lost.
 
 The pedal's haptics live in the motors' MIT loops: p_des = spring centre,
-kp = K^p, kd = K^d, tau = tau_ff (design-notes: the station only moves the
+kp = K^p, kd = K^d, tau = tau_ff (docs/design.md: the station only moves the
 spring centre). On loss of feedback, a bus fault or any motor error the pedal
 goes limp (kp = kd = tau = 0), the safe state for a foot; when all motors are
 back it re-enables any motor that disabled itself (clearing a

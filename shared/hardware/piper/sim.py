@@ -15,7 +15,7 @@ What it models (and what is an assumption, marked as such):
   S-V1.8-2) and the reported effort is ``tau / effort_scale``. Whether the
   firmware also scales the kp/kd terms is [UNCONFIRMED]; the sim scales only the
   feed-forward (Q&A.MD §3.1 speaks of "the target torque"). What the wire kp/kd
-  mean at the joint is [UNCONFIRMED] too (design-notes: AgileX's own reference
+  mean at the joint is [UNCONFIRMED] too (docs/design.md: AgileX's own reference
   gains kp 10, kd 0.8 hold the arm tightly, so they cannot be joint-side
   N·m/rad); the sim maps them with ``kp_scale`` (description.PIPER.mit_kp_scale)
   N·m/rad and ``kd_scale`` (``mit_kd_scale``) N·m·s/rad per wire unit, the
