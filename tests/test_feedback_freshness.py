@@ -53,6 +53,42 @@ def test_stale_after_budget_and_fresh_again(caplog: pytest.LogCaptureFixture) ->
     assert sum("fresh" in r.getMessage() for r in caplog.records) == 2  # first sample, and recovery
 
 
+def test_a_flapping_input_is_counted_not_logged_per_flip(caplog: pytest.LogCaptureFixture) -> None:
+    """A 100 Hz stream arriving right at its 50 ms budget flips stale/fresh many times a second (8,050 lines in
+    5 minutes on a loaded station): the log says so once, counts it periodically, and says when it is steady."""
+    f = Freshness({"effort": 50.0}, start_ns=0)
+    caplog.set_level(logging.DEBUG, logger="tripilot.shared.feedback.freshness")
+    t = 0
+    flips_s = 30.0
+    arrival = 0
+    while t < int(flips_s * 1000):  # gaps of 40 ms (fresh) and 60 ms (stale) in turn, checked every millisecond
+        if t >= arrival:
+            f.update("effort", t * MS)
+            arrival = t + (40 if (t // 100) % 2 else 60)
+        f.check(t * MS)
+        t += 1
+    events = f.stale_events["effort"]
+    assert events >= 100  # every stale event still counts (and the cue is zeroed each time)
+    lines = [r for r in caplog.records if "effort" in r.getMessage()]
+    # first fresh, first stale, fresh, "flaps", then one count per 10 s: not one line per flip
+    assert len(lines) <= 4 + flips_s / 10 + 1, [r.getMessage() for r in lines]
+    assert sum("flaps" in r.getMessage() for r in lines) == 1
+    counted = [r.getMessage() for r in lines if "still flapping" in r.getMessage()]
+    assert len(counted) >= 2
+    # Steady again: one line says so, with the count since the last one.
+    caplog.clear()
+    for now in range(t, t + 3000, 5):
+        f.update("effort", now * MS)
+        assert not f.check(now * MS)["effort"].stale
+    steady = [r.getMessage() for r in caplog.records]
+    assert len(steady) <= 2 and "steady and fresh again" in steady[-1], steady  # (a count may fall due first)
+    # A real outage later is logged at once, as before.
+    caplog.clear()
+    assert f.check((t + 3100) * MS)["effort"].stale
+    assert [r.levelno for r in caplog.records] == [logging.WARNING]
+    assert "effort stale: no sample for" in caplog.records[0].getMessage()
+
+
 def test_injected_delays_and_drops_on_a_100_hz_stream() -> None:
     f = Freshness({"state": 50.0}, start_ns=0)
     rng = np.random.default_rng(1)

@@ -418,17 +418,26 @@ def test_the_pedal_drivers_own_clamp_reaches_the_firmware_and_the_pedal_cue(sim_
 
 
 def test_a_leader_gain_below_the_wire_resolution_is_warned_once_at_start(sim, caplog) -> None:
-    caplog.set_level(logging.WARNING, logger="tripilot.services.station.service")
+    """Said once at start; with the paper's own gains (nothing to act on) at debug level, not as a warning."""
+    caplog.set_level(logging.DEBUG, logger="tripilot.services.station.service")
     h = Harness(_cfg(), sim.svc.dev)
     try:
         assert _count(caplog, "reach the joint as 0") == 1
         assert _count(caplog, "kp[J1] 0.05 -> 0") == 1
+        assert not [r for r in caplog.records if r.levelno >= logging.WARNING and "resolution" in r.getMessage()]
     finally:
         h.close()
     caplog.clear()
     h = Harness(_cfg(**{"reflection.leader_kp": (0.25,) * 6}), sim.svc.dev)
     try:
         assert _count(caplog, "reach the joint as 0") == 0
+    finally:
+        h.close()
+    caplog.clear()
+    h = Harness(_cfg(**{"reflection.leader_kp": (0.06,) * 6}), sim.svc.dev)  # configured, and lost: a warning
+    try:
+        lost = [r for r in caplog.records if "reach the joint as 0" in r.getMessage()]
+        assert [r.levelno for r in lost] == [logging.WARNING]
     finally:
         h.close()
 

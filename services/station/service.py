@@ -343,7 +343,12 @@ class StationService:
         ]
         lost = lost_gains(cfg.reflection)
         if lost:
-            log.warning(
+            # The paper's own leader gains always lose kp (docs/feedback.md §2): nothing to act on, so debug; a
+            # gain someone configured and the wire then loses is theirs to fix, so a warning.
+            rdef = ReflectionConfig()
+            papers = (cfg.reflection.leader_kp, cfg.reflection.leader_kd) == (rdef.leader_kp, rdef.leader_kd)
+            log.log(
+                logging.DEBUG if papers else logging.WARNING,
                 "station: leader MIT gains below the PiPER field's resolution reach the joint as 0 or flip sign: %s "
                 "(kp: 12 bits over 0-500, one code = 0.122; kd: 12 bits over -5..5; see docs/feedback.md §2)",
                 ", ".join(lost),

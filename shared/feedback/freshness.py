@@ -29,7 +29,14 @@ takes the *arrival* time stamped locally (``time.monotonic_ns()`` in the
 subscriber callback), never the sender's header time, so no two hosts' clocks
 are ever compared. An input that was never received is stale (its age counts
 from when the tracker started), but that initial state is not a stale *event*;
-events are fresh-to-stale edges, and each transition is logged once.
+events are fresh-to-stale edges, every one of them is counted, and each
+transition is logged once.
+
+The log has hysteresis: an input that flaps (a second stale event within
+``FLAP_WINDOW_S`` of the previous one: a stream arriving right at its budget on
+a loaded host) gets one line saying so, then one count every ``FLAP_SUMMARY_S``,
+and one line once it has held steady for ``FLAP_WINDOW_S`` again, instead of a
+line per flip (the cue itself is still zeroed on every stale tick).
 """
 
 from __future__ import annotations
@@ -52,6 +59,11 @@ FOLLOWER_EFFORT = "follower_effort"
 JOINT_STATE = "joint_state"
 LEADER_STATE = "leader_state"
 INPUTS = (CLEARANCE, FOLLOWER_EFFORT, JOINT_STATE, LEADER_STATE)
+
+#: A stale event this soon after the previous one means the input flaps; steady this long, it is steady again.
+FLAP_WINDOW_S = 2.0
+#: While an input flaps, its stale events are logged as one count this often.
+FLAP_SUMMARY_S = 10.0
 
 
 @dataclass(frozen=True)
@@ -108,6 +120,82 @@ class FreshnessSnapshot:
     stale_events: np.ndarray
 
 
+class _TransitionLog:
+    """What the log says about one input: every transition while it is steady, counts while it flaps."""
+
+    def __init__(self, name: str, budget_ms: float) -> None:
+        self.name, self.budget_ms = name, budget_ms
+        self.flapping = False
+        self.last_stale_ns: int | None = None  # the previous stale event
+        self.last_edge_ns = 0
+        self.window_ns = 0  # start of the current count while flapping
+        self.pending = 0  # stale events not yet in a line
+
+    def edge(self, stale: bool, now_ns: int, age_ns: int, events: int) -> None:
+        """A transition (``stale``: fresh to stale)."""
+        self.last_edge_ns = now_ns
+        if stale:
+            flap = self.last_stale_ns is not None and now_ns - self.last_stale_ns < FLAP_WINDOW_S * 1e9
+            self.last_stale_ns = now_ns
+            if self.flapping:
+                self.pending += 1
+                return
+            if flap:
+                self.flapping, self.window_ns, self.pending = True, now_ns, 1
+                log.warning(
+                    "cue input %s flaps between stale and fresh (budget %.1f ms): counting its stale events "
+                    "instead of logging each; %d stale events so far",
+                    self.name,
+                    self.budget_ms,
+                    events,
+                )
+                return
+            log.warning(
+                "cue input %s stale: no sample for %.1f ms (budget %.1f ms), cue zeroed; %d stale events",
+                self.name,
+                age_ns / 1e6,
+                self.budget_ms,
+                events,
+            )
+        elif not self.flapping:
+            log.info("cue input %s fresh (budget %.1f ms)", self.name, self.budget_ms)
+
+    def tick(self, stale: bool, now_ns: int, age_ns: int) -> None:
+        """While flapping: one count per summary period, one line once the input holds steady."""
+        if not self.flapping:
+            return
+        if now_ns - self.last_edge_ns >= FLAP_WINDOW_S * 1e9:
+            self.flapping = False
+            span_s = (now_ns - self.window_ns) * 1e-9
+            if stale:
+                log.warning(
+                    "cue input %s stopped flapping and is stale: no sample for %.1f ms (budget %.1f ms), cue "
+                    "zeroed; %d stale events in the last %.1f s",
+                    self.name,
+                    age_ns / 1e6,
+                    self.budget_ms,
+                    self.pending,
+                    span_s,
+                )
+            else:
+                log.info(
+                    "cue input %s steady and fresh again; %d stale events in the last %.1f s",
+                    self.name,
+                    self.pending,
+                    span_s,
+                )
+            self.pending = 0
+        elif now_ns - self.window_ns >= FLAP_SUMMARY_S * 1e9:
+            log.warning(
+                "cue input %s still flapping: %d stale events in the last %.1f s (budget %.1f ms)",
+                self.name,
+                self.pending,
+                (now_ns - self.window_ns) * 1e-9,
+                self.budget_ms,
+            )
+            self.window_ns, self.pending = now_ns, 0
+
+
 class Freshness:
     """Tracks when each input last arrived and judges staleness against its budget. Thread-safe.
 
@@ -127,6 +215,7 @@ class Freshness:
         self._start_ns = t0
         self._stale = dict.fromkeys(self._names, True)
         self._events = dict.fromkeys(self._names, 0)
+        self._log = {name: _TransitionLog(name, self._budget_ns[name] / 1e6) for name in self._names}
         self._lock = threading.Lock()
 
     @classmethod
@@ -164,18 +253,11 @@ class Freshness:
                 stale = last is None or age_ns > self._budget_ns[name]
                 if stale != self._stale[name]:
                     self._stale[name] = stale
-                    budget_ms = self._budget_ns[name] / 1e6
                     if stale:
                         self._events[name] += 1
-                        log.warning(
-                            "cue input %s stale: no sample for %.1f ms (budget %.1f ms), cue zeroed; %d stale events",
-                            name,
-                            age_ns / 1e6,
-                            budget_ms,
-                            self._events[name],
-                        )
-                    else:
-                        log.info("cue input %s fresh (budget %.1f ms)", name, budget_ms)
+                    self._log[name].edge(stale, now_ns, age_ns, self._events[name])
+                else:
+                    self._log[name].tick(stale, now_ns, age_ns)
                 out[name] = InputState(stale, age_ns / 1e6)
         return out
 
