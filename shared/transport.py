@@ -33,6 +33,7 @@ from . import messages as m
 from .config import setting
 from .errors import ConfigError, MessageError, TransportError
 from .loop import RateLoop, Samples
+from .presence import Presence
 
 log = logging.getLogger(__name__)
 
@@ -312,6 +313,7 @@ class Node:
         self.t_start = time.monotonic()
         self.session = session if session is not None else open_session(cfg, stop=stop, what=service)
         self._owns_session = session is None
+        watch_router = session is None and cfg.mode == "client"
         self._bad_lock = threading.Lock()
         self.bad_counts: dict[str, int] = {}
         self._bad_logged: set[tuple[str, str]] = set()
@@ -322,6 +324,8 @@ class Node:
         instance = self.source.split("@", 1)[1].replace(":", "-").replace(".", "-")
         alive_key = keys.ALIVE.key(self.robot_id, service=service, instance=instance)
         self._token = self.session.liveliness().declare_token(alive_key)
+        # Who else is up (every robot id) and whether the router is: missing peers and router loss are logged.
+        self.presence = Presence(self.session, service, self.robot_id, watch_router=watch_router)
         self._ping_echo = self.session.declare_publisher(
             keys.PING_ECHO.key(self.robot_id, service=service), **_QOS["raw"]
         )
@@ -437,6 +441,7 @@ class Node:
     def close(self) -> None:
         for lp in self.loops:
             log.info("%s: %s", self.service, lp.summary_line())
+        self.presence.close()
         with contextlib.suppress(zenoh.ZError):
             self._token.undeclare()
         if self._owns_session:

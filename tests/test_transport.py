@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import struct
 import threading
 import time
@@ -213,3 +214,60 @@ def test_a_router_whose_port_is_taken_fails_at_once_and_says_why():
         with pytest.raises(TransportError, match="Address already in use"):
             open_session(ZenohConfig(mode="peer", connect=(), listen=(ep,)), mode="router", what="router")
         assert time.monotonic() - t0 < 5.0  # no retry loop for a listener
+
+
+def _lines(caplog: pytest.LogCaptureFixture, text: str) -> list[str]:
+    return [r.getMessage() for r in caplog.records if text in r.getMessage()]
+
+
+def test_a_robot_id_mismatch_is_said_within_seconds_naming_the_ids_seen(router, caplog):
+    """`--robot-id lab2` on the station against a robot on lab1: both say so, with the ids they do see."""
+    caplog.set_level(logging.INFO, logger="tripilot.shared.presence")
+    t0 = time.monotonic()
+    station = Node("station", "lab2", zenoh_cfg(router))
+    robot = Node("robot", "lab1", zenoh_cfg(router))
+    try:
+        wait_for(lambda: _lines(caplog, "station: no robot under robot id 'lab2'"), 15.0, "the station's warning")
+        wait_for(lambda: _lines(caplog, "robot: no station under robot id 'lab1'"), 15.0, "the robot's warning")
+        assert time.monotonic() - t0 < 15.0
+        (said,) = _lines(caplog, "station: no robot under robot id 'lab2'")
+        assert "robot id 'lab1' (robot)" in said and "check --robot-id" in said
+        assert "robot id 'lab2' (station)" in _lines(caplog, "robot: no station under robot id 'lab1'")[0]
+        assert station.presence.missing() == ("robot",) and robot.presence.missing() == ("station",)
+        # A station on the right id is seen at once, and nothing more is said about it.
+        match = Node("station", "lab1", zenoh_cfg(router))
+        try:
+            wait_for(lambda: not robot.presence.missing(), 5.0, "the robot sees its station")
+            assert _lines(caplog, "robot: station (robot id lab1) up")
+        finally:
+            match.close()
+        wait_for(lambda: _lines(caplog, "robot: station (robot id lab1) gone"), 5.0, "the station leaving")
+    finally:
+        robot.close()
+        station.close()
+
+
+def test_losing_and_regaining_the_router_is_one_line_each(caplog):
+    """The robot and the station each say when the router goes and when it is back, once per transition."""
+    caplog.set_level(logging.INFO, logger="tripilot.shared.presence")
+    port = free_port()
+    rcfg = ZenohConfig(mode="peer", connect=(), listen=(f"tcp/127.0.0.1:{port}",))
+    router_session = open_session(rcfg, mode="router")
+    nodes = [Node(name, "lab1", zenoh_cfg(port)) for name in ("robot", "station")]
+    try:
+        assert all(n.presence.router_up for n in nodes)
+        router_session.close()
+        wait_for(lambda: not any(n.presence.router_up for n in nodes), 10.0, "both notice the router is gone")
+        for name in ("robot", "station"):
+            wait_for(lambda name=name: _lines(caplog, f"{name}: lost the router"), 5.0, f"{name} says so")
+        router_session = open_session(rcfg, mode="router")
+        wait_for(lambda: all(n.presence.router_up for n in nodes), 30.0, "both reach the new router")
+        for name in ("robot", "station"):
+            wait_for(lambda name=name: _lines(caplog, f"{name}: router back after"), 5.0, f"{name} says it is back")
+            assert len(_lines(caplog, f"{name}: lost the router")) == 1
+            assert len(_lines(caplog, f"{name}: router back after")) == 1
+        assert [n.presence.router_losses for n in nodes] == [1, 1]
+    finally:
+        for n in nodes:
+            n.close()
+        router_session.close()

@@ -1261,6 +1261,36 @@ def test_a_busy_port_is_refused_with_a_clear_message_not_moved() -> None:
         assert not page_served(hport + 1)  # nothing was started on the next port either
 
 
+def test_the_router_shows_whatever_robot_id_it_announced_under() -> None:
+    """`tripilot router` as the README starts it announces itself as robot id `robot`; it serves every robot, so
+    a dashboard on `lab1` shows it up, with its stats, and a robot on another id is still not shown."""
+    from tripilot.services.ui.feeds import Presence, StatsPoller
+    from tripilot.shared.transport import open_session
+
+    port = free_port()
+    rcfg = ZenohConfig(mode="peer", connect=(), listen=(f"tcp/127.0.0.1:{port}",))
+    session = open_session(rcfg, mode="router")
+    router = Node("router", "robot", rcfg, session=session)  # what services/router.py runs
+    client = ZenohConfig(connect=(f"tcp/127.0.0.1:{port}",), connect_timeout_s=10.0)
+    ui = Node("ui", "lab1", client)
+    other = Node("robot", "lab7", client)
+    presence = Presence(ui, ("robot", "station"))
+    poller = StatsPoller(ui, presence, 0.2, 1.0)
+    try:
+        poller.start()
+        wait_for(lambda: "router" in presence.live_services(), 5.0, "the router shown up")
+        rows = {e.service: e for e in presence.snapshot()}
+        assert rows["router"].up and rows["router"].robot_id == "robot"
+        assert not rows["robot"].up and not rows["station"].up  # lab7's robot is not ours
+        wait_for(lambda: "router" in poller.snapshot(), 5.0, "the router's stats, asked under its own id")
+        assert poller.snapshot()["router"][1].service == "router"
+    finally:
+        poller.close()
+        for n in (other, ui, router):
+            n.close()
+        session.close()
+
+
 def test_geometry_turns_geoms_into_posed_primitive_instances() -> None:
     """Box, cylinder, sphere, capsule (a cylinder and two end spheres) and mesh, posed from MuJoCo's kinematics."""
     import mujoco

@@ -26,6 +26,7 @@ from tripilot.shared import keys
 from tripilot.shared import messages as m
 from tripilot.shared.errors import TransportError
 from tripilot.shared.loop import Samples
+from tripilot.shared.presence import SHARED_SERVICES, PeerEntry
 from tripilot.shared.transport import Latest, Node, Received
 
 from .config import UiConfig
@@ -68,52 +69,48 @@ class PresenceEntry:
     instances: tuple[str, ...]
     up: bool
     since_s: float
+    robot_id: str = ""  # the id it announced itself under (a router's may differ from ours)
 
 
 class Presence:
     """Which services are up, from their liveliness tokens (``alive/<service>/<instance>``).
 
-    The Zenoh callback only records the change; readers get snapshots.
+    A view on the node's :class:`~tripilot.shared.presence.Presence` (which watches every robot id):
+    the services under our robot id, and routers under whatever id they announced, since a router
+    serves every robot (``tripilot router`` without ``--robot-id`` announces itself as ``robot``).
     """
 
     def __init__(self, node: Node, expected: tuple[str, ...]) -> None:
-        self._prefix = keys.alive_prefix(node.robot_id)
-        self._lock = threading.Lock()
-        self._instances: dict[str, set[str]] = {s: set() for s in expected}
-        self._since: dict[str, float] = {s: time.monotonic() for s in expected}
-        self._sub = node.session.liveliness().declare_subscriber(self._prefix + "/**", self._on_token, history=True)
-
-    def _on_token(self, sample: zenoh.Sample) -> None:
-        key = str(sample.key_expr)
-        rest = key[len(self._prefix) + 1 :].split("/")
-        if len(rest) < 2:
-            return
-        service, instance = rest[0], "/".join(rest[1:])
-        up = sample.kind == zenoh.SampleKind.PUT
-        with self._lock:
-            inst = self._instances.setdefault(service, set())
-            was_up = bool(inst)
-            if up:
-                inst.add(instance)
-            else:
-                inst.discard(instance)
-            if was_up != bool(inst):
-                self._since[service] = time.monotonic()
-        log.info("presence: %s %s %s", service, instance, "up" if up else "gone")
+        self._peers = node.presence
+        self._robot_id = node.robot_id
+        self._expected = expected
+        self._t0 = time.monotonic()
 
     def snapshot(self) -> list[PresenceEntry]:
-        with self._lock:
-            return [
-                PresenceEntry(s, tuple(sorted(i)), bool(i), self._since.get(s, 0.0))
-                for s, i in sorted(self._instances.items())
-            ]
+        groups: dict[str, list[PeerEntry]] = {}
+        for e in self._peers.entries():
+            if e.robot_id == self._robot_id or e.service in SHARED_SERVICES:
+                groups.setdefault(e.service, []).append(e)
+        rows = {s: PresenceEntry(s, (), False, self._t0, self._robot_id) for s in self._expected}
+        for svc, entries in groups.items():
+            ups = sorted((e for e in entries if e.up), key=lambda e: e.robot_id != self._robot_id)
+            if ups:  # a router up under two ids is one row with every instance
+                instances = tuple(sorted({i for e in ups for i in e.instances}))
+                rows[svc] = PresenceEntry(svc, instances, True, min(e.since_s for e in ups), ups[0].robot_id)
+            else:
+                last = max(entries, key=lambda e: e.since_s)
+                rows[svc] = PresenceEntry(svc, (), False, last.since_s, last.robot_id)
+        return [rows[s] for s in sorted(rows)]
 
     def live_services(self) -> list[str]:
-        with self._lock:
-            return sorted(s for s, i in self._instances.items() if i)
+        return [e.service for e in self.snapshot() if e.up]
+
+    def live(self) -> list[PresenceEntry]:
+        """The services up now, each with the robot id to reach it under."""
+        return [e for e in self.snapshot() if e.up]
 
     def close(self) -> None:
-        self._sub.undeclare()  # type: ignore[no-untyped-call]
+        pass  # the node's presence is closed with the node
 
 
 class StatsPoller:
@@ -134,10 +131,11 @@ class StatsPoller:
 
     def _run(self) -> None:
         while not self._stop.wait(self._period_s):
-            for service in self._presence.live_services():
+            for entry in self._presence.live():
                 if self._stop.is_set():
                     return
-                key = keys.STATS.key(self._node.robot_id, service=service)
+                service = entry.service
+                key = keys.STATS.key(entry.robot_id or self._node.robot_id, service=service)
                 try:
                     stats = self._node.request(key, None, m.ServiceStats, timeout_s=self._timeout_s)
                 except TransportError as exc:
