@@ -442,6 +442,71 @@ def test_a_leader_gain_below_the_wire_resolution_is_warned_once_at_start(sim, ca
         h.close()
 
 
+def test_the_scripted_operator_pauses_its_script_and_resumes_where_it_was(caplog) -> None:
+    """Paused (the robot unreachable), the script's clock stops, the foot comes off the pedal and the hands hold;
+    it resumes where it was, instead of stepping on blind through the outage. One line per pause and resume."""
+    from tripilot.services.station.operator import OperatorConfig, ScriptedOperator, load_script
+    from tripilot.shared.feedback.pedal import PedalCueConfig
+
+    caplog.set_level(logging.INFO, logger="tripilot.services.station.operator")
+    op = ScriptedOperator(load_script("cruise"), OperatorConfig(haptic_reaction=False), PedalCueConfig())
+    t = 100.0
+    assert op.step(t, paused=True).paused and op.elapsed_s(t) == 0.0  # no robot yet: it waits for it
+    for k in range(300):  # 3 s of no robot
+        out = op.step(t + k * 0.01, paused=True)
+    assert out.step == "" and not out.pedal_target_rad.any()
+    t += 3.0
+    for k in range(200):  # 2 s with the robot: settle (0.5 s), then arms to ready (2 s)
+        out = op.step(t + k * 0.01)
+    assert out.step == "arms to ready" and op.elapsed_s(t + 1.99) == pytest.approx(1.99)
+    arms = out.arm_q_rad
+    t += 2.0
+    for k in range(1000):  # a 10 s outage in the middle of the arm move: nothing moves, the clock stands
+        out = op.step(t + k * 0.01, paused=True)
+        assert out.paused and not out.pedal_target_rad.any()
+    assert out.step == "arms to ready" and np.allclose(out.arm_q_rad, arms, atol=0.02)
+    assert op.elapsed_s(t + 9.99) == pytest.approx(2.0, abs=0.02)
+    t += 10.0
+    out = op.step(t)  # back: the same step, from where it stopped
+    assert not out.paused and out.step == "arms to ready" and op.elapsed_s(t) == pytest.approx(2.0, abs=0.02)
+    out = op.step(t + 0.6)
+    assert out.step == "cruise forward" and out.pedal_target_rad[0] > 0.0
+    assert _count(caplog, "script paused (before its first step)") == 1
+    assert _count(caplog, "script paused (arms to ready)") == 1
+    assert _count(caplog, "script resumes after") == 2
+
+
+def test_the_station_pauses_the_script_while_no_robot_state_arrives(caplog) -> None:
+    """The station asks its scripted operator to pause while the robot's state is not recent (or the router is
+    lost), and lets it go on once the state arrives."""
+    from tripilot.services.station.service import DEVICES
+
+    caplog.set_level(logging.INFO, logger="tripilot.services.station.operator")
+    cfg = _cfg(operator_source="script", **{"operator.script": "cruise", "operator.pause_after_s": 2.0})
+    devices = DEVICES["sim"](cfg)
+    devices.pedal.connect()
+    devices.leaders.connect()
+    h = Harness(cfg, devices)
+    op = h.svc.script_operator
+    assert op is not None
+    try:
+        h.run(0.5)
+        assert not h.svc._robot_reachable() and op.elapsed_s(time.monotonic()) == 0.0
+        assert _count(caplog, "script paused (before its first step)") == 1
+        h.publish_state = True
+        assert h.run(90.0, lambda: op.elapsed_s(time.monotonic()) > 0.2), "the script starts once the robot is there"
+        h.publish_state = False
+        assert h.run(30.0, lambda: not h.svc._robot_reachable())
+        h.run(0.1)
+        frozen = op.elapsed_s(time.monotonic())
+        h.run(1.0)
+        assert op.elapsed_s(time.monotonic()) == frozen
+    finally:
+        h.close()
+        devices.pedal.close()
+        devices.leaders.close()
+
+
 # --------------------------------------------------------------------------- cue data and CLI
 
 

@@ -193,6 +193,13 @@ class OperatorConfig:
     foot_stiffness_nm_per_rad: float = setting(
         20.0, "The foot stiffness the operator's plan assumes", min=0.1, unit="N m/rad"
     )
+    pause_after_s: float = setting(
+        0.5,
+        "Pause the script while the robot's newest state is older than this, or the router is lost "
+        "(foot off the pedal, hands still), as a person would; 0 = never pause",
+        min=0.0,
+        unit="s",
+    )
 
     def validate(self) -> None:
         # A typo in the script name should fail at start-up, not once the station has reached its router.
@@ -213,6 +220,7 @@ class OperatorOutput:
     step: str
     done: bool
     yielded: np.ndarray = field(default_factory=lambda: np.zeros(3, dtype=bool))
+    paused: bool = False
 
 
 class ScriptedOperator:
@@ -233,6 +241,7 @@ class ScriptedOperator:
         self._step_t0 = 0.0
         self._yielded = np.zeros(3, dtype=bool)
         self._felt_since: list[float | None] = [None, None, None]
+        self._paused_at: float | None = None
         self.done = False
 
     def _enter(self, index: int, now_s: float) -> None:
@@ -256,7 +265,19 @@ class ScriptedOperator:
         out: np.ndarray = q_des * (k_f + kp) / k_f
         return out
 
-    def step(self, now_s: float, pedal_q_rad: np.ndarray | None = None) -> OperatorOutput:
+    def step(self, now_s: float, pedal_q_rad: np.ndarray | None = None, *, paused: bool = False) -> OperatorOutput:
+        """The operator's targets at ``now_s``. ``paused`` (the robot is unreachable): the foot comes off the
+        pedal, the hands hold still, and the script's clock stops, so it resumes where it was."""
+        if paused:
+            return self._pause(now_s)
+        if self._paused_at is not None:
+            away = now_s - self._paused_at
+            self._paused_at = None
+            if self._t0 is not None:
+                self._t0 += away
+                self._step_t0 += away
+                self._felt_since = [None if t is None else t + away for t in self._felt_since]
+            log.info("operator: the robot is reachable again: script resumes after %.1f s", away)
         if self._t0 is None:
             self._t0 = now_s
             self._enter(0, now_s)
@@ -283,6 +304,27 @@ class ScriptedOperator:
             step=step.label,
             done=self.done,
             yielded=self._yielded.copy(),
+        )
+
+    def elapsed_s(self, now_s: float) -> float:
+        """Script time played so far (its clock stops while paused)."""
+        if self._t0 is None:
+            return 0.0
+        return (self._paused_at if self._paused_at is not None else now_s) - self._t0
+
+    def _pause(self, now_s: float) -> OperatorOutput:
+        if self._paused_at is None:
+            self._paused_at = now_s
+            where = self.script.steps[self._index].label if self._index >= 0 else "before its first step"
+            log.warning("operator: the robot is unreachable: script paused (%s), foot off the pedal", where)
+        return OperatorOutput(
+            pedal_target_rad=np.zeros(3),
+            arm_q_rad=self._arm_now.copy(),
+            gripper_m=self._gripper.copy(),
+            step=self.script.steps[self._index].label if self._index >= 0 else "",
+            done=self.done,
+            yielded=self._yielded.copy(),
+            paused=True,
         )
 
     def _react(self, now_s: float, target: np.ndarray, q: np.ndarray) -> None:

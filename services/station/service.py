@@ -552,7 +552,7 @@ class StationService:
         if bridge is None:
             return
         if self.script_operator is not None:
-            out = self.script_operator.step(now_s, pedal_q)
+            out = self.script_operator.step(now_s, pedal_q, paused=not self._robot_reachable())
             bridge.set_operator_target(out.pedal_target_rad, out.arm_q_rad, out.gripper_m)
         elif self.cfg.operator_source == "dashboard":
             rec = self._operator_input.fresh(0.5)
@@ -564,6 +564,11 @@ class StationService:
                 bridge.set_operator_target(
                     np.asarray(op.pedal_target_rad), np.asarray(op.arm_q_target_rad), np.asarray(op.gripper_m)
                 )
+
+    def _robot_reachable(self) -> bool:
+        """The robot's state is recent (``operator.pause_after_s``) and the router link is up."""
+        limit = self.cfg.operator.pause_after_s
+        return limit <= 0 or (self.node.presence.router_up and self._state.fresh(limit) is not None)
 
     def _update_leader_health(self, leader: LeaderSample) -> bool:
         """Track leader faults; True while the robot must hold. Arranges the re-engage once they clear."""
