@@ -48,7 +48,7 @@ from collections import deque
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Self
 
 import can
 
@@ -234,6 +234,60 @@ class FaultableVirtualBus(can.BusABC):
 def open_device_side(channel: str) -> can.BusABC:
     """The simulated device's own connection to a virtual channel (never fault-injected)."""
     return can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
+
+
+class SimCanDevice:
+    """A simulated device's firmware on the device side of one virtual CAN channel: its bus and its thread.
+
+    The one lifecycle of every simulated CAN firmware (PiPER, DM-J4310 pedal bus, Ranger): ``start`` opens
+    the device side of the channel and starts the thread (again only once closed), ``close`` stops the
+    thread and releases the bus, and the object is a context manager. A subclass serves ``self._bus`` in
+    ``_run`` until ``self._stop`` is set, says what it is in ``_describe`` (the start-up log line), and
+    resets its clocks in ``_on_start``.
+    """
+
+    #: The thread is named ``<prefix>-<channel>``.
+    thread_prefix = "sim"
+
+    def __init__(self, channel: str) -> None:
+        self.channel = channel
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._bus: can.BusABC | None = None
+
+    def start(self) -> Self:
+        if self._thread is None:
+            self._bus = open_device_side(self.channel)
+            self._stop.clear()
+            self._on_start(time.monotonic())
+            self._thread = threading.Thread(target=self._run, name=f"{self.thread_prefix}-{self.channel}", daemon=True)
+            self._thread.start()
+            log.info("%s on virtual %s", self._describe(), self.channel)
+        return self
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+            self._thread = None
+        if self._bus is not None:
+            self._bus.shutdown()
+            self._bus = None
+
+    def __enter__(self) -> Self:
+        return self.start()
+
+    def __exit__(self, *_exc: object) -> None:
+        self.close()
+
+    def _on_start(self, now_s: float) -> None:
+        """Reset the device's clocks to the start time (its thread has not started yet)."""
+
+    def _describe(self) -> str:
+        return type(self).__name__
+
+    def _run(self) -> None:
+        raise NotImplementedError
 
 
 # --------------------------------------------------------------------------- opening buses

@@ -43,7 +43,7 @@ from dataclasses import dataclass
 import can
 
 from ...config import setting
-from ..canbus import open_device_side
+from ..canbus import SimCanDevice
 from . import protocol as dp
 
 log = logging.getLogger(__name__)
@@ -356,51 +356,30 @@ class SimDamiaoMotor:
         return [(self.feedback_id, head + dp.pack_register_value(rid, self.registers[rid]))]
 
 
-class SimDamiaoBus:
+class SimDamiaoBus(SimCanDevice):
     """The device side of one virtual channel carrying one or more simulated Damiao motors (one thread)."""
+
+    thread_prefix = "sim-dm"
 
     def __init__(
         self, channel: str, motors: Sequence[SimDamiaoMotor] = (), *, start: bool = True, tick_s: float = 0.001
     ) -> None:
-        self.channel = channel
+        super().__init__(channel)
         self.motors: list[SimDamiaoMotor] = list(motors)
         self.tick_s = tick_s
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
-        self._bus: can.BusABC | None = None
         if start:
             self.start()
 
     def add(self, motor: SimDamiaoMotor) -> None:
         self.motors.append(motor)
 
-    def start(self) -> SimDamiaoBus:
-        if self._thread is None:
-            self._bus = open_device_side(self.channel)
-            now = time.monotonic()
-            for m in self.motors:
-                m._t = now
-                m._last_cmd_s = now
-            self._stop.clear()
-            self._thread = threading.Thread(target=self._run, name=f"sim-dm-{self.channel}", daemon=True)
-            self._thread.start()
-            log.info("simulated DM-J4310 x%d on virtual %s", len(self.motors), self.channel)
-        return self
+    def _on_start(self, now_s: float) -> None:
+        for m in self.motors:
+            m._t = now_s
+            m._last_cmd_s = now_s
 
-    def close(self) -> None:
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=2.0)
-            self._thread = None
-        if self._bus is not None:
-            self._bus.shutdown()
-            self._bus = None
-
-    def __enter__(self) -> SimDamiaoBus:
-        return self.start()
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
+    def _describe(self) -> str:
+        return f"simulated DM-J4310 x{len(self.motors)}"
 
     def _run(self) -> None:
         bus = self._bus

@@ -70,7 +70,7 @@ import numpy as np
 
 from ...config import setting
 from ...description.piper import PIPER
-from ..canbus import CAN_ERR_ACK, CAN_ERR_CRTL, fault_injector, open_device_side
+from ..canbus import CAN_ERR_ACK, CAN_ERR_CRTL, SimCanDevice, fault_injector
 from . import protocol as pp
 from .firmware import FirmwareProfile, parse_version, profile_for
 
@@ -211,8 +211,10 @@ class _Faults:
     foc_bits: list[int] = field(default_factory=lambda: [0] * N)
 
 
-class SimPiperFirmware:
+class SimPiperFirmware(SimCanDevice):
     """The simulated arm on virtual channel ``channel`` (see the module docstring)."""
+
+    thread_prefix = "sim-piper"
 
     def __init__(
         self,
@@ -232,7 +234,7 @@ class SimPiperFirmware:
         self.enable_all_codes = tuple(enable_all_codes)
         self.last_enable_motor_num: int | None = None
         self._gravity_model = gravity_model
-        self.channel = channel
+        super().__init__(channel)
         self.version = version
         self.profile: FirmwareProfile = profile_for(version)
         self.p = params or SimPiperParams()
@@ -298,39 +300,17 @@ class SimPiperFirmware:
         self.feedback_frames = 0
 
         self._lock = threading.RLock()
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
-        self._bus: can.BusABC | None = None
         self._t = time.monotonic()
         if start:
             self.start()
 
-    # ------------------------------------------------------------------ lifecycle
+    # ------------------------------------------------------------------ lifecycle (SimCanDevice)
 
-    def start(self) -> SimPiperFirmware:
-        if self._thread is None:
-            self._bus = open_device_side(self.channel)
-            self._stop.clear()
-            self._t = time.monotonic()
-            self._thread = threading.Thread(target=self._run, name=f"sim-piper-{self.channel}", daemon=True)
-            self._thread.start()
-            log.info("simulated PiPER (%s) on virtual %s", self.version, self.channel)
-        return self
+    def _on_start(self, now_s: float) -> None:
+        self._t = now_s
 
-    def close(self) -> None:
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=2.0)
-            self._thread = None
-        if self._bus is not None:
-            self._bus.shutdown()
-            self._bus = None
-
-    def __enter__(self) -> SimPiperFirmware:
-        return self.start()
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
+    def _describe(self) -> str:
+        return f"simulated PiPER ({self.version})"
 
     # ------------------------------------------------------------------ operator input
 

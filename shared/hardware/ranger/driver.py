@@ -37,7 +37,9 @@ import logging
 import math
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import can
 
@@ -153,6 +155,28 @@ class _Feedback:
     event_faults: dict[str, float] = field(default_factory=dict)
 
 
+@dataclass(frozen=True)
+class _Frame:
+    """How one feedback frame is read: its decoder (raises DeviceError on a bad frame), then either the
+    :class:`_Feedback` fields it sets (``(field, attribute of the decoded value or None for all of it)``, under
+    the lock) or the :class:`RangerBase` method that takes it (``then``: logging, plausibility, odometry)."""
+
+    decode: Callable[[bytes | bytearray], Any]
+    store: tuple[tuple[str, str | None], ...] = ()
+    then: str | None = None
+
+
+#: Every feedback frame the driver reads, by id.
+FEEDBACK_FRAMES: dict[int, _Frame] = {
+    RangerId.SYSTEM_STATE: _Frame(rp.decode_system_state, then="_system"),
+    RangerId.MOTION_STATE: _Frame(rp.decode_motion, then="_motion"),
+    RangerId.CURRENT_MODE: _Frame(rp.decode_current_mode, store=(("mode", "mode"), ("mode_changing", "changing"))),
+    RangerId.ODOMETRY: _Frame(rp.decode_odometry, store=(("odometry", None),)),
+    RangerId.STEERING_ANGLES: _Frame(rp.decode_quad, store=(("steering", None),)),
+    RangerId.WHEEL_SPEEDS: _Frame(rp.decode_quad, store=(("wheels", None),)),
+}
+
+
 class RangerBase:
     """The Ranger Mini V3 on its CAN bus. ``endpoint``: share an open one, else the driver opens ``cfg.bus``."""
 
@@ -191,12 +215,7 @@ class RangerBase:
             b = self.cfg.bus
             self._endpoint = CanEndpoint.open(b.interface, b.channel, b.bitrate, name=self.name)
         ep = self._endpoint
-        ep.subscribe(RangerId.SYSTEM_STATE, self._on_system)
-        ep.subscribe(RangerId.MOTION_STATE, self._on_motion)
-        ep.subscribe(RangerId.CURRENT_MODE, self._on_mode)
-        ep.subscribe(RangerId.ODOMETRY, self._on_odometry)
-        ep.subscribe(RangerId.STEERING_ANGLES, self._on_steering)
-        ep.subscribe(RangerId.WHEEL_SPEEDS, self._on_wheels)
+        ep.subscribe(FEEDBACK_FRAMES, self._on_frame)
         self._watch = ep.watch(self.name, (RangerId.SYSTEM_STATE, RangerId.MOTION_STATE), self.cfg.feedback_timeout_s)
         ep.add_supervisor(self._supervise, 0.01)
         ep.start()
@@ -287,15 +306,7 @@ class RangerBase:
         ep = self._endpoint
         if ep is None:
             return
-        for h in (
-            self._on_system,
-            self._on_motion,
-            self._on_mode,
-            self._on_odometry,
-            self._on_steering,
-            self._on_wheels,
-        ):
-            ep.unsubscribe(h)
+        ep.unsubscribe(self._on_frame)
         ep.remove_supervisor(self._supervise)
         if self._own_endpoint:
             ep.close()
@@ -542,12 +553,22 @@ class RangerBase:
                 log.warning("%s", text)
             self._fb.event_faults[text] = time.monotonic() + _EVENT_FAULT_S
 
-    def _on_system(self, msg: can.Message) -> None:
+    def _on_frame(self, msg: can.Message) -> None:
+        """Every feedback frame: decode it (a bad one is counted), then store or act on it (:data:`FEEDBACK_FRAMES`)."""
+        frame = FEEDBACK_FRAMES[msg.arbitration_id]
         try:
-            st = rp.decode_system_state(msg.data)
+            value = frame.decode(msg.data)
         except DeviceError as exc:
             self._bad_frame(msg, str(exc))
             return
+        if frame.then is not None:
+            getattr(self, frame.then)(msg, value)
+            return
+        with self._lock:
+            for dest, attr in frame.store:
+                setattr(self._fb, dest, value if attr is None else getattr(value, attr))
+
+    def _system(self, _msg: can.Message, st: rp.SystemState) -> None:
         prev = self._fb.system
         with self._lock:
             self._fb.system = st
@@ -559,12 +580,7 @@ class RangerBase:
             elif prev is not None:
                 log.info("%s: base state normal again", self.name)
 
-    def _on_motion(self, msg: can.Message) -> None:
-        try:
-            m = rp.decode_motion(msg.data)
-        except DeviceError as exc:
-            self._bad_frame(msg, str(exc))
-            return
+    def _motion(self, msg: can.Message, m: MotionCommand) -> None:
         cfg = self.cfg
         if (
             abs(m.linear_mps) > 2.0 * max(cfg.max_linear_mps, 0.5)
@@ -595,43 +611,6 @@ class RangerBase:
             fb.motion_t = now
             fb.motion_stamp = stamp
             fb.twist = twist
-
-    def _on_mode(self, msg: can.Message) -> None:
-        try:
-            cm = rp.decode_current_mode(msg.data)
-        except DeviceError as exc:
-            self._bad_frame(msg, str(exc))
-            return
-        with self._lock:
-            self._fb.mode = cm.mode
-            self._fb.mode_changing = cm.changing
-
-    def _on_odometry(self, msg: can.Message) -> None:
-        try:
-            o = rp.decode_odometry(msg.data)
-        except DeviceError as exc:
-            self._bad_frame(msg, str(exc))
-            return
-        with self._lock:
-            self._fb.odometry = o
-
-    def _on_steering(self, msg: can.Message) -> None:
-        try:
-            q = rp.decode_quad(msg.data)
-        except DeviceError as exc:
-            self._bad_frame(msg, str(exc))
-            return
-        with self._lock:
-            self._fb.steering = q
-
-    def _on_wheels(self, msg: can.Message) -> None:
-        try:
-            q = rp.decode_quad(msg.data)
-        except DeviceError as exc:
-            self._bad_frame(msg, str(exc))
-            return
-        with self._lock:
-            self._fb.wheels = q
 
     def _supervise(self, now: float) -> None:
         w = self._watch

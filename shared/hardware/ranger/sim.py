@@ -37,7 +37,7 @@ from typing import Any
 
 import can
 
-from ..canbus import FaultInjector, fault_injector, open_device_side
+from ..canbus import FaultInjector, SimCanDevice, fault_injector
 from ..rig import RangerConfig
 from . import protocol as rp
 from .protocol import MotionCommand, MotionMode, RangerId
@@ -68,8 +68,10 @@ class SimRangerConfig:
         return dataclasses.replace(base, **overrides)
 
 
-class SimRanger:
+class SimRanger(SimCanDevice):
     """The base's firmware on a virtual CAN channel, with a world pose for the simulated lidar."""
+
+    thread_prefix = "sim-ranger"
 
     def __init__(
         self,
@@ -77,12 +79,9 @@ class SimRanger:
         config: SimRangerConfig | None = None,
         start_pose: tuple[float, float, float] = (0.0, 0.0, 0.0),
     ) -> None:
-        self.channel = channel
+        super().__init__(channel)
         self.cfg = config or SimRangerConfig()
         self.geometry = rp.Geometry(self.cfg.track_m, self.cfg.wheelbase_m)
-        self._bus: can.BusABC | None = None
-        self._thread: threading.Thread | None = None
-        self._stop = threading.Event()
         self._lock = threading.Lock()
         self.can_mode = False
         self.mode = int(self.cfg.start_mode)
@@ -114,30 +113,10 @@ class SimRanger:
         """The host-side fault seam of this channel (bus-off, unplug, error frames)."""
         return fault_injector(self.channel)
 
-    # ------------------------------------------------------------------ lifecycle
+    # ------------------------------------------------------------------ lifecycle (SimCanDevice)
 
-    def start(self) -> SimRanger:
-        self._bus = open_device_side(self.channel)
-        self._stop.clear()
-        self._thread = threading.Thread(target=self._run, name=f"sim-ranger-{self.channel}", daemon=True)
-        self._thread.start()
-        log.info("simulated Ranger Mini V3 on virtual %s", self.channel)
-        return self
-
-    def close(self) -> None:
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=2.0)
-            self._thread = None
-        if self._bus is not None:
-            self._bus.shutdown()
-            self._bus = None
-
-    def __enter__(self) -> SimRanger:
-        return self.start()
-
-    def __exit__(self, *_exc: object) -> None:
-        self.close()
+    def _describe(self) -> str:
+        return "simulated Ranger Mini V3"
 
     # ------------------------------------------------------------------ fault injection
 
