@@ -176,20 +176,28 @@ class Every:
     """A sub-rate inside a faster loop: ``due(now)`` is true at ``rate_hz`` on average, never bunched.
 
     Unlike "every n-th tick" it keeps the exact rate when the loop rate is not a
-    multiple of it (200 Hz state inside a 500 Hz control loop).
+    multiple of it (200 Hz state inside a 500 Hz control loop). ``slack_s`` lets a
+    tick up to that much early count (at most half a period), so a job whose
+    period is a whole number of loop ticks fires on those ticks despite jitter
+    (a 10 Hz job in a 30 Hz loop: every third tick, not every fourth). This is the
+    one sub-rate helper: the robot's state and lidar ticks and the dashboard's
+    scene, plot and status updates all use it.
     """
 
-    def __init__(self, rate_hz: float) -> None:
+    def __init__(self, rate_hz: float, slack_s: float = 0.0) -> None:
         if rate_hz <= 0:
             raise ValueError(f"rate_hz must be > 0, got {rate_hz}")
+        if slack_s < 0:
+            raise ValueError(f"slack_s must be >= 0, got {slack_s}")
         self.period_s = 1.0 / rate_hz
+        self.slack_s = min(slack_s, 0.5 * self.period_s)
         self._next: float | None = None
 
     def due(self, now_s: float) -> bool:
         if self._next is None:
             self._next = now_s + self.period_s
             return True
-        if now_s < self._next:
+        if now_s < self._next - self.slack_s:
             return False
         self._next += self.period_s
         if now_s - self._next > self.period_s:  # fell far behind: resynchronise instead of bursting

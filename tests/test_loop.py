@@ -81,3 +81,15 @@ def test_samples_percentiles():
         s.add(float(v))
     p50, p99, mx, n = s.summary()
     assert (round(p50), round(p99), mx, n) == (50, 99, 100.0, 100)
+
+
+def test_every_keeps_its_rate_and_never_bursts_after_a_stall() -> None:
+    from tripilot.shared.loop import Every
+
+    every = Every(200.0)  # state inside a 500 Hz control loop
+    fired = sum(every.due(k / 500.0) for k in range(5000))  # 10 s
+    assert fired == 2000
+    every = Every(10.0, slack_s=1.0)  # slack is at most half a period
+    assert every.slack_s == 0.05
+    assert every.due(0.0) and not every.due(0.04) and every.due(0.051)
+    assert every.due(5.0) and not every.due(5.01)  # a stall: one tick, not a burst of the missed ones

@@ -1214,11 +1214,11 @@ def test_config_defaults_bind_loopback_and_cli_flags() -> None:
 
 
 def test_every_fires_at_its_rate_inside_a_faster_loop() -> None:
-    from tripilot.services.ui.dashboard import Every
+    from tripilot.shared.loop import Every  # the one sub-rate helper, as the dashboard uses it
 
-    every = Every(0.1, 0.5 / 30.0)
+    every = Every(10.0, slack_s=0.5 / 30.0)
     ticks = [k / 30.0 for k in range(300)]  # 10 s of a 30 Hz loop
-    fired = sum(every(t) for t in ticks)
+    fired = sum(every.due(t) for t in ticks)
     assert fired == 100  # 10 Hz, not every fourth tick (7.5 Hz)
 
 

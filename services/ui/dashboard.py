@@ -39,7 +39,7 @@ from tripilot.shared.dynamics import ArmModel
 from tripilot.shared.errors import ConfigError
 from tripilot.shared.feedback.field import ManipulabilityField
 from tripilot.shared.feedback.pedal import pedal_to_twist
-from tripilot.shared.loop import RateLoop
+from tripilot.shared.loop import Every, RateLoop
 from tripilot.shared.transport import Node
 
 from .config import UiConfig
@@ -83,24 +83,6 @@ def finger_joint_names() -> list[tuple[str, ...]]:
 def load_kinematics(scene: str) -> RobotKinematics:
     model = mujoco.MjModel.from_xml_string(desc.robot_mjcf(scene))
     return RobotKinematics(model, desc.ARM_JOINT_NAMES, finger_joint_names(), desc.BASE_JOINT_NAMES)
-
-
-class Every:
-    """A slower job inside a faster loop: due once per ``period_s``, a tick up to ``slack_s`` early counting.
-
-    Without the slack a 10 Hz job in a 30 Hz loop would fire every fourth tick (7.5 Hz).
-    """
-
-    def __init__(self, period_s: float, slack_s: float) -> None:
-        self.period_s = period_s
-        self.slack_s = min(slack_s, 0.5 * period_s)
-        self._last = -float("inf")
-
-    def __call__(self, now_s: float) -> bool:
-        if now_s - self._last >= self.period_s - self.slack_s:
-            self._last = now_s
-            return True
-        return False
 
 
 class CameraFollow:
@@ -192,7 +174,7 @@ class Dashboard:
             reach_tol_rad=math.radians(op.reach_tol_deg),
         )
         self.follow = CameraFollow()
-        self._follow_due = Every(1.0 / cfg.rates.camera_follow_hz, 0.5 / cfg.rates.scene_hz)
+        self._follow_due = Every(cfg.rates.camera_follow_hz, 0.5 / cfg.rates.scene_hz)
         self._base_xy = (0.0, 0.0)
         self._operator_pub = node.publisher(keys.OPERATOR_INPUT)
         self._arm_model = ArmModel()  # scene thread only (not thread-safe)
@@ -218,10 +200,10 @@ class Dashboard:
         self._busy_lock = threading.Lock()
         self._client_count = 0
         slack = 0.5 / cfg.rates.scene_hz
-        self._lidar_due = Every(1.0 / cfg.rates.lidar_max_hz, slack)
-        self._clearance_due = Every(1.0 / cfg.rates.lidar_max_hz, slack)
-        self._plot_due = Every(1.0 / cfg.rates.plot_hz, slack)
-        self._status_due = Every(1.0 / cfg.rates.status_hz, slack)
+        self._lidar_due = Every(cfg.rates.lidar_max_hz, slack)
+        self._clearance_due = Every(cfg.rates.lidar_max_hz, slack)
+        self._plot_due = Every(cfg.rates.plot_hz, slack)
+        self._status_due = Every(cfg.rates.status_hz, slack)
         self._field_layer: tuple[int, ...] = ()
         self._channels_hold_until = 0.0
         self._hands: dict[str, HandState] = {}
@@ -603,7 +585,7 @@ class Dashboard:
             if rs is not None:
                 self.scene.update_robot(rs.msg, now_s)
                 self._base_xy = (rs.msg.base_pose.x_m, rs.msg.base_pose.y_m)
-                if self.follow_box.value and self._follow_due(now_s):
+                if self.follow_box.value and self._follow_due.due(now_s):
                     self._in_viser_loop(self._follow_now)
                 self._hands = self._hand_states(rs.msg)
                 self.scene.update_hands(self._hands)
@@ -625,16 +607,16 @@ class Dashboard:
             # A new scan is drawn at the first tick after it came (at most lidar_max_hz); an old one is hidden.
             if self.show_lidar.value:
                 scan = f.lidar.fresh(self.cfg.stale.lidar_ms * 1e-3 * 10)
-                if scan is None or (self.scene.new_scan(scan.msg) and self._lidar_due(now_s)):
+                if scan is None or (self.scene.new_scan(scan.msg) and self._lidar_due.due(now_s)):
                     self.scene.update_lidar(scan.msg if scan else None)
             if self.show_clearance.value:
                 prof = f.clearance.fresh(self.cfg.stale.clearance_ms * 1e-3 * 10)
-                if prof is None or (self.scene.new_clearance(prof.msg) and self._clearance_due(now_s)):
+                if prof is None or (self.scene.new_clearance(prof.msg) and self._clearance_due.due(now_s)):
                     self.scene.update_clearance(prof.msg if prof else None)
             self.plots.sample(f, now_ns)
-            if self._plot_due(now_s):
+            if self._plot_due.due(now_s):
                 self.plots.redraw(now_ns)
-        if self._status_due(now_s):
+        if self._status_due.due(now_s):
             self._update_status(time.monotonic_ns())
 
     def _hand_states(self, st: m.RobotState) -> dict[str, HandState]:
