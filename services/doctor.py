@@ -1,8 +1,8 @@
 """Check a rig config against this machine and name what is missing or wrong, with the fix for each.
 
-    tripilot doctor --rig deploy/rig.toml             # everything the file names
-    tripilot doctor --rig deploy/rig.toml --robot     # only the robot's devices
-    tripilot doctor --rig deploy/rig.toml --station   # only the operator station's
+    tripilot doctor --rig rig.toml                    # everything the file names
+    tripilot doctor --rig rig.toml --robot            # only the robot's devices
+    tripilot doctor --rig rig.toml --station          # only the operator station's
     tripilot doctor --simulated                       # the same checks against simulated firmware
     tripilot doctor --simulated --inject lidar:health-error --inject left_follower:silent
     tripilot doctor --example-rig > rig.toml          # the example rig shipped in the package, to edit
@@ -66,11 +66,13 @@ from tripilot.shared.hardware.ranger.sim import SimRanger, SimRangerConfig
 from tripilot.shared.hardware.realsense import connected_serials, import_pyrealsense2, match_cameras
 from tripilot.shared.hardware.rig import (
     C1_BAUDRATE,
+    EXAMPLE_RIG_RESOURCE,
     CanBusConfig,
     DamiaoMotorConfig,
     PiperArmConfig,
     RigConfig,
     example_rig_text,
+    load_example_rig,
 )
 from tripilot.shared.hardware.rplidar import SimC1, SimC1Config
 from tripilot.shared.hardware.rplidar.driver import C1Lidar
@@ -890,7 +892,10 @@ def _parse_injection(text: str) -> tuple[str, str, str]:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
-        "--rig", metavar="FILE", default="deploy/rig.toml", help="rig config (TOML), default deploy/rig.toml"
+        "--rig",
+        metavar="FILE",
+        default="",
+        help="rig config (TOML); default: the example rig shipped in the package (see --example-rig)",
     )
     side = parser.add_mutually_exclusive_group()
     side.add_argument("--robot", action="store_true", help="check only the robot's devices")
@@ -958,7 +963,10 @@ def run(args: argparse.Namespace) -> int:
         sys.stdout.write(example_rig_text())
         return 0
     path = Path(args.rig)
-    if path.is_file():
+    if not args.rig:
+        rig = load_example_rig()
+        source = f"example rig ({EXAMPLE_RIG_RESOURCE}, shipped in the package)"
+    elif path.is_file():
         rig = load(RigConfig, path)
         source = str(path)
     elif args.simulated:

@@ -246,10 +246,13 @@ def test_pedal_registers_ctrl_mode_and_can_timeout() -> None:
     assert ok.status == "OK" and "2000 x 50 us (100 ms)" in ok.detail
 
 
-def test_cli_reads_the_example_rig_file() -> None:
-    assert (
-        doctor.run(
-            _args("--rig", "deploy/rig.toml", "--simulated", "--station", "--listen", "0.15", "--timeout", "0.6")
-        )
-        == 0
-    )
+def test_cli_reads_the_example_rig_file(tmp_path, capsys) -> None:
+    from tripilot.shared.hardware.rig import example_rig_text
+
+    rig = tmp_path / "rig.toml"  # the copy a user writes with --example-rig
+    rig.write_text(example_rig_text())
+    assert doctor.run(_args("--rig", str(rig), "--simulated", "--station", "--listen", "0.15", "--timeout", "0.6")) == 0
+    assert capsys.readouterr().out.startswith(f"tripilot doctor: {rig} (simulated firmware)")
+    # No --rig: the example shipped in the package.
+    assert doctor.run(_args("--simulated", "--station", "--listen", "0.15", "--timeout", "0.6")) == 0
+    assert "example rig (rig_example.toml, shipped in the package)" in capsys.readouterr().out

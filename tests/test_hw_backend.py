@@ -9,7 +9,6 @@ import math
 import threading
 import time
 from collections.abc import Callable, Iterator
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -269,9 +268,9 @@ def test_mit_on_unconfirmed_firmware_is_refused_at_connect() -> None:
 
 
 def test_example_rig_file_loads_with_the_papers_devices() -> None:
-    from tripilot.shared.config import load
+    from tripilot.shared.hardware.rig import load_example_rig
 
-    rig = load(RigConfig, "deploy/rig.toml")
+    rig = load_example_rig()
     r, s = rig.robot, rig.station
     assert (r.left_follower.bus.bitrate, r.base.bus.bitrate, s.pedal_bus.bitrate) == (1_000_000, 500_000, 1_000_000)
     assert r.lidar.baudrate == 460_800 and r.lidar.angle_direction in ("cw", "ccw")
@@ -364,11 +363,13 @@ def test_the_rigs_unconfirmed_settings_reach_the_drivers_and_the_simulators() ->
 
 
 def test_the_example_rig_ships_inside_the_package() -> None:
-    from tripilot.shared.hardware.rig import example_rig_text
+    """One example rig file, package data; the repository holds no second copy to drift from it."""
+    from tests.conftest import REPO
+    from tripilot.shared.hardware.rig import EXAMPLE_RIG_RESOURCE, example_rig_text
 
-    assert example_rig_text() == Path("deploy/rig.toml").read_text(encoding="utf-8"), (
-        "the packaged example must equal deploy/rig.toml: cp deploy/rig.toml shared/hardware/rig_example.toml"
-    )
+    assert example_rig_text() == (REPO / "shared" / "hardware" / EXAMPLE_RIG_RESOURCE).read_text(encoding="utf-8")
+    copies = [p for p in REPO.rglob("*.toml") if ".venv" not in p.parts and p.read_text() == example_rig_text()]
+    assert copies == [REPO / "shared" / "hardware" / EXAMPLE_RIG_RESOURCE], copies
 
 
 # --------------------------------------------------------------------------- RealSense (without the library)

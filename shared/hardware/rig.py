@@ -1,6 +1,6 @@
 """The rig config: which physical device sits on which bus or port, with its ids, signs and offsets.
 
-One file (``deploy/rig.toml``) describes the paper's rig for both hosts: the
+One file describes the paper's rig for both hosts: the
 robot (two PiPER followers, the Ranger Mini V3 base, the SLAMTEC C1 lidar, three
 RealSense cameras) and the operator station (three DM-J4310 pedal motors and two
 PiPER leaders). Load it with ``tripilot.shared.config.load(RigConfig, path)``;
@@ -25,9 +25,9 @@ devices that would collide on one bus (same interface and CAN ids, the same
 interface at two bitrates, or two PiPERs on one bus without the explicit opt-in),
 with the fix in the message.
 
-:func:`example_rig_text` is the example rig shipped inside the package (the same
-file as the repository's ``deploy/rig.toml``), so ``tripilot doctor --example-rig``
-works outside a checkout.
+:func:`example_rig_text` is the example rig, ``rig_example.toml`` next to this module:
+the only copy, shipped inside the package, so ``tripilot doctor --example-rig > rig.toml``
+writes one to edit on any host, and ``tripilot doctor`` without ``--rig`` checks it.
 """
 
 from __future__ import annotations
@@ -56,13 +56,21 @@ CAMERA_PARENTS = ("base", "left_gripper", "right_gripper")
 PIPER_ENABLE_ALL_CODES = (7, 0xFF)
 #: Register 9 (TIMEOUT) counts in 50 us units (hardware-protocols §2.7).
 DAMIAO_TIMEOUT_UNIT_S = 50e-6
-#: The example rig inside the package (identical to the repository's deploy/rig.toml).
+#: The example rig, shipped in the package (package data; there is no second copy in the repository).
 EXAMPLE_RIG_RESOURCE = "rig_example.toml"
 
 
 def example_rig_text() -> str:
     """The example rig file shipped in the package: ``tripilot doctor --example-rig > rig.toml``."""
     return resources.files(__package__).joinpath(EXAMPLE_RIG_RESOURCE).read_text(encoding="utf-8")
+
+
+def load_example_rig() -> RigConfig:
+    """The example rig file, parsed and validated like any rig file."""
+    from ..config import load
+
+    with resources.as_file(resources.files(__package__).joinpath(EXAMPLE_RIG_RESOURCE)) as path:
+        return load(RigConfig, path, label=f"example rig ({EXAMPLE_RIG_RESOURCE}, shipped in the package)")
 
 
 def _check_unit_signs(path: str, signs: tuple[float, ...]) -> None:
@@ -502,7 +510,7 @@ class StationRigConfig:
 
 @dataclass(frozen=True)
 class RigConfig:
-    """The whole rig: ``[robot...]`` and ``[station...]`` tables of deploy/rig.toml."""
+    """The whole rig: the ``[robot...]`` and ``[station...]`` tables of a rig file (see rig_example.toml)."""
 
     robot: RobotRigConfig = setting(RobotRigConfig(), "The robot's devices")
     station: StationRigConfig = setting(StationRigConfig(), "The operator station's devices")
