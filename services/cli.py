@@ -29,6 +29,8 @@ from tripilot.shared import config as config_mod
 from tripilot.shared.errors import ConfigError, TripilotError
 from tripilot.shared.runtime import install_stop_signals, setup_logging
 
+from .options import Option
+
 log = logging.getLogger("tripilot")
 
 EXIT_CONFIG = 2
@@ -96,26 +98,34 @@ COMMANDS: dict[str, Command] = {
 }
 
 
+#: The options every service shares; like a service's own (services/options.py) each overrides a config field.
+NETWORK_OPTIONS = (
+    Option("--robot-id", "robot id: keys live under tripilot/<ID>/ (default: robot)", "robot_id", metavar="ID"),
+    Option(
+        "--connect",
+        "endpoint to connect to, e.g. tcp/10.0.0.2:7447 (repeatable; replaces the config's list)",
+        "zenoh.connect",
+        metavar="ENDPOINT",
+        repeat=True,
+    ),
+    Option(
+        "--listen",
+        "endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable; replaces the config's list)",
+        "zenoh.listen",
+        metavar="ENDPOINT",
+        repeat=True,
+    ),
+    Option("--mode", "client (behind a router) or peer (full mesh)", "zenoh.mode", choices=("client", "peer")),
+    Option("--log-level", "logging level", "log_level", choices=("DEBUG", "INFO", "WARNING", "ERROR")),
+)
+
+
 def add_network_arguments(p: argparse.ArgumentParser) -> None:
     """The options every service shares; they override the config file."""
     g = p.add_argument_group("network (override the config file)")
     g.add_argument("--config", metavar="FILE", help="TOML config file for this service (default: built-in defaults)")
-    g.add_argument("--robot-id", metavar="ID", help="robot id: keys live under tripilot/<ID>/ (default: robot)")
-    g.add_argument(
-        "--connect",
-        metavar="ENDPOINT",
-        action="append",
-        default=None,
-        help="endpoint to connect to, e.g. tcp/10.0.0.2:7447 (repeatable; replaces the config's list)",
-    )
-    g.add_argument(
-        "--listen",
-        metavar="ENDPOINT",
-        action="append",
-        default=None,
-        help="endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable; replaces the config's list)",
-    )
-    g.add_argument("--mode", choices=("client", "peer"), help="client (behind a router) or peer (full mesh)")
+    for opt in NETWORK_OPTIONS:
+        opt.add_to(g)
     g.add_argument(
         "--set",
         metavar="KEY=VALUE",
@@ -124,25 +134,16 @@ def add_network_arguments(p: argparse.ArgumentParser) -> None:
         dest="overrides",
         help="override any config field, e.g. --set watchdog.deadline_ms=150 (repeatable)",
     )
-    g.add_argument("--log-level", choices=("DEBUG", "INFO", "WARNING", "ERROR"), help="logging level")
 
 
 def service_overrides(args: argparse.Namespace) -> dict[str, Any]:
-    """Turn the common options into dotted config overrides."""
+    """Turn the common options into dotted config overrides (the named options win over --set)."""
     out: dict[str, Any] = {}
     for text in args.overrides:
         key, value = config_mod.parse_override(text)
         out[key] = value
-    if args.robot_id:
-        out["robot_id"] = args.robot_id
-    if args.connect is not None:
-        out["zenoh.connect"] = list(args.connect)
-    if args.listen is not None:
-        out["zenoh.listen"] = list(args.listen)
-    if args.mode:
-        out["zenoh.mode"] = args.mode
-    if args.log_level:
-        out["log_level"] = args.log_level
+    for opt in NETWORK_OPTIONS:
+        out.update(opt.overrides(args))
     return out
 
 

@@ -108,3 +108,47 @@ def test_an_endpoint_with_a_slash_for_a_colon_is_rejected():
             config.load(RobotServiceConfig, overrides={"zenoh.connect": [bad]})
     for good in ("tcp/127.0.0.1:7447", "tcp/router.lab:7447", "tcp/[::1]:7447", "udp/localhost:7447"):
         assert config.load(RobotServiceConfig, overrides={"zenoh.connect": [good]}).zenoh.connect == (good,)
+
+
+def test_service_options_are_one_table_of_flags_and_the_fields_they_override():
+    """services/options.py: a value flag sets its field, a switch applies its overrides, absent flags nothing."""
+    import argparse
+
+    from tripilot.services.options import Option, wire
+
+    add, overrides = wire(
+        (
+            Option("--scene", "scene", "mujoco.scene", choices=("room", "empty")),
+            Option("--port", "port", "ui.port", type=int),
+            Option("--peer", "peer endpoints", "zenoh.connect", repeat=True),
+            Option("--no-feedback", "all off", {"channels.pedal": False, "channels.force": False}),
+        ),
+        group="test",
+    )
+    p = argparse.ArgumentParser()
+    add(p)
+    assert overrides(p.parse_args([])) == {}
+    args = p.parse_args(
+        ["--scene", "room", "--port", "9000", "--peer", "tcp/a:1", "--peer", "tcp/b:1", "--no-feedback"]
+    )
+    assert overrides(args) == {
+        "mujoco.scene": "room",
+        "ui.port": 9000,
+        "zenoh.connect": ["tcp/a:1", "tcp/b:1"],
+        "channels.pedal": False,
+        "channels.force": False,
+    }
+    with pytest.raises(SystemExit):
+        p.parse_args(["--scene", "moon"])
+
+
+def test_the_services_declare_their_options_in_the_one_table_form():
+    """The robot, station and ui take their flags from an OPTIONS table (no argparse code of their own)."""
+    import importlib
+
+    from tripilot.services.cli import COMMANDS
+    from tripilot.services.options import Option
+
+    for name in ("robot", "station", "ui"):
+        module = importlib.import_module(COMMANDS[name].module)
+        assert module.OPTIONS and all(isinstance(o, Option) for o in module.OPTIONS), name

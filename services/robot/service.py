@@ -35,6 +35,7 @@ from tripilot.shared.loop import Every, RateLoop
 from tripilot.shared.runtime import ServiceBase
 from tripilot.shared.transport import Node, Received
 
+from ..options import Option, wire
 from .backend import ArmTargets, CameraSource, LidarSource, RobotBackend
 from .modes import ModeMachine
 from .mujoco_backend import MujocoBackendConfig
@@ -110,22 +111,16 @@ class RobotServiceConfig(ServiceBase):
     )
 
 
-def add_arguments(p: Any) -> None:
-    p.add_argument(
+OPTIONS = (
+    Option(
         "--hardware",
+        "backend: mujoco (default), sim-can (real drivers, simulated firmware), hardware (the rig)",
+        "backend",
         choices=("mujoco", "sim-can", "hardware"),
-        help="backend: mujoco (default), sim-can (real drivers, simulated firmware), hardware (the rig)",
-    )
-    p.add_argument("--scene", help="MuJoCo scene (room, corridor, empty)")
-
-
-def overrides_from_args(args: Any) -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    if getattr(args, "hardware", None):
-        out["backend"] = args.hardware
-    if getattr(args, "scene", None):
-        out["mujoco.scene"] = args.scene
-    return out
+    ),
+    Option("--scene", "MuJoCo scene (room, corridor, empty)", "mujoco.scene"),
+)
+add_arguments, overrides_from_args = wire(OPTIONS)
 
 
 # --------------------------------------------------------------------------- backends

@@ -59,6 +59,7 @@ from tripilot.shared.loop import RateLoop
 from tripilot.shared.runtime import ServiceBase
 from tripilot.shared.transport import Node, Received
 
+from ..options import Option, wire
 from .devices import (
     PEDAL_AXES,
     LeaderArms,
@@ -121,32 +122,24 @@ class StationServiceConfig(ServiceBase):
     auto_engage: bool = setting(True, "Ask the robot for TELEOP once commands flow (and again after a robot restart)")
 
 
-def add_arguments(p: Any) -> None:
-    p.add_argument(
+OPTIONS = (
+    Option(
         "--hardware",
+        "devices: sim (default), sim-can (real drivers, simulated firmware), hardware (the rig)",
+        "devices",
         choices=("sim", "sim-can", "hardware"),
-        help="devices: sim (default), sim-can (real drivers, simulated firmware), hardware (the rig)",
-    )
-    p.add_argument("--script", help="operator script name or .toml path")
-    p.add_argument("--no-pedal-feedback", action="store_true", help="ablation: w/o pedal feedback")
-    p.add_argument("--no-force-feedback", action="store_true", help="ablation: w/o force feedback")
-    p.add_argument("--no-guidance", action="store_true", help="ablation: w/o guidance")
-    p.add_argument("--no-feedback", action="store_true", help="ablation: w/o any feedback")
-
-
-def overrides_from_args(args: Any) -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    if getattr(args, "hardware", None):
-        out["devices"] = args.hardware
-    if getattr(args, "script", None):
-        out["operator.script"] = args.script
-    if getattr(args, "no_pedal_feedback", False) or getattr(args, "no_feedback", False):
-        out["channels.pedal"] = False
-    if getattr(args, "no_force_feedback", False) or getattr(args, "no_feedback", False):
-        out["channels.force"] = False
-    if getattr(args, "no_guidance", False) or getattr(args, "no_feedback", False):
-        out["channels.guidance"] = False
-    return out
+    ),
+    Option("--script", "operator script name or .toml path", "operator.script"),
+    Option("--no-pedal-feedback", "ablation: w/o pedal feedback", {"channels.pedal": False}),
+    Option("--no-force-feedback", "ablation: w/o force feedback", {"channels.force": False}),
+    Option("--no-guidance", "ablation: w/o guidance", {"channels.guidance": False}),
+    Option(
+        "--no-feedback",
+        "ablation: w/o any feedback",
+        {"channels.pedal": False, "channels.force": False, "channels.guidance": False},
+    ),
+)
+add_arguments, overrides_from_args = wire(OPTIONS)
 
 
 # --------------------------------------------------------------------------- devices

@@ -14,11 +14,9 @@ that only on a trusted network, or tunnel instead (ssh -L 8080:127.0.0.1:8080).
 
 from __future__ import annotations
 
-import argparse
 import logging
 import threading
 from dataclasses import dataclass
-from typing import Any
 
 import viser
 
@@ -27,6 +25,7 @@ from tripilot.shared.errors import ConfigError, TransportError
 from tripilot.shared.runtime import ServiceBase, port_in_use
 from tripilot.shared.transport import Node
 
+from ..options import Option, wire
 from .config import UiConfig
 from .dashboard import Dashboard
 
@@ -38,24 +37,16 @@ class UiServiceConfig(ServiceBase):
     ui: UiConfig = section(UiConfig, "Dashboard")
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    g = parser.add_argument_group("dashboard")
-    g.add_argument("--port", type=int, metavar="PORT", help="HTTP port of the dashboard (default: ui.port, 8080)")
-    g.add_argument(
+OPTIONS = (
+    Option("--port", "HTTP port of the dashboard (default: ui.port, 8080)", "ui.port", type=int, metavar="PORT"),
+    Option(
         "--host",
+        "address to serve on (default 127.0.0.1); anything else lets that network drive the robot",
+        "ui.host",
         metavar="ADDR",
-        help="address to serve on (default 127.0.0.1); anything else lets that network drive the robot",
-    )
-
-
-def overrides_from_args(args: argparse.Namespace) -> dict[str, Any]:
-    """The ui flags as config overrides (the CLI applies them over the file and --set)."""
-    out: dict[str, Any] = {}
-    if getattr(args, "port", None) is not None:
-        out["ui.port"] = args.port
-    if getattr(args, "host", None):
-        out["ui.host"] = args.host
-    return out
+    ),
+)
+add_arguments, overrides_from_args = wire(OPTIONS, group="dashboard")
 
 
 def _busy(cfg: UiServiceConfig) -> str:
