@@ -16,85 +16,36 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import Service, free_port, wait_for
+from common import Service, free_port
 
-from tripilot.shared import description as desc
-from tripilot.shared import keys
-from tripilot.shared import messages as m
+from tripilot.services.approach import approach_args, watch_approach
 from tripilot.shared.transport import Node, ZenohConfig
 
 
 def run(pedal_on: bool, seconds: float) -> dict[str, object]:
+    """One run; the measurement is services/approach.py's, the same the system test asserts on."""
     port = free_port()
     ep = f"tcp/127.0.0.1:{port}"
     rid = "exp"
-    on = "true" if pedal_on else "false"
-    services = [
-        Service("router", ["router", "--listen", ep, "--robot-id", rid]),
-        Service(
-            "robot",
-            [
-                "robot",
-                "--connect",
-                ep,
-                "--robot-id",
-                rid,
-                "--scene",
-                "corridor",
-                "--set",
-                "mujoco.cameras_enabled=false",
-            ],
-        ),
-        Service(
-            "station",
-            [
-                "station",
-                "--connect",
-                ep,
-                "--robot-id",
-                rid,
-                "--set",
-                "operator.script=approach",
-                "--set",
-                f"channels.pedal={on}",
-            ],
-        ),
-    ]
+    services = [Service(name, args) for name, args in approach_args(ep, rid, pedal_on)]
     node = Node("exp", rid, ZenohConfig(connect=(ep,), connect_timeout_s=30))
-    front = desc.ROBOT.base.footprint.x_max_m
-    wall = desc.CORRIDOR["end_wall_x_m"]
-    gaps: list[float] = []
-    speeds: list[float] = []
     try:
-        state = node.latest(keys.ROBOT_STATE, m.RobotState)
-        wait_for(lambda: state.get() and state.get().msg.mode == "TELEOP", 90, "TELEOP")
         # Watch until the base has pushed at the wall for `seconds`, however slowly a loaded host gets it there.
-        t_end = time.monotonic() + 120
-        t_near: float | None = None
-        while time.monotonic() < t_end and (t_near is None or time.monotonic() - t_near < seconds):
-            s = state.get().msg
-            gaps.append(wall - (s.base_pose.x_m + front))
-            speeds.append(s.base_twist.vx_mps)
-            if gaps[-1] < 0.35:
-                t_near = t_near or time.monotonic()
-            time.sleep(0.02)
-        stats = node.request(keys.STATS.key(rid, service="robot"), None, m.ServiceStats)
+        r = watch_approach(node, near_s=seconds, teleop_timeout_s=90.0, timeout_s=120.0)
     finally:
         node.close()
         for s in reversed(services):
             s.stop()
-    near = [v for g, v in zip(gaps, speeds, strict=True) if 0.25 <= g < 0.30]
     return {
-        "gaps": gaps,
-        "speeds": speeds,
-        "approach_speed": max(near) if near else 0.0,
-        "closest_gap": min(gaps),
-        "collisions": int(stats.counters.get("collision_events", 0)),
-        "watchdog": int(stats.counters.get("watchdog_events", 0)),
+        "gaps": r.gaps_m,
+        "speeds": r.speeds_mps,
+        "approach_speed": r.speed_near_max_mps,
+        "closest_gap": r.closest_gap_m,
+        "collisions": r.collisions,
+        "watchdog": r.watchdog_holds,
     }
 
 

@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-import time
 import uuid
 
 import numpy as np
 import pytest
 
 from tests.conftest import Proc, free_port, wait_for, zenoh_cfg
+from tripilot.services.approach import approach_args, service_args, watch_approach
 from tripilot.shared import keys
 from tripilot.shared import messages as m
 from tripilot.shared.transport import Node
@@ -21,20 +21,8 @@ ROBOT_INPUTS = ("clearance", "follower_effort", "joint_state")  # what a dead ro
 def _start(procs: list[Proc], scene: str, script: str, *station_extra: str) -> tuple[str, int]:
     rid = f"f{uuid.uuid4().hex[:8]}"
     port = free_port()
-    ep = f"tcp/127.0.0.1:{port}"
-    procs.append(Proc("router", ["router", "--listen", ep, "--robot-id", rid]))
-    procs.append(
-        Proc(
-            "robot",
-            ["robot", "--connect", ep, "--robot-id", rid, "--scene", scene, "--set", "mujoco.cameras_enabled=false"],
-        )
-    )
-    procs.append(
-        Proc(
-            "station",
-            ["station", "--connect", ep, "--robot-id", rid, "--set", f"operator.script={script}", *station_extra],
-        )
-    )
+    for name, args in service_args(f"tcp/127.0.0.1:{port}", rid, scene, script, *station_extra):
+        procs.append(Proc(name, args))
     return rid, port
 
 
@@ -113,40 +101,28 @@ def test_channel_toggles_apply_and_show_in_the_cue_stream(procs):
 
 
 def _approach(procs: list[Proc], pedal_on: bool) -> dict[str, float]:
-    """Drive the 'approach' script at the corridor's end wall; return speeds near it and collisions."""
-    rid, port = _start(procs, "corridor", "approach", "--set", f"channels.pedal={'true' if pedal_on else 'false'}")
-    node = Node("test", rid, zenoh_cfg(port))
-    near: list[float] = []
-    try:
-        state = node.latest(keys.ROBOT_STATE, m.RobotState)
-        wait_for(lambda: state.get() and state.get().msg.mode == "TELEOP", 60, "TELEOP")
-        from tripilot.shared import description as desc
+    """Drive the 'approach' script at the corridor's end wall; return speeds near it and collisions.
 
-        front = desc.ROBOT.base.footprint.x_max_m
-        wall = desc.CORRIDOR["end_wall_x_m"]
-        # Watch until the base has spent 5 s near the wall (it keeps pushing), however slow a loaded host is.
-        t_end = time.monotonic() + 90
-        t_near: float | None = None
-        while time.monotonic() < t_end and (t_near is None or time.monotonic() - t_near < 5.0):
-            s = state.get().msg
-            gap = wall - (s.base_pose.x_m + front)
-            if gap < 0.35:
-                t_near = t_near or time.monotonic()
-            if 0.25 <= gap < 0.30:  # past the cue's band (0.40-0.50 m): the base should be slowing by now
-                near.append(s.base_twist.vx_mps)
-            time.sleep(0.02)
-        stats = node.request(keys.STATS.key(rid, service="robot"), None, m.ServiceStats)
-        final_gap = wall - (state.get().msg.base_pose.x_m + front)
+    The measurement is services/approach.py's, the same the benchmark (benchmarks/exp_pedal_feedback.py) prints.
+    """
+    rid = f"f{uuid.uuid4().hex[:8]}"
+    port = free_port()
+    for name, args in approach_args(f"tcp/127.0.0.1:{port}", rid, pedal_on):
+        procs.append(Proc(name, args))
+    node = Node("test", rid, zenoh_cfg(port))
+    try:
+        # Until the base has spent 5 s near the wall (it keeps pushing), however slow a loaded host is.
+        run = watch_approach(node, near_s=5.0, teleop_timeout_s=60.0, timeout_s=90.0)
     finally:
         node.close()
         for p in reversed(procs):
             p.stop()
         procs.clear()
     return {
-        "speed_near_max": max(near) if near else 0.0,
-        "collisions": stats.counters["collision_events"],
-        "final_gap_m": final_gap,
-        "near_samples": len(near),
+        "speed_near_max": run.speed_near_max_mps,
+        "collisions": run.collisions,
+        "final_gap_m": run.final_gap_m,
+        "near_samples": len(run.near_speeds_mps),
     }
 
 
