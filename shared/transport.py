@@ -9,7 +9,8 @@ services may start in any order.
 :class:`Node` wraps one session for one service: it declares the service's
 liveliness token, typed publishers that stamp headers, latest-value
 subscribers, queryables, a raw ping echo (the benchmarks' baseline) and the
-``stats`` queryable. Every payload is decoded and validated at the edge; a bad
+``stats`` queryable, and watches who else is up and whether the router is
+(:mod:`.presence`). Every payload is decoded and validated at the edge; a bad
 one is counted, logged once per kind, and dropped.
 """
 
