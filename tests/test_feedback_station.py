@@ -476,6 +476,25 @@ def test_the_scripted_operator_pauses_its_script_and_resumes_where_it_was(caplog
     assert _count(caplog, "script resumes after") == 2
 
 
+def test_a_flapping_robot_link_does_not_log_a_pause_per_flap(caplog) -> None:
+    """State that comes and goes twice a second (a starved host) pauses the script each time, in one line."""
+    from tripilot.services.station.operator import OperatorConfig, ScriptedOperator, load_script
+    from tripilot.shared.feedback.pedal import PedalCueConfig
+
+    caplog.set_level(logging.DEBUG, logger="tripilot.services.station.operator")
+    op = ScriptedOperator(load_script("cruise"), OperatorConfig(haptic_reaction=False), PedalCueConfig())
+    for k in range(2000):  # 20 s: 0.3 s reachable, 0.2 s not, in turn
+        op.step(k * 0.01, paused=(k % 50) >= 30)
+    loud = [r.getMessage() for r in caplog.records if r.levelno >= logging.INFO and "script" in r.getMessage()]
+    assert op.pauses == 40
+    assert len(loud) <= 2, loud  # the first pause and its resume; the rest are counted
+    caplog.clear()
+    for k in range(2000, 3000):  # then a 10 s outage 1 s after a resume: said, with the count before it
+        op.step(k * 0.01, paused=k >= 2100)
+    warned = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
+    assert len(warned) == 1 and "39 short pauses before this one" in warned[0], warned
+
+
 def test_the_station_pauses_the_script_while_no_robot_state_arrives(caplog) -> None:
     """The station asks its scripted operator to pause while the robot's state is not recent (or the router is
     lost), and lets it go on once the state arrives."""

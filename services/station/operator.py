@@ -207,6 +207,10 @@ class OperatorConfig:
             raise ConfigError(f"{self.script!r} is not one of {', '.join(SCRIPTS)}, nor a .toml path", field="script")
 
 
+#: A pause this soon after the script resumed is counted, not logged (the robot's link flaps on a loaded host).
+PAUSE_QUIET_S = 5.0
+
+
 def _min_jerk(s: float) -> float:
     s = min(max(s, 0.0), 1.0)
     return float(s * s * s * (10 - 15 * s + 6 * s * s))
@@ -242,6 +246,11 @@ class ScriptedOperator:
         self._yielded = np.zeros(3, dtype=bool)
         self._felt_since: list[float | None] = [None, None, None]
         self._paused_at: float | None = None
+        self._resumed_at = -float("inf")
+        self._quiet_pauses = 0  # short pauses soon after a resume, counted instead of logged (a flapping link)
+        self._pause_logged = False
+        self._pause_quiet = False
+        self.pauses = 0
         self.done = False
 
     def _enter(self, index: int, now_s: float) -> None:
@@ -277,7 +286,11 @@ class ScriptedOperator:
                 self._t0 += away
                 self._step_t0 += away
                 self._felt_since = [None if t is None else t + away for t in self._felt_since]
-            log.info("operator: the robot is reachable again: script resumes after %.1f s", away)
+            self._resumed_at = now_s
+            if self._pause_logged:
+                log.info("operator: the robot is reachable again: script resumes after %.1f s", away)
+            else:
+                log.debug("operator: script resumes after %.1f s", away)
         if self._t0 is None:
             self._t0 = now_s
             self._enter(0, now_s)
@@ -313,10 +326,25 @@ class ScriptedOperator:
         return (self._paused_at if self._paused_at is not None else now_s) - self._t0
 
     def _pause(self, now_s: float) -> OperatorOutput:
+        """Pause; one line per outage. A pause soon after a resume is counted, and logged once it lasts."""
         if self._paused_at is None:
             self._paused_at = now_s
+            self.pauses += 1
+            self._pause_logged = False
+            self._pause_quiet = now_s - self._resumed_at < PAUSE_QUIET_S
+            if self._pause_quiet:
+                self._quiet_pauses += 1
+                log.debug("operator: the robot is unreachable again: script paused")
+        if not self._pause_logged and (not self._pause_quiet or now_s - self._paused_at >= PAUSE_QUIET_S):
+            self._pause_logged = True
             where = self.script.steps[self._index].label if self._index >= 0 else "before its first step"
-            log.warning("operator: the robot is unreachable: script paused (%s), foot off the pedal", where)
+            before = self._quiet_pauses - int(self._pause_quiet)
+            short = f"; {before} short pauses before this one" if before else ""
+            log.warning("operator: the robot is unreachable: script paused (%s), foot off the pedal%s", where, short)
+            self._quiet_pauses = 0
+        return self._paused_output()
+
+    def _paused_output(self) -> OperatorOutput:
         return OperatorOutput(
             pedal_target_rad=np.zeros(3),
             arm_q_rad=self._arm_now.copy(),
