@@ -2,7 +2,7 @@
 
     tripilot calibrate                                  # simulation: MuJoCo robot, table and board
     tripilot calibrate --mount-error 30,3               # simulation with true mounts 30 mm / 3 deg off
-    tripilot calibrate --hardware --rig deploy/rig.toml --out calibration.json
+    tripilot calibrate --hardware --rig rig.toml --out calibration.json
     tripilot calibrate --hardware --manual              # place the arms by hand, Enter at each pose
 
 With the board lying flat at ``--board-at`` (base frame; default the simulated table's

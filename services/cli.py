@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import re
 import sys
 import threading
 from collections.abc import Callable
@@ -28,6 +29,8 @@ from typing import Any
 from tripilot.shared import config as config_mod
 from tripilot.shared.errors import ConfigError, TripilotError
 from tripilot.shared.runtime import install_stop_signals, setup_logging
+
+from .options import Option
 
 log = logging.getLogger("tripilot")
 
@@ -131,6 +134,28 @@ COMMANDS: dict[str, Command] = {
 }
 
 
+#: The options every service shares; like a service's own (services/options.py) each overrides a config field.
+NETWORK_OPTIONS = (
+    Option("--robot-id", "robot id: keys live under tripilot/<ID>/ (default: robot)", "robot_id", metavar="ID"),
+    Option(
+        "--connect",
+        "endpoint to connect to, e.g. tcp/10.0.0.2:7447 (repeatable; replaces the config's list)",
+        "zenoh.connect",
+        metavar="ENDPOINT",
+        repeat=True,
+    ),
+    Option(
+        "--listen",
+        "endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable; replaces the config's list)",
+        "zenoh.listen",
+        metavar="ENDPOINT",
+        repeat=True,
+    ),
+    Option("--mode", "client (behind a router) or peer (full mesh)", "zenoh.mode", choices=("client", "peer")),
+    Option("--log-level", "logging level", "log_level", choices=("DEBUG", "INFO", "WARNING", "ERROR")),
+)
+
+
 def add_network_arguments(p: argparse.ArgumentParser) -> None:
     """The options every service shares; they override the config file."""
     g = p.add_argument_group("network (override the config file)")
@@ -140,22 +165,8 @@ def add_network_arguments(p: argparse.ArgumentParser) -> None:
         metavar="NAME",
         help="read the config from table NAME of --config (a `tripilot up` profile holds one per service)",
     )
-    g.add_argument("--robot-id", metavar="ID", help="robot id: keys live under tripilot/<ID>/ (default: robot)")
-    g.add_argument(
-        "--connect",
-        metavar="ENDPOINT",
-        action="append",
-        default=None,
-        help="endpoint to connect to, e.g. tcp/10.0.0.2:7447 (repeatable; replaces the config's list)",
-    )
-    g.add_argument(
-        "--listen",
-        metavar="ENDPOINT",
-        action="append",
-        default=None,
-        help="endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable; replaces the config's list)",
-    )
-    g.add_argument("--mode", choices=("client", "peer"), help="client (behind a router) or peer (full mesh)")
+    for opt in NETWORK_OPTIONS:
+        opt.add_to(g)
     g.add_argument(
         "--set",
         metavar="KEY=VALUE",
@@ -164,25 +175,16 @@ def add_network_arguments(p: argparse.ArgumentParser) -> None:
         dest="overrides",
         help="override any config field, e.g. --set watchdog.deadline_ms=150 (repeatable)",
     )
-    g.add_argument("--log-level", choices=("DEBUG", "INFO", "WARNING", "ERROR"), help="logging level")
 
 
 def service_overrides(args: argparse.Namespace) -> dict[str, Any]:
-    """Turn the common options into dotted config overrides."""
+    """Turn the common options into dotted config overrides (the named options win over --set)."""
     out: dict[str, Any] = {}
     for text in args.overrides:
         key, value = config_mod.parse_override(text)
         out[key] = value
-    if args.robot_id:
-        out["robot_id"] = args.robot_id
-    if args.connect is not None:
-        out["zenoh.connect"] = list(args.connect)
-    if args.listen is not None:
-        out["zenoh.listen"] = list(args.listen)
-    if args.mode:
-        out["zenoh.mode"] = args.mode
-    if args.log_level:
-        out["log_level"] = args.log_level
+    for opt in NETWORK_OPTIONS:
+        out.update(opt.overrides(args))
     return out
 
 
@@ -212,6 +214,34 @@ def _run_service(cmd: Command, args: argparse.Namespace) -> int:
     return result
 
 
+_ROLE = re.compile(r":[a-z]+(?::[a-z]+)?:`(~?)([^`<]*?)(?:\s*<[^`>]*>)?`")
+
+
+def plain_text(doc: str) -> str:
+    """A module docstring as a terminal shows it: without reST roles, double backquotes or literal-block colons.
+
+    Module docstrings are written for Sphinx-style readers (``:func:`x```, ````x````, ``text::``); ``--help``
+    prints them as the description, so the markup is turned into the plain words it stands for.
+    """
+
+    def role(match: re.Match[str]) -> str:
+        tilde, target = match.group(1), match.group(2).strip()
+        return target.rsplit(".", 1)[-1] if tilde else target
+
+    text = _ROLE.sub(role, doc)
+    text = re.sub(r"``(.+?)``", r"\1", text, flags=re.S)
+    text = re.sub(r"\*\*(\S.*?)\*\*", r"\1", text)
+    lines = []
+    for line in text.splitlines():
+        stripped = line.rstrip()
+        if stripped.strip() == "::":
+            continue
+        if stripped.endswith("::"):
+            stripped = stripped[:-1]  # "as follows::" introduces the block below: one colon in plain text
+        lines.append(stripped)
+    return "\n".join(lines)
+
+
 def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="tripilot",
@@ -230,7 +260,7 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
                 module = importlib.import_module(cmd.module)
             except ImportError as exc:  # an optional extra is not installed on this host
                 missing = f"{exc.name or exc}"
-        doc = (module.__doc__ if module is not None else None) or cmd.help
+        doc = plain_text((module.__doc__ if module is not None else None) or cmd.help)
         if missing:
             doc += f"\n\nUnavailable on this host: module {missing!r} is missing (pip install 'tripilot-ff[ui]'?)."
         p = sub.add_parser(

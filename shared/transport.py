@@ -9,7 +9,8 @@ services may start in any order.
 :class:`Node` wraps one session for one service: it declares the service's
 liveliness token, typed publishers that stamp headers, latest-value
 subscribers, queryables, a raw ping echo (the benchmarks' baseline) and the
-``stats`` queryable. Every payload is decoded and validated at the edge; a bad
+``stats`` queryable, and watches who else is up and whether the router is
+(:mod:`.presence`). Every payload is decoded and validated at the edge; a bad
 one is counted, logged once per kind, and dropped.
 """
 
@@ -35,6 +36,7 @@ from .clock import SYSTEM_CLOCK, Clock
 from .config import section, setting
 from .errors import ConfigError, MessageError, TransportError
 from .loop import RateLoop, Samples
+from .presence import Presence
 
 log = logging.getLogger(__name__)
 
@@ -137,6 +139,9 @@ def _zerror(exc: BaseException) -> str:
 
 
 _PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws", "unixsock-stream")
+_LABEL = r"[A-Za-z0-9_](?:[A-Za-z0-9_-]*[A-Za-z0-9_])?"
+#: A DNS name, an IPv4 address, or an IPv6 address in brackets (no slashes, spaces or empty labels).
+_HOST_RE = re.compile(rf"\[[0-9A-Fa-f:.]+(?:%[\w.-]+)?\]|{_LABEL}(?:\.{_LABEL})*\.?")
 
 
 def check_endpoint(ep: str, *, listen: bool) -> None:
@@ -149,6 +154,12 @@ def check_endpoint(ep: str, *, listen: bool) -> None:
     host, colon, port = rest.split("#", 1)[0].rpartition(":")
     if not colon or not host:
         raise ValueError(f"endpoint {ep!r} needs a host and a port, e.g. {proto}/127.0.0.1:7447")
+    if not _HOST_RE.fullmatch(host):
+        # e.g. "tcp//127.0.0.1:7447": zenoh would take "/127.0.0.1" for a host name and retry it forever.
+        raise ValueError(
+            f"endpoint {ep!r}: {host!r} is not a host name or address; write {proto}/HOST:PORT, "
+            f"e.g. {proto}/127.0.0.1:7447 or {proto}/[::1]:7447"
+        )
     lowest = 0 if listen else 1
     if not port.isdigit() or not lowest <= int(port) <= 65535:
         raise ValueError(f"endpoint {ep!r}: port must be a number from {lowest} to 65535")
@@ -390,6 +401,7 @@ class Node:
         self.t_start = time.monotonic()
         self.session = session if session is not None else open_session(cfg, stop=stop, what=service)
         self._owns_session = session is None
+        watch_router = session is None and cfg.mode == "client"
         self._bad_lock = threading.Lock()
         self.bad_counts: dict[str, int] = {}
         self._bad_logged: set[tuple[str, str]] = set()
@@ -400,6 +412,8 @@ class Node:
         instance = self.source.split("@", 1)[1].replace(":", "-").replace(".", "-")
         alive_key = keys.ALIVE.key(self.robot_id, service=service, instance=instance)
         self._token = self.session.liveliness().declare_token(alive_key)
+        # Who else is up (every robot id) and whether the router is: missing peers and router loss are logged.
+        self.presence = Presence(self.session, service, self.robot_id, watch_router=watch_router)
         self._ping_echo = self.session.declare_publisher(
             keys.PING_ECHO.key(self.robot_id, service=service), **_QOS["raw"]
         )
@@ -535,6 +549,7 @@ class Node:
     def close(self) -> None:
         for lp in self.loops:
             log.info("%s: %s", self.service, lp.summary_line())
+        self.presence.close()
         with contextlib.suppress(zenoh.ZError):
             self._token.undeclare()
         if self._owns_session:

@@ -97,3 +97,58 @@ def test_one_value_for_a_list_field_is_a_list_of_one():
 
     cfg = config.load(RobotServiceConfig, overrides={"zenoh.connect": "tcp/10.0.0.2:7447"})
     assert cfg.zenoh.connect == ("tcp/10.0.0.2:7447",)
+
+
+def test_an_endpoint_with_a_slash_for_a_colon_is_rejected():
+    """`tcp//127.0.0.1:7447` (a typo) must not pass as a host named "/127.0.0.1" and be retried forever."""
+    from tripilot.services.robot.service import RobotServiceConfig
+
+    for bad in ("tcp//127.0.0.1:7447", "tcp/127.0.0.1/x:7447", "tcp/a..b:7447", "tcp/ lab:7447"):
+        with pytest.raises(ConfigError, match=r"- zenoh.connect: .* is not a host name or address"):
+            config.load(RobotServiceConfig, overrides={"zenoh.connect": [bad]})
+    for good in ("tcp/127.0.0.1:7447", "tcp/router.lab:7447", "tcp/[::1]:7447", "udp/localhost:7447"):
+        assert config.load(RobotServiceConfig, overrides={"zenoh.connect": [good]}).zenoh.connect == (good,)
+
+
+def test_service_options_are_one_table_of_flags_and_the_fields_they_override():
+    """services/options.py: a value flag sets its field, a switch applies its overrides, absent flags nothing."""
+    import argparse
+
+    from tripilot.services.options import Option, wire
+
+    add, overrides = wire(
+        (
+            Option("--scene", "scene", "mujoco.scene", choices=("room", "empty")),
+            Option("--port", "port", "ui.port", type=int),
+            Option("--peer", "peer endpoints", "zenoh.connect", repeat=True),
+            Option("--no-feedback", "all off", {"channels.pedal": False, "channels.force": False}),
+        ),
+        group="test",
+    )
+    p = argparse.ArgumentParser()
+    add(p)
+    assert overrides(p.parse_args([])) == {}
+    args = p.parse_args(
+        ["--scene", "room", "--port", "9000", "--peer", "tcp/a:1", "--peer", "tcp/b:1", "--no-feedback"]
+    )
+    assert overrides(args) == {
+        "mujoco.scene": "room",
+        "ui.port": 9000,
+        "zenoh.connect": ["tcp/a:1", "tcp/b:1"],
+        "channels.pedal": False,
+        "channels.force": False,
+    }
+    with pytest.raises(SystemExit):
+        p.parse_args(["--scene", "moon"])
+
+
+def test_the_services_declare_their_options_in_the_one_table_form():
+    """The robot, station and ui take their flags from an OPTIONS table (no argparse code of their own)."""
+    import importlib
+
+    from tripilot.services.cli import COMMANDS
+    from tripilot.services.options import Option
+
+    for name in ("robot", "station", "ui"):
+        module = importlib.import_module(COMMANDS[name].module)
+        assert module.OPTIONS and all(isinstance(o, Option) for o in module.OPTIONS), name

@@ -436,11 +436,13 @@ def test_the_pedal_drivers_own_clamp_reaches_the_firmware_and_the_pedal_cue(sim_
 
 
 def test_a_leader_gain_below_the_wire_resolution_is_warned_once_at_start(sim, caplog) -> None:
-    caplog.set_level(logging.WARNING, logger="tripilot.services.station.service")
+    """Said once at start; with the paper's own gains (nothing to act on) at debug level, not as a warning."""
+    caplog.set_level(logging.DEBUG, logger="tripilot.services.station.service")
     h = Harness(_cfg(), sim.svc.dev)
     try:
         assert _count(caplog, "reach the joint as 0") == 1
         assert _count(caplog, "kp[J1] 0.05 -> 0") == 1
+        assert not [r for r in caplog.records if r.levelno >= logging.WARNING and "resolution" in r.getMessage()]
     finally:
         h.close()
     caplog.clear()
@@ -449,6 +451,97 @@ def test_a_leader_gain_below_the_wire_resolution_is_warned_once_at_start(sim, ca
         assert _count(caplog, "reach the joint as 0") == 0
     finally:
         h.close()
+    caplog.clear()
+    h = Harness(_cfg(**{"reflection.leader_kp": (0.06,) * 6}), sim.svc.dev)  # configured, and lost: a warning
+    try:
+        lost = [r for r in caplog.records if "reach the joint as 0" in r.getMessage()]
+        assert [r.levelno for r in lost] == [logging.WARNING]
+    finally:
+        h.close()
+
+
+def test_the_scripted_operator_pauses_its_script_and_resumes_where_it_was(caplog) -> None:
+    """Paused (the robot unreachable), the script's clock stops, the foot comes off the pedal and the hands hold;
+    it resumes where it was, instead of stepping on blind through the outage. One line per pause and resume."""
+    from tripilot.services.station.operator import OperatorConfig, ScriptedOperator, load_script
+    from tripilot.shared.feedback.pedal import PedalCueConfig
+
+    caplog.set_level(logging.INFO, logger="tripilot.services.station.operator")
+    op = ScriptedOperator(load_script("cruise"), OperatorConfig(haptic_reaction=False), PedalCueConfig())
+    t = 100.0
+    assert op.step(t, paused=True).paused and op.elapsed_s(t) == 0.0  # no robot yet: it waits for it
+    for k in range(300):  # 3 s of no robot
+        out = op.step(t + k * 0.01, paused=True)
+    assert out.step == "" and not out.pedal_target_rad.any()
+    t += 3.0
+    for k in range(200):  # 2 s with the robot: settle (0.5 s), then arms to ready (2 s)
+        out = op.step(t + k * 0.01)
+    assert out.step == "arms to ready" and op.elapsed_s(t + 1.99) == pytest.approx(1.99)
+    arms = out.arm_q_rad
+    t += 2.0
+    for k in range(1000):  # a 10 s outage in the middle of the arm move: nothing moves, the clock stands
+        out = op.step(t + k * 0.01, paused=True)
+        assert out.paused and not out.pedal_target_rad.any()
+    assert out.step == "arms to ready" and np.allclose(out.arm_q_rad, arms, atol=0.02)
+    assert op.elapsed_s(t + 9.99) == pytest.approx(2.0, abs=0.02)
+    t += 10.0
+    out = op.step(t)  # back: the same step, from where it stopped
+    assert not out.paused and out.step == "arms to ready" and op.elapsed_s(t) == pytest.approx(2.0, abs=0.02)
+    out = op.step(t + 0.6)
+    assert out.step == "cruise forward" and out.pedal_target_rad[0] > 0.0
+    assert _count(caplog, "script paused (before its first step)") == 1
+    assert _count(caplog, "script paused (arms to ready)") == 1
+    assert _count(caplog, "script resumes after") == 2
+
+
+def test_a_flapping_robot_link_does_not_log_a_pause_per_flap(caplog) -> None:
+    """State that comes and goes twice a second (a starved host) pauses the script each time, in one line."""
+    from tripilot.services.station.operator import OperatorConfig, ScriptedOperator, load_script
+    from tripilot.shared.feedback.pedal import PedalCueConfig
+
+    caplog.set_level(logging.DEBUG, logger="tripilot.services.station.operator")
+    op = ScriptedOperator(load_script("cruise"), OperatorConfig(haptic_reaction=False), PedalCueConfig())
+    for k in range(2000):  # 20 s: 0.3 s reachable, 0.2 s not, in turn
+        op.step(k * 0.01, paused=(k % 50) >= 30)
+    loud = [r.getMessage() for r in caplog.records if r.levelno >= logging.INFO and "script" in r.getMessage()]
+    assert op.pauses == 40
+    assert len(loud) <= 2, loud  # the first pause and its resume; the rest are counted
+    caplog.clear()
+    for k in range(2000, 3000):  # then a 10 s outage 1 s after a resume: said, with the count before it
+        op.step(k * 0.01, paused=k >= 2100)
+    warned = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
+    assert len(warned) == 1 and "39 short pauses before this one" in warned[0], warned
+
+
+def test_the_station_pauses_the_script_while_no_robot_state_arrives(caplog) -> None:
+    """The station asks its scripted operator to pause while the robot's state is not recent (or the router is
+    lost), and lets it go on once the state arrives."""
+    from tripilot.services.station.service import DEVICES
+
+    caplog.set_level(logging.INFO, logger="tripilot.services.station.operator")
+    cfg = _cfg(operator_source="script", **{"operator.script": "cruise", "operator.pause_after_s": 2.0})
+    devices = DEVICES["sim"](cfg)
+    devices.pedal.connect()
+    devices.leaders.connect()
+    h = Harness(cfg, devices)
+    op = h.svc.script_operator
+    assert op is not None
+    try:
+        h.run(0.5)
+        assert not h.svc._robot_reachable() and op.elapsed_s(time.monotonic()) == 0.0
+        assert _count(caplog, "script paused (before its first step)") == 1
+        h.publish_state = True
+        assert h.run(90.0, lambda: op.elapsed_s(time.monotonic()) > 0.2), "the script starts once the robot is there"
+        h.publish_state = False
+        assert h.run(30.0, lambda: not h.svc._robot_reachable())
+        h.run(0.1)
+        frozen = op.elapsed_s(time.monotonic())
+        h.run(1.0)
+        assert op.elapsed_s(time.monotonic()) == frozen
+    finally:
+        h.close()
+        devices.pedal.close()
+        devices.leaders.close()
 
 
 # --------------------------------------------------------------------------- cue data and CLI

@@ -1271,11 +1271,11 @@ def test_config_defaults_bind_loopback_and_cli_flags() -> None:
 
 
 def test_every_fires_at_its_rate_inside_a_faster_loop() -> None:
-    from tripilot.services.ui.dashboard import Every
+    from tripilot.shared.loop import Every  # the one sub-rate helper, as the dashboard uses it
 
-    every = Every(0.1, 0.5 / 30.0)
+    every = Every(10.0, slack_s=0.5 / 30.0)
     ticks = [k / 30.0 for k in range(300)]  # 10 s of a 30 Hz loop
-    fired = sum(every(t) for t in ticks)
+    fired = sum(every.due(t) for t in ticks)
     assert fired == 100  # 10 Hz, not every fourth tick (7.5 Hz)
 
 
@@ -1297,6 +1297,55 @@ def test_page_is_up_while_the_router_is_not() -> None:
         stop.set()
         t.join(timeout=10)
     assert result == [0]
+
+
+def test_a_busy_port_is_refused_with_a_clear_message_not_moved() -> None:
+    """The README says open 8080: a dashboard that quietly took 8081 instead would be one nobody finds."""
+    import socket
+
+    from tripilot.services.ui.service import UiServiceConfig, run
+    from tripilot.shared.config import load
+    from tripilot.shared.errors import ConfigError
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        hport = taken.getsockname()[1]
+        net = {"zenoh.connect": [f"tcp/127.0.0.1:{free_port()}"], "zenoh.connect_timeout_s": 2.0}
+        cfg = load(UiServiceConfig, None, {**net, "ui.port": hport})
+        with pytest.raises(ConfigError, match=rf"port {hport} on 127.0.0.1 is already in use.*--port {hport + 1}"):
+            run(cfg, threading.Event())
+        assert not page_served(hport + 1)  # nothing was started on the next port either
+
+
+def test_the_router_shows_whatever_robot_id_it_announced_under() -> None:
+    """`tripilot router` as the README starts it announces itself as robot id `robot`; it serves every robot, so
+    a dashboard on `lab1` shows it up, with its stats, and a robot on another id is still not shown."""
+    from tripilot.services.ui.feeds import Presence, StatsPoller
+    from tripilot.shared.transport import open_session
+
+    port = free_port()
+    rcfg = ZenohConfig(mode="peer", connect=(), listen=(f"tcp/127.0.0.1:{port}",))
+    session = open_session(rcfg, mode="router")
+    router = Node("router", "robot", rcfg, session=session)  # what services/router.py runs
+    client = ZenohConfig(connect=(f"tcp/127.0.0.1:{port}",), connect_timeout_s=10.0)
+    ui = Node("ui", "lab1", client)
+    other = Node("robot", "lab7", client)
+    presence = Presence(ui, ("robot", "station"))
+    poller = StatsPoller(ui, presence, 0.2, 1.0)
+    try:
+        poller.start()
+        wait_for(lambda: "router" in presence.live_services(), 5.0, "the router shown up")
+        rows = {e.service: e for e in presence.snapshot()}
+        assert rows["router"].up and rows["router"].robot_id == "robot"
+        assert not rows["robot"].up and not rows["station"].up  # lab7's robot is not ours
+        wait_for(lambda: "router" in poller.snapshot(), 5.0, "the router's stats, asked under its own id")
+        assert poller.snapshot()["router"][1].service == "router"
+    finally:
+        poller.close()
+        for n in (other, ui, router):
+            n.close()
+        session.close()
 
 
 def test_geometry_turns_geoms_into_posed_primitive_instances() -> None:

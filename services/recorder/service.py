@@ -55,7 +55,7 @@ class RecordingConfig:
     task: str = setting("demo", "Task name stored with each episode (record start --task overrides)")
     operator: str = setting("operator", "Operator name stored with each episode")
     condition: str = setting("", "Ablation condition label; empty: named after the channels on (full, no_pedal, ...)")
-    rig: str = setting("", "Rig or simulation config to note in each episode (e.g. deploy/rig.toml, scene room)")
+    rig: str = setting("", "Rig or simulation config to note in each episode (e.g. rig.toml, scene room)")
     rate_hz: float = setting(50.0, "Policy tuple rate, aligned to command stamps (tab:app_timing)", min=1.0, max=200.0)
     cameras: tuple[str, ...] = setting(desc.CAMERA_NAMES, "Cameras to record")
     camera_window_ms: float = setting(

@@ -59,6 +59,7 @@ from tripilot.shared.loop import RateLoop, raise_process_priority
 from tripilot.shared.runtime import ServiceBase
 from tripilot.shared.transport import Node, Received
 
+from ..options import Option, wire
 from .devices import (
     PEDAL_AXES,
     LeaderArms,
@@ -135,32 +136,24 @@ class StationServiceConfig(ServiceBase):
     auto_engage: bool = setting(True, "Ask the robot for TELEOP once commands flow (and again after a robot restart)")
 
 
-def add_arguments(p: Any) -> None:
-    p.add_argument(
+OPTIONS = (
+    Option(
         "--hardware",
+        "devices: sim (default), sim-can (real drivers, simulated firmware), hardware (the rig)",
+        "devices",
         choices=("sim", "sim-can", "hardware"),
-        help="devices: sim (default), sim-can (real drivers, simulated firmware), hardware (the rig)",
-    )
-    p.add_argument("--script", help="operator script name or .toml path")
-    p.add_argument("--no-pedal-feedback", action="store_true", help="ablation: w/o pedal feedback")
-    p.add_argument("--no-force-feedback", action="store_true", help="ablation: w/o force feedback")
-    p.add_argument("--no-guidance", action="store_true", help="ablation: w/o guidance")
-    p.add_argument("--no-feedback", action="store_true", help="ablation: w/o any feedback")
-
-
-def overrides_from_args(args: Any) -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    if getattr(args, "hardware", None):
-        out["devices"] = args.hardware
-    if getattr(args, "script", None):
-        out["operator.script"] = args.script
-    if getattr(args, "no_pedal_feedback", False) or getattr(args, "no_feedback", False):
-        out["channels.pedal"] = False
-    if getattr(args, "no_force_feedback", False) or getattr(args, "no_feedback", False):
-        out["channels.force"] = False
-    if getattr(args, "no_guidance", False) or getattr(args, "no_feedback", False):
-        out["channels.guidance"] = False
-    return out
+    ),
+    Option("--script", "operator script name or .toml path", "operator.script"),
+    Option("--no-pedal-feedback", "ablation: w/o pedal feedback", {"channels.pedal": False}),
+    Option("--no-force-feedback", "ablation: w/o force feedback", {"channels.force": False}),
+    Option("--no-guidance", "ablation: w/o guidance", {"channels.guidance": False}),
+    Option(
+        "--no-feedback",
+        "ablation: w/o any feedback",
+        {"channels.pedal": False, "channels.force": False, "channels.guidance": False},
+    ),
+)
+add_arguments, overrides_from_args = wire(OPTIONS)
 
 
 # --------------------------------------------------------------------------- devices
@@ -357,7 +350,12 @@ class StationService:
         ]
         lost = lost_gains(cfg.reflection)
         if lost:
-            log.warning(
+            # The paper's own leader gains always lose kp (docs/feedback.md §2): nothing to act on, so debug; a
+            # gain someone configured and the wire then loses is theirs to fix, so a warning.
+            rdef = ReflectionConfig()
+            papers = (cfg.reflection.leader_kp, cfg.reflection.leader_kd) == (rdef.leader_kp, rdef.leader_kd)
+            log.log(
+                logging.DEBUG if papers else logging.WARNING,
                 "station: leader MIT gains below the PiPER field's resolution reach the joint as 0 or flip sign: %s "
                 "(kp: 12 bits over 0-500, one code = 0.122; kd: 12 bits over -5..5; see docs/feedback.md §2)",
                 ", ".join(lost),
@@ -561,7 +559,7 @@ class StationService:
         if bridge is None:
             return
         if self.script_operator is not None:
-            out = self.script_operator.step(now_s, pedal_q)
+            out = self.script_operator.step(now_s, pedal_q, paused=not self._robot_reachable())
             bridge.set_operator_target(out.pedal_target_rad, out.arm_q_rad, out.gripper_m)
         elif self.cfg.operator_source == "dashboard":
             rec = self._operator_input.fresh(0.5)
@@ -573,6 +571,11 @@ class StationService:
                 bridge.set_operator_target(
                     np.asarray(op.pedal_target_rad), np.asarray(op.arm_q_target_rad), np.asarray(op.gripper_m)
                 )
+
+    def _robot_reachable(self) -> bool:
+        """The robot's state is recent (``operator.pause_after_s``) and the router link is up."""
+        limit = self.cfg.operator.pause_after_s
+        return limit <= 0 or (self.node.presence.router_up and self._state.fresh(limit) is not None)
 
     def _update_leader_health(self, leader: LeaderSample) -> bool:
         """Track leader faults; True while the robot must hold. Arranges the re-engage once they clear."""

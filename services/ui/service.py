@@ -16,19 +16,18 @@ proxy in front, or tunnel (ssh -L 8080:127.0.0.1:8080). See services/ui/auth.py.
 
 from __future__ import annotations
 
-import argparse
 import logging
 import threading
 from dataclasses import dataclass
-from typing import Any
 
 import viser
 
 from tripilot.shared.config import section
-from tripilot.shared.errors import TransportError
-from tripilot.shared.runtime import ServiceBase
+from tripilot.shared.errors import ConfigError, TransportError
+from tripilot.shared.runtime import ServiceBase, port_in_use
 from tripilot.shared.transport import Node
 
+from ..options import Option, wire
 from . import controls
 from .auth import Gate, gated_viser_server
 from .config import UiConfig
@@ -42,24 +41,23 @@ class UiServiceConfig(ServiceBase):
     ui: UiConfig = section(UiConfig, "Dashboard")
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    g = parser.add_argument_group("dashboard")
-    g.add_argument("--port", type=int, metavar="PORT", help="HTTP port of the dashboard (default: ui.port, 8080)")
-    g.add_argument(
+OPTIONS = (
+    Option("--port", "HTTP port of the dashboard (default: ui.port, 8080)", "ui.port", type=int, metavar="PORT"),
+    Option(
         "--host",
+        "address to serve on (default 127.0.0.1); beyond localhost the controls need an operator login",
+        "ui.host",
         metavar="ADDR",
-        help="address to serve on (default 127.0.0.1); anything else lets that network drive the robot",
+    ),
+)
+add_arguments, overrides_from_args = wire(OPTIONS, group="dashboard")
+
+
+def _busy(cfg: UiServiceConfig) -> str:
+    return (
+        f"port {cfg.ui.port} on {cfg.ui.host} is already in use (another dashboard, or `tripilot demo`?): "
+        f"stop it, or serve on another port with --port {cfg.ui.port + 1 if cfg.ui.port < 65535 else 8090}"
     )
-
-
-def overrides_from_args(args: argparse.Namespace) -> dict[str, Any]:
-    """The ui flags as config overrides (the CLI applies them over the file and --set)."""
-    out: dict[str, Any] = {}
-    if getattr(args, "port", None) is not None:
-        out["ui.port"] = args.port
-    if getattr(args, "host", None):
-        out["ui.host"] = args.host
-    return out
 
 
 def _login_status(gate: Gate, client: viser.ClientHandle) -> None:
@@ -87,7 +85,13 @@ def run(cfg: UiServiceConfig, stop: threading.Event) -> int:
             cfg.ui.auth.users_file or "no users file: controls locked for everyone",
             "open" if cfg.ui.auth.view_without_login else "after login",
         )
+    # viser would quietly serve the next free port instead (8081 while the README says 8080): refuse.
+    if port_in_use(cfg.ui.host, cfg.ui.port):
+        raise ConfigError(_busy(cfg))
     server = gated_viser_server(gate, host=cfg.ui.host, port=cfg.ui.port, label=cfg.ui.title, verbose=False)
+    if server.get_port() != cfg.ui.port:  # taken between the check and the bind
+        server.stop()
+        raise ConfigError(_busy(cfg))
     previous = controls.set_authorizer(gate.authorize)
     server.on_client_connect(lambda client: _login_status(gate, client))
     log.info("ui: dashboard at http://%s:%d/ (robot id %s)", cfg.ui.host, server.get_port(), cfg.robot_id)
