@@ -255,14 +255,13 @@ def overlay_timing(n: int) -> tuple[np.ndarray, np.ndarray]:
     from viser._image_encoding import cv2_imencode_with_fallback
 
     from tripilot.services.ui import overlay as ov
-    from tripilot.services.ui.dashboard import batched_field
+    from tripilot.services.ui.dashboard import reach_arms
     from tripilot.shared import description as desc
     from tripilot.shared import messages as m
     from tripilot.shared.feedback.field import ManipulabilityField
 
     field = ManipulabilityField.load()
-    grid = ov.FieldGrid(batched_field(field), 0.75, 0.025)  # the dashboard's m̂ cache
-    arms = [ov.ArmField(s, np.asarray(desc.T_base_armbase(s)), grid, 0.75) for s in desc.SIDES]
+    arms = list(reach_arms(field, 0.025))  # the dashboard's m̂ cache and reach mask
     T = desc.T_base_camera("head")
     fx, fy, cx, cy = desc.intrinsics_from_fovy(42.0, 320, 240)
     rng = np.random.default_rng(0)

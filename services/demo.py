@@ -204,7 +204,7 @@ class Demo:
             station += ["--set", f"channels.{ch}={'true' if ch in self.channels else 'false'}"]
         self._spawn("station", station)
         if not a.headless:
-            self._spawn("ui", ["ui", *net, "--set", f"ui.port={a.ui_port}"])
+            self._spawn("ui", ["ui", *net, "--set", f"ui.port={a.ui_port}", "--scene", a.scene])
 
     def wait_ready(self, node: Node, timeout_s: float = 60.0) -> None:
         wanted = {"router", "robot", "station"} | (set() if self.args.headless else {"ui"})

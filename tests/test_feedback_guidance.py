@@ -10,7 +10,14 @@ import pytest
 from tripilot.shared.description import PIPER, T_base_armbase
 from tripilot.shared.dynamics import ArmModel
 from tripilot.shared.feedback.field import ManipulabilityField
-from tripilot.shared.feedback.guidance import Guidance, GuidanceConfig, fuse_base_intent, guide_direction
+from tripilot.shared.feedback.guidance import (
+    Guidance,
+    GuidanceConfig,
+    fuse_base_intent,
+    gate_intent_by_clearance,
+    guide_direction,
+)
+from tripilot.shared.feedback.pedal import PedalCueConfig, proximity_weight
 from tripilot.shared.messages import Twist2D
 
 #: The arm laid out straight forward at shoulder height (elbow and wrist straight): the edge of reach.
@@ -98,3 +105,32 @@ def test_both_arms_together_stay_within_v_max(guidance: Guidance) -> None:
 def test_fuse_base_intent_adds() -> None:
     u = fuse_base_intent(Twist2D(vx_mps=0.3, vy_mps=-0.1, wz_radps=0.2), Twist2D(vx_mps=0.05, vy_mps=0.01))
     assert u.as_array() == pytest.approx([0.35, -0.09, 0.2])
+
+
+def _wall(direction_deg: float, r_m: float, n: int = 360) -> np.ndarray:
+    """Clearance 3 m everywhere except r_m within 30 degrees of ``direction_deg``."""
+    ang = -math.pi + (np.arange(n) + 0.5) * 2 * math.pi / n
+    diff = np.degrees(np.abs(np.angle(np.exp(1j * (ang - math.radians(direction_deg))))))
+    return np.where(diff <= 30.0, r_m, 3.0)
+
+
+def test_the_intent_is_gated_by_the_clearance_along_its_own_direction() -> None:
+    pedal = PedalCueConfig()
+    ahead = Twist2D(vx_mps=0.05)
+    # Far from everything: the intent is untouched.
+    assert gate_intent_by_clearance(ahead, _wall(0.0, 3.0), pedal) == (ahead, 1.0)
+    # A table 0.3 m ahead (inside r_min): no creep towards it at all.
+    gated, k = gate_intent_by_clearance(ahead, _wall(0.0, 0.3), pedal)
+    assert k == 0.0 and gated == Twist2D()
+    # Half way through the pedal's ramp: the intent is scaled by 1 - w(r)/w_max, the pedal cue's own shape.
+    gated, k = gate_intent_by_clearance(ahead, _wall(0.0, 0.45), pedal)
+    assert k == pytest.approx(1.0 - proximity_weight(0.45, pedal) / pedal.w_max) and 0.3 < k < 0.7
+    assert gated.vx_mps == pytest.approx(0.05 * k)
+    # Only the intent's own direction counts: a wall behind or to the side does not stop it.
+    assert gate_intent_by_clearance(ahead, _wall(180.0, 0.2), pedal) == (ahead, 1.0)
+    sideways = Twist2D(vy_mps=-0.04)
+    assert gate_intent_by_clearance(sideways, _wall(0.0, 0.2), pedal)[1] == 1.0
+    assert gate_intent_by_clearance(sideways, _wall(-90.0, 0.2), pedal)[0] == Twist2D()
+    # No fresh clearance: no obstacle data, no creep.
+    assert gate_intent_by_clearance(ahead, None, pedal) == (Twist2D(), 0.0)
+    assert gate_intent_by_clearance(Twist2D(), None, pedal) == (Twist2D(), 1.0)

@@ -218,10 +218,15 @@ def test_guard_band_maps_the_shifted_rest_to_zero() -> None:
     assert base_twist_with_cue(_q(-0.1), lo, hi, CFG).vx_mps == 0.0
     assert base_twist_with_cue(_q(-0.05), lo, hi, CFG).vx_mps == 0.0
     assert base_twist_with_cue(_q(-0.115), lo, hi, CFG).vx_mps == 0.0  # deadband past the edge
-    # Beyond: restarts from the edge and still reaches full speed at the clamp.
-    assert base_twist_with_cue(_q(-0.315), lo, hi, CFG).vx_mps == pytest.approx(-1.0)
-    v = base_twist_with_cue(_q(-0.2), lo, hi, CFG).vx_mps
-    assert v == pytest.approx(-(0.1 - 0.02) / (0.215 - 0.02))
+    # Past the deadband a ramp of one deadband width rises to the plain map; beyond it, the plain map itself.
+    v_ramp = base_twist_with_cue(_q(-0.13), lo, hi, CFG).vx_mps
+    assert pedal_to_twist(_q(-0.13), CFG).vx_mps < v_ramp < 0.0
+    for q in (-0.14, -0.2, -0.315):
+        assert base_twist_with_cue(_q(q), lo, hi, CFG) == pedal_to_twist(_q(q), CFG)
+    # Continuous and monotone across the band edge, the deadband and the ramp.
+    qs = np.linspace(-0.315, 0.0, 2000)
+    vs = np.array([base_twist_with_cue(_q(float(q)), lo, hi, CFG).vx_mps for q in qs])
+    assert np.all(np.diff(vs) >= -1e-12) and np.abs(np.diff(vs)).max() < 0.01
     # Towards the obstacle nothing changes.
     assert base_twist_with_cue(_q(0.2), lo, hi, CFG) == pedal_to_twist(_q(0.2), CFG)
 
@@ -312,6 +317,29 @@ def test_the_band_follows_the_pedal_home_after_the_cue_clears() -> None:
         assert out.band_lo_rad[0] == pytest.approx(min(0.0, float(q)))
     assert out.band_lo_rad[0] == 0.0
     assert cue.step(_q(-0.2), None, t).twist == pedal_to_twist(_q(-0.2), CFG)
+
+
+def test_backing_away_right_after_a_cue_runs_at_full_speed_at_once() -> None:
+    """The cue resists only motion towards the obstacle: the retreat is as fast as with no cue, from its first tick."""
+    cue = PedalCue()
+    prof = _profile(0.0, r_near=0.3)  # a wall ahead, free behind
+    t = 0.0
+    for _ in range(60):  # push towards the wall until the spring centre shifts
+        out = cue.step(_q(0.2), prof, t)
+        t += 0.01
+    assert out.spring_centre_rad[0] == pytest.approx(-0.1) and out.band_lo_rad[0] == pytest.approx(-0.1)
+    # The foot swings back through neutral and pushes backwards; every tick past the guard's band and ramp
+    # commands exactly what the plain map does (without the cue or its guard).
+    for q in np.linspace(0.2, -0.3, 26):
+        out = cue.step(_q(float(q)), prof, t)
+        t += 0.01
+        if q <= -0.1 - 2 * CFG.deadband_rad[0]:
+            assert out.twist == pedal_to_twist(_q(float(q)), CFG), float(q)
+    for _ in range(150):  # and it stays there while the cue decays (1.5 s)
+        out = cue.step(_q(-0.3), prof, t)
+        t += 0.01
+        assert out.twist == pedal_to_twist(_q(-0.3), CFG)
+    assert out.twist.vx_mps < -0.9
 
 
 def test_operator_keeps_authority_towards_the_obstacle() -> None:

@@ -243,6 +243,63 @@ def test_the_station_asks_for_teleop_again_after_its_own_fault_hold(sim) -> None
     assert svc._engaged_source is None  # _maybe_engage will ask for TELEOP again
 
 
+# --------------------------------------------------------------------------- guidance intent and obstacles
+
+#: Both leaders laid out straight forward at shoulder height: guidance draws the base forwards.
+STRETCHED = np.tile([0.0, 3.0, -2.828, 0.0, -0.081, 0.0], 2)
+
+
+def test_the_base_intent_never_drives_the_base_into_an_obstacle_ahead() -> None:
+    leaders = SimLeaderArms(q0=STRETCHED)
+    pedal = SimPedal()
+    pedal.connect()
+    leaders.connect()
+    h = Harness(_cfg(), StationDeviceSet(pedal, leaders))
+    clear_pub = h.robot.publisher(keys.CLEARANCE)
+    n = 360
+    ang = -np.pi + (np.arange(n) + 0.5) * 2 * np.pi / n
+    fp = desc.ROBOT.base.footprint
+
+    def profile(r_ahead_m: float) -> m.ClearanceProfile:
+        r = np.where(np.abs(ang) < np.radians(40.0), r_ahead_m, 3.0)
+        return m.ClearanceProfile(
+            header=clear_pub.header(), scan_seq=1, scan_t_mono_ns=time.monotonic_ns(), clearance_m=m.f64(r),
+            max_range_m=12.0, footprint=fp,
+        )
+
+    def run_with(r_ahead_m: float | None, seconds: float, until: Callable[[], bool]) -> bool:
+        t_end = time.monotonic() + seconds
+        while time.monotonic() < t_end:
+            if r_ahead_m is not None:
+                clear_pub.put(profile(r_ahead_m))
+            if h.run(0.1, until):
+                return True
+        return False
+
+    def guided() -> bool:
+        return bool(h.out["guidance"]) and bool(h.last("guidance").active.any())
+
+    try:
+        h.publish_state = True
+        # Open space: guidance is active and its intent reaches the command (forwards, bounded).
+        assert run_with(3.0, 5.0, lambda: guided() and h.last("command").base_twist_intent.vx_mps > 0.03)
+        assert h.last("guidance").base_twist_intent.vx_mps > 0.03
+        # A table 0.3 m ahead: guidance still asks, the command carries no intent towards the table.
+        t_wall = time.monotonic_ns() + 200_000_000  # the first table profile has reached the station by then
+        assert run_with(0.3, 5.0, lambda: guided() and h.last("command").header.t_mono_ns > t_wall + 300_000_000)
+        ahead = [c for c in h.out["command"] if c.header.t_mono_ns > t_wall]
+        assert ahead and all(c.base_twist_intent.vx_mps == 0.0 and c.base_twist.vx_mps == 0.0 for c in ahead)
+        assert h.last("guidance").base_twist_intent.vx_mps > 0.03  # eq. (2) itself is unchanged
+        # The clearance goes stale (300 ms budget): no obstacle data, no creep either, even in open space.
+        run_with(3.0, 0.5, lambda: False)
+        t_stale = time.monotonic_ns() + 400_000_000
+        assert h.run(5.0, lambda: h.last("command").header.t_mono_ns > t_stale + 300_000_000)
+        late = [c for c in h.out["command"] if c.header.t_mono_ns > t_stale]
+        assert late and all(c.base_twist_intent == m.Twist2D() for c in late)
+    finally:
+        h.close()
+
+
 # --------------------------------------------------------------------------- stale and faulted inputs
 
 

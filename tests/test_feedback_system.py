@@ -39,7 +39,8 @@ def _start(procs: list[Proc], scene: str, script: str, *station_extra: str) -> t
 
 
 def test_cues_flow_go_stale_with_the_robot_and_come_back(procs):
-    rid, port = _start(procs, "empty", "cruise")
+    # Driving at the corridor's end wall, so the pedal cue is on (its centre shifted) when the robot dies.
+    rid, port = _start(procs, "corridor", "approach")
     node = Node("test", rid, zenoh_cfg(port))
     try:
         status = node.latest(keys.CUE_STATUS, m.CueStatus)
@@ -50,6 +51,8 @@ def test_cues_flow_go_stale_with_the_robot_and_come_back(procs):
         wait_for(lambda: not status.get().msg.stale.any(), 30, "every cue input fresh")
         assert set(status.get().msg.channels_enabled) == {"pedal", "force", "guidance"}
         assert not arm.get().msg.stale
+        wait_for(lambda: np.abs(pedal.get().msg.spring_centre_rad).max() > 0.05, 60, "pedal cue on at the wall")
+        assert not pedal.get().msg.stale
         # Kill the robot: every input goes stale on the station's clock and the cues render zero.
         robot = next(p for p in procs if p.name == "robot")
         robot.kill()
@@ -65,7 +68,8 @@ def test_cues_flow_go_stale_with_the_robot_and_come_back(procs):
         np.testing.assert_allclose(a.tau_ff_nm, a.gravity_leader_nm, atol=0.1), "gravity compensation only"
         assert np.allclose(a.tau_residual_nm, 0.0) and a.stale_arms.all()
         wait_for(lambda: guide.get().msg.stale and not guide.get().msg.active.any(), 5, "guidance off")
-        assert np.allclose(pedal.get().msg.spring_centre_rad, 0.0)
+        wait_for(lambda: pedal.get().msg.stale, 5, "pedal cue stale")
+        assert np.allclose(pedal.get().msg.spring_centre_rad, 0.0)  # was shifted a moment ago
         events = robot_inputs(status.get().msg.stale_events)
         assert len(events) == len(ROBOT_INPUTS) and (events >= 1).all()
         # A new robot brings every cue back.
@@ -79,7 +83,7 @@ def test_cues_flow_go_stale_with_the_robot_and_come_back(procs):
                     "--robot-id",
                     rid,
                     "--scene",
-                    "empty",
+                    "corridor",
                     "--set",
                     "mujoco.cameras_enabled=false",
                 ],

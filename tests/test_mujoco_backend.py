@@ -11,6 +11,7 @@ import pytest
 
 from tripilot.services.robot.backend import ArmTargets, CameraSource, LidarSource, RobotBackend
 from tripilot.services.robot.mujoco_backend import PIPER_MNM_PER_MA, MujocoBackend, MujocoBackendConfig
+from tripilot.services.robot.service import FollowerGains, follower_dq
 from tripilot.shared import description as desc
 from tripilot.shared.config import load
 from tripilot.shared.dynamics import ArmModel
@@ -72,7 +73,14 @@ def test_config_is_validated() -> None:
 
 
 def test_free_space_tracking_error_is_small_under_gravity(arm_model: ArmModel) -> None:
-    """With the paper's wire gains the follower tracks within 0.02 rad, at rest and moving, anywhere."""
+    """With the robot service's default gains the follower tracks within 0.02 rad, at rest and moving, anywhere.
+
+    The targets are built as the robot service builds them from a leader's command (``follower_dq`` and the
+    ``gains`` section's defaults), so this is the tracking a user gets out of the box.
+    """
+    gains = FollowerGains()
+    assert (gains.kp, gains.kd) == (WIRE_KP, WIRE_KD)  # the paper's wire values
+    dq_max = np.tile(desc.PIPER.dq_max_radps, 2)
     b = backend("empty")
     rng = np.random.default_rng(21)
     # Poses: random ones plus the one with the largest gravity load on joint 2 among many samples.
@@ -85,7 +93,7 @@ def test_free_space_tracking_error_is_small_under_gravity(arm_model: ArmModel) -
     worst = 0.0
     worst_static = 0.0
     for pose in poses:
-        # A smooth 1 s move (peak ~2 rad/s on the largest joint) with the velocity feed-forward, then a hold.
+        # A smooth 1 s move (peak ~2 rad/s on the largest joint) as a leader makes it, then a hold.
         start = q_now.copy()
         steps = round(1.0 / dt)
         for k in range(steps + 300):
@@ -94,7 +102,8 @@ def test_free_space_tracking_error_is_small_under_gravity(arm_model: ArmModel) -
             rate = 0.5 * math.pi * math.sin(math.pi * s) / 1.0 if k < steps else 0.0
             q_des = start + (pose - start) * blend
             dq_des = (pose - start) * rate
-            b.write_arms(targets(np.concatenate([q_des, q_des]), np.concatenate([dq_des, dq_des])))
+            dq_cmd = follower_dq(np.concatenate([dq_des, dq_des]), gains, dq_max, ramping=False)
+            b.write_arms(targets(np.concatenate([q_des, q_des]), dq_cmd))
             b.step_n(1)
             if k % 10 == 0 and k > 50:
                 err = float(np.abs(b.read().arm_q_rad - np.concatenate([q_des, q_des])).max())
@@ -126,6 +135,30 @@ def test_effort_includes_gravity_and_is_quantised_like_the_piper(arm_model: ArmM
     steps = s.arm_q_rad / math.radians(0.001)
     np.testing.assert_allclose(steps, np.rint(steps), atol=1e-6)
     b.close()
+
+
+def test_an_emulated_effort_report_scale_still_reads_joint_torque(arm_model: ArmModel) -> None:
+    """Firmware <= S-V1.8-2 reports a quarter of J1-J3's torque; the backend converts it back, as the driver does.
+
+    Eq. (1) subtracts Pinocchio gravity in joint N·m from the efforts, so efforts in any other unit would turn
+    gravity itself into a reflected "contact" torque.
+    """
+    scale = (0.25, 0.25, 0.25, 1.0, 1.0, 1.0)
+    b = backend("empty", effort_report_scale=scale)
+    q = np.concatenate([desc.PIPER.q_ready_rad, desc.PIPER.q_ready_rad])
+    b.write_arms(targets(q))
+    run_s(b, 1.0)
+    s = b.read()
+    for side in range(2):
+        qs = s.arm_q_rad[6 * side : 6 * side + 6]
+        np.testing.assert_allclose(s.arm_tau_nm[6 * side : 6 * side + 6], arm_model.gravity(qs), atol=0.02)
+    # What the emulated firmware quantised: 4x coarser steps on J1-J3, in joint units.
+    k = np.tile(PIPER_MNM_PER_MA, 2) / 1000.0 / np.tile(scale, 2)
+    np.testing.assert_allclose(s.arm_tau_nm / k, np.rint(s.arm_tau_nm / k), atol=1e-6)
+    b.close()
+    with pytest.raises(ConfigError, match="> 0") as exc:
+        MujocoBackend(MujocoBackendConfig(effort_report_scale=(0.0, 1.0, 1.0, 1.0, 1.0, 1.0)))
+    assert exc.value.field == "effort_report_scale"
 
 
 def test_contact_shows_up_in_the_torque_residual(arm_model: ArmModel) -> None:

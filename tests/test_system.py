@@ -85,6 +85,34 @@ def test_commands_from_the_station_move_the_base_and_arms(system):
         node.close()
 
 
+def test_teleop_engages_when_the_leaders_are_far_from_the_followers_at_start(system):
+    """A slow host: the script has moved the leaders to 'ready' (J2 1.4 rad off) before the robot is up.
+
+    The robot refuses TELEOP while a leader is more than 0.8 rad from its follower; the scripted operator, as a
+    person would, brings the leaders to the followers' pose before engaging, then carries on with its script.
+    """
+    system.start_router()
+    system.start_station()
+    node = system.monitor()
+    try:
+        cmd = node.latest(keys.COMMAND, m.WholeBodyCommand)
+        ready = np.asarray(POSES["ready"])
+        wait_for(
+            lambda: cmd.get() is not None and np.abs(np.asarray(cmd.get().msg.arm_q_rad) - ready).max() < 0.05,
+            60,
+            "leaders at 'ready' with no robot",
+        )
+        system.start_robot()
+        sub = node.latest(keys.ROBOT_STATE, m.RobotState)
+        wait_for(lambda: sub.get() is not None, 60, "robot state")
+        assert np.abs(_state(sub).arm_q_rad - ready).max() > 0.8  # the followers start far from the leaders
+        wait_for(lambda: _state(sub).mode == "TELEOP", 60, "TELEOP engaged")
+        wait_for(lambda: np.abs(_state(sub).arm_q_rad - ready).max() < 0.05, 30, "followers at 'ready'")
+        wait_for(lambda: _state(sub).base_twist.vx_mps > 0.1, 30, "the script drives on")
+    finally:
+        node.close()
+
+
 def test_killing_the_station_stops_the_base_within_the_deadline_and_restarting_resumes(system):
     system.start_router()
     system.start_robot("--set", "watchdog.deadline_ms=100")

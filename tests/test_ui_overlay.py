@@ -162,10 +162,19 @@ def sphere_field(peak_m: float) -> ov.FieldFn:
     return fn
 
 
+def ball_arm(name: str, T: np.ndarray, field: ov.FieldFn, reach_m: float) -> ov.ArmField:
+    """An arm that reaches a ball of ``reach_m`` around its base (the tests' stand-in for a voxel mask)."""
+
+    def reach(p: np.ndarray) -> np.ndarray:
+        return np.einsum("ij,ij->i", p, p) <= reach_m**2
+
+    return ov.ArmField(name, T, field, reach, np.full(3, -reach_m), np.full(3, reach_m))
+
+
 def arm_at(name: str, y_m: float, reach_m: float = 0.7) -> ov.ArmField:
     T = np.eye(4)
     T[:3, 3] = (0.0, y_m, 0.8)
-    return ov.ArmField(name, T, sphere_field(0.35), reach_m)
+    return ball_arm(name, T, sphere_field(0.35), reach_m)
 
 
 def test_reachability_picks_the_best_arm_and_respects_reach() -> None:
@@ -228,9 +237,55 @@ def test_reach_overlay_colours_only_reachable_pixels() -> None:
 
 
 def test_workspace_grid() -> None:
-    g = ov.workspace_grid(0.5, 0.1)
+    g = ov.workspace_grid(ball_arm("a", np.eye(4), sphere_field(0.3), 0.5), 0.1)
     assert np.linalg.norm(g, axis=1).max() <= 0.5 + 1e-9
     assert len(g) == pytest.approx(4 / 3 * math.pi * 0.5**3 / 0.1**3, rel=0.15)
+    assert np.allclose(g / 0.1, np.rint(g / 0.1))  # on multiples of the step, like the slice view's layers
+
+
+@pytest.fixture(scope="module")
+def shipped_arms() -> tuple[ov.ArmField, ...]:
+    from tripilot.services.ui.dashboard import reach_arms
+    from tripilot.shared.feedback.field import ManipulabilityField
+
+    return reach_arms(ManipulabilityField.load(), 0.025)
+
+
+def _shipped_voxels() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Centres of the shipped artifact's mask voxels (arm base frame), whether each is reached, and m̂ there."""
+    from tripilot.shared.feedback.field import ManipulabilityField
+
+    f = ManipulabilityField.load()
+    lo, hi = f.reach_bounds_m()
+    axes = [np.arange(lo[i] + 0.0125, hi[i], 0.025) for i in range(3)]
+    c = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+    return c, f.reachable(c), np.asarray(f.value(c)).reshape(-1)
+
+
+def test_the_overlay_uses_the_artifacts_reach_mask_not_a_sphere(shipped_arms: tuple[ov.ArmField, ...]) -> None:
+    """Unreached voxels are never coloured, whatever m̂ says there; reached ones are, however far out."""
+    from tripilot.shared import description as desc
+
+    centres, reached, m_hat = _shipped_voxels()
+    r = np.linalg.norm(centres, axis=1)
+    m_min = ov.ReachColours().m_min
+    fooled = ~reached & (r <= 0.75) & (m_hat > m_min)  # a fixed 0.75 m sphere coloured these reachable
+    far = reached & (r > 0.75)  # ...and left these uncoloured
+    assert fooled.sum() > 100 and far.sum() > 1000, (fooled.sum(), far.sum())
+    arm = shipped_arms[0]
+    T = np.asarray(desc.T_base_armbase(arm.name), dtype=np.float64)
+    for pts, expect in ((centres[fooled], False), (centres[far], True)):
+        # Points in the robot base frame, as a camera's depth pixels back-project; only this arm asked.
+        val, which = ov.reachability(ov.transform_points(T, pts), [arm])
+        if expect:
+            assert (which == 0).all() and (val > 0.0).all()
+        else:
+            assert (which == -1).all() and (val == 0.0).all()
+    # The 3D view draws only reached grid points, out to the edge of reach.
+    g = ov.workspace_grid(arm, 0.05)
+    from tripilot.shared.feedback.field import ManipulabilityField
+
+    assert ManipulabilityField.load().reachable(g).all() and np.linalg.norm(g, axis=1).max() > 0.8
 
 
 def test_mujoco_rendered_depth_of_a_wall_back_projects_onto_the_wall() -> None:
@@ -286,7 +341,7 @@ def test_field_grid_interpolates_and_is_zero_outside() -> None:
         calls.append(len(p))
         return 0.5 + 0.3 * p[:, 0] - 0.2 * p[:, 1] + 0.1 * p[:, 2]
 
-    grid = ov.FieldGrid(linear, 0.5, 0.05)
+    grid = ov.FieldGrid(linear, np.full(3, -0.5), np.full(3, 0.5), 0.05)
     n_calls = len(calls)
     rng = np.random.default_rng(1)
     pts = rng.uniform(-0.45, 0.45, (500, 3))
@@ -296,7 +351,7 @@ def test_field_grid_interpolates_and_is_zero_outside() -> None:
     assert np.all(grid(np.array([[0.9, 0.0, 0.0], [0.0, -0.6, 0.0]])) == 0.0)
     # A curved field: error of the order of the curvature times step^2.
     bowl = sphere_field(0.3)
-    g2 = ov.FieldGrid(bowl, 0.7, 0.025)
+    g2 = ov.FieldGrid(bowl, np.full(3, -0.7), np.full(3, 0.7), 0.025)
     p2 = rng.uniform(-0.5, 0.5, (2000, 3))
     assert np.abs(g2(p2) - bowl(p2)).max() < 0.05
     assert np.median(np.abs(g2(p2) - bowl(p2))) < 0.005
@@ -374,7 +429,7 @@ def test_table_top_in_the_mujoco_room_back_projects_to_its_height() -> None:
         depth_m,
         intr,
         T,
-        [ov.ArmField("any", np.eye(4), lambda p: np.ones(p.shape[0]), 10.0)],
+        [ball_arm("any", np.eye(4), lambda p: np.ones(p.shape[0]), 10.0)],
         stride=1,
     )
     assert np.allclose(res.points_base[vi[inside], ui[inside]], back)

@@ -653,7 +653,11 @@ def test_each_colour_frame_waits_for_its_own_depth_then_falls_back() -> None:
     def everywhere(p: np.ndarray) -> np.ndarray:
         return np.full(p.shape[0], 0.6)
 
-    arms = [ArmField(s, np.asarray(desc.T_base_armbase(s)), everywhere, 1.5) for s in desc.SIDES]
+    def within(p: np.ndarray) -> np.ndarray:
+        return np.linalg.norm(p, axis=1) <= 1.5
+
+    box = (np.full(3, -1.5), np.full(3, 1.5))
+    arms = [ArmField(s, np.asarray(desc.T_base_armbase(s)), everywhere, within, *box) for s in desc.SIDES]
     cfg = CameraPanelConfig(names=("head",), pair_window_ms=50.0, pair_wait_ms=60.0)
     color = _OneLatest()
     depth = DepthBuffer(8)

@@ -30,7 +30,12 @@ Readback is quantised like the PiPER: joint angles in 0.001 deg (0x2A5-0x2A7), s
 0.001 rad/s, efforts as driver current in 0.001 A times 1.18125 (J1-J3) or 0.95844 (J4-J6)
 mN·m/mA (0x251-0x256, §1.4), from the actuator torque (so gravity is included).
 ``effort_report_scale`` can emulate firmware <= S-V1.8-2, which reports a quarter of the
-J1-J3 torque (§1.4; tab:app_control scales ĝ on J1-J3 by 1/4 for that reason).
+J1-J3 torque (§1.4; tab:app_control scales ĝ on J1-J3 by 1/4 for that reason). The
+backend then converts back at its boundary, as the hardware driver does with the
+firmware's ``effort_scale`` (``shared/hardware/piper/firmware.py``): :meth:`read` divides
+the reported value by the scale, so efforts always leave the backend in joint N·m and
+eq. (1) keeps its units; the emulation shows only as the coarser resolution (4x on
+J1-J3 at 0.25). A zero scale would lose the torque altogether and is refused.
 
 Grippers: position servos on the stroke (0-0.07 m); effort readback is the finger force
 times :data:`~tripilot.shared.description.GRIPPER_EFFORT_LEVER_M`, positive when squeezing.
@@ -127,7 +132,8 @@ class MujocoBackendConfig:
     )
     effort_report_scale: tuple[float, ...] = setting(
         (1.0, 1.0, 1.0, 1.0, 1.0, 1.0),
-        "Reported effort / joint torque, joints 1-6 (0.25 on J1-J3 emulates firmware <= S-V1.8-2)",
+        "Reported effort / joint torque, joints 1-6 (0.25 on J1-J3 emulates firmware <= S-V1.8-2); read() "
+        "converts back to joint N·m, as the driver does, so only the effort resolution changes",
     )
     hold_kp_wire: float = setting(7.0, "MIT wire kp used to hold the arms before the first command", min=0.0, max=500.0)
     hold_kd_wire: float = setting(0.8, "MIT wire kd used to hold the arms before the first command", min=0.0, max=5.0)
@@ -148,6 +154,12 @@ class MujocoBackendConfig:
             values = getattr(self, name)
             if len(values) != 6 or any(v < 0 or not math.isfinite(v) for v in values):
                 raise ConfigError(f"must be 6 finite non-negative numbers (joints 1-6), got {values}", field=name)
+        if any(v <= 0.0 for v in self.effort_report_scale):
+            raise ConfigError(
+                f"must be > 0 on every joint (the reported effort is divided by it to get joint N·m back), got "
+                f"{self.effort_report_scale}",
+                field="effort_report_scale",
+            )
         unknown = [c for c in self.camera_names if c not in desc.CAMERA_NAMES]
         if unknown:
             raise ConfigError(
@@ -784,7 +796,8 @@ class MujocoBackend:
             d = self._require()
             q = np.rint(d.qpos[self._arm_q] / _DEG_Q) * _DEG_Q
             dq = np.rint(d.qvel[self._arm_v] * 1000.0) / 1000.0
-            tau = quantise_effort(d.actuator_force[self._arm_act] * self._effort_scale)
+            # Reported as the emulated firmware would, converted back to joint N·m as the driver would.
+            tau = quantise_effort(d.actuator_force[self._arm_act] * self._effort_scale) / self._effort_scale
             stroke = np.clip(np.rint(2e6 * d.qpos[self._finger_q]) / 1e6, 0.0, desc.PIPER.gripper_max_m)
             grip = -d.actuator_force[self._grip_act] * desc.GRIPPER_EFFORT_LEVER_M
             grip = np.rint(grip * 1000.0) / 1000.0

@@ -82,7 +82,27 @@ class FollowerGains:
 
     kp: float = setting(7.0, "Follower MIT Kp (wire value; the backend maps it to joint stiffness)", min=0.0, max=500.0)
     kd: float = setting(0.8, "Follower MIT Kd (wire value)", min=0.0, max=5.0)
-    velocity_feedforward: bool = setting(False, "Send the leader's joint velocity as dq* (the paper: no feed-forward)")
+    velocity_feedforward: bool = setting(
+        True,
+        "Send the leader's joint velocity as dq* (clamped to the joint speed limits, zero during the start ramp), "
+        "so the damping acts on the tracking error, not on the motion: a moving leader is followed closely "
+        "(docs/follower.md). Off: dq* = 0, and the follower lags a moving leader by about kd/kp x its speed",
+    )
+
+
+def follower_dq(dq_leader_radps: np.ndarray, gains: FollowerGains, dq_max_radps: np.ndarray, *, ramping: bool) -> np.ndarray:
+    """dq* for the followers' MIT law: the leader's joint velocity, clamped to the joints' speed limits.
+
+    The paper's follower is "high-gain position tracking with targets copied from the leader, and no
+    feed-forward torque"; the MIT law's damping term kd (dq* - dq) with dq* = 0 would brake every motion and
+    leave the follower kd/kp x speed behind (0.1 rad at 2 rad/s in simulation), so the leader's velocity is
+    copied too. Zero while the start ramp drives the targets (they are not the leader's then) or when off.
+    """
+    if not gains.velocity_feedforward or ramping:
+        return np.zeros(np.shape(dq_leader_radps))
+    lim = np.asarray(dq_max_radps, dtype=np.float64)
+    out: np.ndarray = np.clip(np.nan_to_num(np.asarray(dq_leader_radps, dtype=np.float64)), -lim, lim)
+    return out
 
 
 @dataclass(frozen=True)
@@ -243,7 +263,7 @@ class RobotService:
     def _apply(self, cmd: m.WholeBodyCommand, now_s: float) -> None:
         q = self.filter.arm(cmd.arm_q_rad, now_s)
         g = self.filter.gripper(cmd.gripper_m)
-        dq = cmd.arm_dq_radps if self.cfg.gains.velocity_feedforward and not self.filter.ramping else self._zeros
+        dq = follower_dq(cmd.arm_dq_radps, self.cfg.gains, self.spec.arm_dq_max_radps, ramping=self.filter.ramping)
         self._q_target, self._g_target = q, g
         self.backend.write_arms(
             ArmTargets(q_rad=q, dq_radps=np.asarray(dq), kp=self._kp, kd=self._kd, tau_ff_nm=self._zeros, gripper_m=g)

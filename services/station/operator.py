@@ -7,6 +7,14 @@ twist (compensating for the pedal's neutral centring spring, as a person
 learns to), and the hands pull the leader arms toward the step's pose along
 a minimum-jerk path.
 
+The operator also watches the robot. While it does not follow (HOLD before the
+first engage, after a watchdog hold, an e-stop), the operator takes the foot off
+the pedal, brings the leader arms to the followers' pose at a hand's pace and
+pauses the script, as a person would: the robot refuses TELEOP while a leader is
+far from its follower (``safety.start_max_deviation_rad``), and a script that
+kept moving the leaders away would be refused for good. Once the robot follows
+again the script resumes where it paused, moving on from the followers' pose.
+
 The operator also *feels* the pedal: when the pedal pushes back harder than
 its neutral spring would (a rendered obstacle cue), the operator yields after
 a reaction time and stops pushing that axis until the next step. The script
@@ -193,6 +201,15 @@ class OperatorConfig:
     foot_stiffness_nm_per_rad: float = setting(
         20.0, "The foot stiffness the operator's plan assumes", min=0.1, unit="N m/rad"
     )
+    align_before_engage: bool = setting(
+        True,
+        "While the robot does not follow, bring the leaders to the followers' pose and pause the script (a person "
+        "would; TELEOP is refused while a leader is far from its follower)",
+    )
+    align_speed_radps: float = setting(
+        0.8, "Joint speed at which the operator's hands bring the leaders to the followers' pose", min=0.05, max=3.0,
+        unit="rad/s",
+    )
 
     def validate(self) -> None:
         # A typo in the script name should fail at start-up, not once the station has reached its router.
@@ -205,6 +222,15 @@ def _min_jerk(s: float) -> float:
     return float(s * s * s * (10 - 15 * s + 6 * s * s))
 
 
+@dataclass(frozen=True)
+class FollowerView:
+    """What the operator sees of the robot (a fresh RobotState): is it following, and where are the followers."""
+
+    following: bool
+    arm_q_rad: np.ndarray
+    mode: str = ""
+
+
 @dataclass
 class OperatorOutput:
     pedal_target_rad: np.ndarray
@@ -213,6 +239,7 @@ class OperatorOutput:
     step: str
     done: bool
     yielded: np.ndarray = field(default_factory=lambda: np.zeros(3, dtype=bool))
+    aligning: bool = False
 
 
 class ScriptedOperator:
@@ -231,6 +258,10 @@ class ScriptedOperator:
         self._arm_now = self._arm_from.copy()
         self._gripper = np.full(2, 0.07)
         self._step_t0 = 0.0
+        self._arm_t0 = 0.0
+        self._last_now_s: float | None = None
+        self.aligning = False
+        self.align_events = 0
         self._yielded = np.zeros(3, dtype=bool)
         self._felt_since: list[float | None] = [None, None, None]
         self.done = False
@@ -239,6 +270,7 @@ class ScriptedOperator:
         self._index = index
         step = self.script.steps[index]
         self._step_t0 = now_s
+        self._arm_t0 = now_s
         self._arm_from = self._arm_now.copy()
         if step.arms is not None:
             self._arm_to = np.asarray(step.arms, dtype=np.float64)
@@ -256,10 +288,23 @@ class ScriptedOperator:
         out: np.ndarray = q_des * (k_f + kp) / k_f
         return out
 
-    def step(self, now_s: float, pedal_q_rad: np.ndarray | None = None) -> OperatorOutput:
+    def step(
+        self, now_s: float, pedal_q_rad: np.ndarray | None = None, follower: FollowerView | None = None
+    ) -> OperatorOutput:
+        """Advance to ``now_s``; ``follower`` is the robot as last seen fresh (None: not seen, carry on)."""
         if self._t0 is None:
             self._t0 = now_s
             self._enter(0, now_s)
+        dt = 0.0 if self._last_now_s is None else max(0.0, now_s - self._last_now_s)
+        self._last_now_s = now_s
+        if self.cfg.align_before_engage and follower is not None and not follower.following and not self.done:
+            return self._align(now_s, dt, follower)
+        if self.aligning:
+            self.aligning = False
+            # Move on from where the hands are now (the followers' pose) to the step's pose.
+            self._arm_from = self._arm_now.copy()
+            self._arm_t0 = now_s
+            log.info("operator: the robot follows again; resuming %r", self.script.steps[self._index].label)
         step = self.script.steps[self._index]
         while now_s - self._step_t0 >= step.duration_s:
             if self._index + 1 < len(self.script.steps):
@@ -270,7 +315,7 @@ class ScriptedOperator:
                 self.done = True
                 break
             step = self.script.steps[self._index]
-        s = (now_s - self._step_t0) / max(min(step.duration_s, 2.0), 1e-3)
+        s = (now_s - self._arm_t0) / max(min(step.duration_s, 2.0), 1e-3)
         self._arm_now = self._arm_from + (self._arm_to - self._arm_from) * _min_jerk(s)
         target = np.zeros(3) if self.done else self.intent(step.twist)
         if pedal_q_rad is not None and self.cfg.haptic_reaction and not self.done:
@@ -283,6 +328,35 @@ class ScriptedOperator:
             step=step.label,
             done=self.done,
             yielded=self._yielded.copy(),
+        )
+
+    def _align(self, now_s: float, dt: float, follower: FollowerView) -> OperatorOutput:
+        """The robot does not follow: foot off, leaders to the followers' pose, the script's clock stopped."""
+        q_fol = np.asarray(follower.arm_q_rad, dtype=np.float64)
+        if not self.aligning:
+            self.aligning = True
+            self.align_events += 1
+            dev = np.abs(self._arm_now - q_fol)
+            worst = int(np.argmax(dev))
+            log.info(
+                "operator: the robot is in %s, not following: bringing the leaders to the followers' pose "
+                "(largest deviation %.2f rad on %s) and pausing the script",
+                follower.mode or "another mode",
+                float(dev[worst]),
+                desc.ARM_JOINT_NAMES[worst],
+            )
+        self._step_t0 += dt  # the script waits
+        self._arm_t0 += dt
+        step_max = self.cfg.align_speed_radps * dt
+        self._arm_now = self._arm_now + np.clip(q_fol - self._arm_now, -step_max, step_max)
+        return OperatorOutput(
+            pedal_target_rad=np.zeros(3),
+            arm_q_rad=self._arm_now.copy(),
+            gripper_m=self._gripper.copy(),
+            step=self.script.steps[self._index].label,
+            done=False,
+            yielded=self._yielded.copy(),
+            aligning=True,
         )
 
     def _react(self, now_s: float, target: np.ndarray, q: np.ndarray) -> None:

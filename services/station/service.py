@@ -49,7 +49,7 @@ from tripilot.shared.config import section, setting
 from tripilot.shared.errors import TransportError
 from tripilot.shared.feedback import freshness as fresh_mod
 from tripilot.shared.feedback.freshness import Freshness, FreshnessConfig
-from tripilot.shared.feedback.guidance import Guidance, GuidanceConfig, fuse_base_intent
+from tripilot.shared.feedback.guidance import Guidance, GuidanceConfig, fuse_base_intent, gate_intent_by_clearance
 from tripilot.shared.feedback.pedal import PedalCue, PedalCueConfig
 from tripilot.shared.feedback.reflection import ForceReflection, ReflectionConfig, lost_gains
 from tripilot.shared.hardware.damiao import DmMitSent
@@ -69,7 +69,7 @@ from .devices import (
     PedalDevice,
     PedalSample,
 )
-from .operator import POSES, OperatorConfig, ScriptedOperator, load_script
+from .operator import POSES, FollowerView, OperatorConfig, ScriptedOperator, load_script
 from .sim_devices import SimLeaderArms, SimLeaderConfig, SimPedal, SimPedalConfig
 
 log = logging.getLogger(__name__)
@@ -547,7 +547,13 @@ class StationService:
         if bridge is None:
             return
         if self.script_operator is not None:
-            out = self.script_operator.step(now_s, pedal_q)
+            rec = self._state.fresh(0.5)
+            follower = (
+                FollowerView(rec.msg.mode == "TELEOP", np.asarray(rec.msg.arm_q_rad), rec.msg.mode)
+                if rec is not None and rec.msg.arm_joint_names == desc.ARM_JOINT_NAMES
+                else None
+            )
+            out = self.script_operator.step(now_s, pedal_q, follower)
             bridge.set_operator_target(out.pedal_target_rad, out.arm_q_rad, out.gripper_m)
         elif self.cfg.operator_source == "dashboard":
             rec = self._operator_input.fresh(0.5)
@@ -596,7 +602,8 @@ class StationService:
         guide = self.guidance.step(qs[0], qs[1], now_s, enabled=ch.guidance)
         self._guide_out = guide
         clear_rec = self._clearance.fresh(self._budgets_s[fresh_mod.CLEARANCE])
-        clearance = np.asarray(clear_rec.msg.clearance_m) if clear_rec is not None and ch.pedal else None
+        fresh_clearance = np.asarray(clear_rec.msg.clearance_m) if clear_rec is not None else None
+        clearance = fresh_clearance if ch.pedal else None
         if pedal_faults:
             # The pedal's reading cannot be trusted (and the driver holds it limp): no cue, no base motion.
             cue = self.pedal_cue.step(pedal.q_rad, None, now_s, enabled=ch.pedal)
@@ -605,7 +612,9 @@ class StationService:
             cue = self.pedal_cue.step(
                 pedal.q_rad, clearance, now_s, guidance_nm=guide.pedal_guidance_nm, enabled=ch.pedal
             )
-            u_pedal, intent = cue.twist, guide.base_twist_intent
+            # The intent is gated by the clearance along its own direction whether or not the pedal cue is on.
+            u_pedal = cue.twist
+            intent, _ = gate_intent_by_clearance(guide.base_twist_intent, fresh_clearance, self.cfg.pedal)
             u_b = fuse_base_intent(u_pedal, intent)
         self._pedal_out = cue
         self.dev.pedal.write(

@@ -113,16 +113,15 @@ class SceneConfig:
     )
     guidance_arrow_m: float = setting(0.15, "Length of the unit guidance vector arrows", min=0.01, unit="m")
     field_step_m: float = setting(0.05, "Grid step of the 3D reachability view", min=0.01, max=0.2, unit="m")
-    field_min: float = setting(0.02, "Hide 3D reachability points below this m̂ (unreachable space)", min=0.0, max=1.0)
+    field_min: float = setting(
+        0.02, "Hide 3D reachability points below this m̂ (points out of reach are never drawn)", min=0.0, max=1.0
+    )
     field_cache_m: float = setting(
         0.025,
         "Grid step of the m̂ cache the overlays interpolate in (start-up cost grows with its inverse cube)",
         min=0.005,
         max=0.1,
         unit="m",
-    )
-    reach_m: float = setting(
-        0.75, "Workspace radius around each arm base: no overlay beyond it", min=0.1, max=2.0, unit="m"
     )
 
 
@@ -169,6 +168,13 @@ class UiConfig:
         "", "Manipulability field artifact (.npz) for the reachability views (empty: the one shipped with tripilot)"
     )
     plot_window_s: float = setting(10.0, "Time plots show this much history", min=1.0, max=120.0, unit="s")
+    engage_max_deviation_rad: float = setting(
+        0.8,
+        "Leader-follower deviation per joint above which the robot refuses TELEOP: the status panel marks those "
+        "joints (keep equal to the robot's safety.start_max_deviation_rad)",
+        min=0.01,
+        unit="rad",
+    )
     rates: UiRates = section(UiRates, "Update rates")
     stale: StaleLimits = section(StaleLimits, "Stale-stream thresholds")
     cameras: CameraPanelConfig = section(CameraPanelConfig, "Camera panels")

@@ -201,6 +201,8 @@ class Commander:
             "ok" if reply.ok else reply.detail,
         )
         text = f"Mode now {reply.mode}" + ("" if reply.ok else f" (refused: {reply.detail})")
+        if not reply.ok and mode == "TELEOP":
+            text += ". The status panel's leader − follower row shows every joint's deviation."
         return ControlResult(reply.ok, text)
 
     def set_channels(

@@ -76,6 +76,22 @@ def batched_field(field: ManipulabilityField) -> FieldFn:
     return fn
 
 
+def reach_arms(field: ManipulabilityField, cache_step_m: float) -> tuple[ArmField, ...]:
+    """Both arms for the reachability views: m̂ cached on a grid over the reach, reach from the artifact's mask.
+
+    What is reachable is the artifact's reached-voxel mask, exactly; m̂ only colours what is reachable (the
+    smooth network says nothing trustworthy outside the sampled workspace).
+    """
+    lo, hi = field.reach_bounds_m()
+    t0 = time.perf_counter()
+    fn = FieldGrid(batched_field(field), lo, hi, cache_step_m)
+    log.info("m̂ cache: %s grid points at %.3f m in %.2f s", "x".join(map(str, fn.shape)), fn.step_m, time.perf_counter() - t0)
+    return tuple(
+        ArmField(side, np.asarray(desc.T_base_armbase(side), dtype=np.float64), fn, field.reachable, lo, hi)
+        for side in desc.SIDES
+    )
+
+
 def finger_joint_names() -> list[tuple[str, ...]]:
     return [tuple(desc.prefixed(side, f) for f in desc.FINGER_JOINTS) for side in desc.SIDES]
 
@@ -207,14 +223,12 @@ class Dashboard:
             self.notes.append(f"Reachability views off: {exc}")
         self.colours = ReachColours(m_min=cfg.m_min)
         self.arms: tuple[ArmField, ...] = ()
-        if self.field is not None:
-            t0 = time.perf_counter()
-            fn = FieldGrid(batched_field(self.field), cfg.scene.reach_m, cfg.scene.field_cache_m)
-            log.info("m̂ cache: %d^3 grid points at %.3f m in %.2f s", fn.n, fn.step_m, time.perf_counter() - t0)
-            self.arms = tuple(
-                ArmField(side, np.asarray(desc.T_base_armbase(side), dtype=np.float64), fn, cfg.scene.reach_m)
-                for side in desc.SIDES
-            )
+        if self.field is not None and not self.field.has_reach_mask:
+            msg = f"{self.field.path}: no reach mask in this artifact; regenerate it with `tripilot field train`"
+            log.error("reachability views off: %s", msg)
+            self.notes.append(f"Reachability views off: {msg}")
+        elif self.field is not None:
+            self.arms = reach_arms(self.field, cfg.scene.field_cache_m)
         self._busy_lock = threading.Lock()
         self._client_count = 0
         slack = 0.5 / cfg.rates.scene_hz
@@ -668,6 +682,7 @@ class Dashboard:
         c["browsers"] = float(self._client_count)
         rs = self.feeds.robot_state.get()
         cs = self.feeds.cue_status.get()
+        cmd = self.feeds.command.fresh(self.cfg.stale.command_ms * 1e-3)
         snap = StatusSnapshot(
             robot=rs,
             robot_stale=rs is None or rs.age_s(now_ns) * 1e3 > self.cfg.stale.robot_state_ms,
@@ -681,6 +696,8 @@ class Dashboard:
             now_s=now_ns * 1e-9,
             notes=tuple(self.notes),
             ping_one_way_ms={s: self.pinger.one_way_ms(s) for s in self.pinger.services},
+            command=cmd.msg if cmd is not None else None,
+            engage_max_deviation_rad=self.cfg.engage_max_deviation_rad,
         )
         self.status_html.content = status_html(snap)
         if rs is not None:

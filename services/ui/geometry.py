@@ -191,10 +191,12 @@ class RobotKinematics:
             and int(model.geom_group[g]) in visible
             and _rgba(model, g)[3] > 0.0
         ]
+        # The scene's static geometry only (the world body's geoms: walls, tables, obstacles). Loose objects
+        # move, and the dashboard cannot know where they are now: drawn at their start they would mislead.
         self.env_geoms = [
             g
             for g in range(model.ngeom)
-            if int(model.geom_bodyid[g]) not in self.robot_bodies
+            if int(model.geom_bodyid[g]) == 0
             and int(model.geom_group[g]) in visible
             and _rgba(model, g)[3] > 0.0
             and int(model.geom_type[g]) not in (mujoco.mjtGeom.mjGEOM_PLANE, mujoco.mjtGeom.mjGEOM_HFIELD)

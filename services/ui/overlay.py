@@ -31,6 +31,8 @@ from tripilot.shared.messages import CameraFrame
 
 #: A batched field: points (N, 3) in one arm's base frame -> m̂ (N,).
 FieldFn = Callable[[np.ndarray], np.ndarray]
+#: Where an arm reaches: points (N, 3) in its base frame -> bool (N,) (the field artifact's reached-voxel mask).
+ReachFn = Callable[[np.ndarray], np.ndarray]
 
 
 @dataclass(frozen=True)
@@ -54,16 +56,20 @@ class Intrinsics:
 
 @dataclass(frozen=True)
 class ArmField:
-    """One arm for the overlay: where its base is and how to ask its field.
+    """One arm for the overlay: where its base is, how to ask its field, and where it reaches.
 
-    ``reach_m`` bounds the workspace: points farther from the arm base are not
-    reachable, whatever a smooth approximation of m̂ says out there.
+    ``reach`` decides what is reachable at all (the field artifact's reached-voxel
+    mask, :meth:`~tripilot.shared.feedback.field.ManipulabilityField.reachable`),
+    whatever a smooth approximation of m̂ says outside it; ``reach_lo_m`` and
+    ``reach_hi_m`` are the box around that reach (arm base frame), for grids.
     """
 
     name: str
     T_base_armbase: np.ndarray
     field: FieldFn
-    reach_m: float
+    reach: ReachFn
+    reach_lo_m: np.ndarray
+    reach_hi_m: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -233,30 +239,36 @@ class FieldGrid:
 
     m̂ is static in the arm's base frame, so the dashboard asks the network once
     per grid point at start-up and then answers every pixel and hand query by
-    interpolation: no matrix products (and no BLAS threads) per frame. Outside
-    the grid the value is 0 (beyond reach). With the grid step at the field's
-    own voxel size the interpolation error stays well below the field's.
+    interpolation: no matrix products (and no BLAS threads) per frame. The grid
+    spans the box ``lo_m``..``hi_m`` (the arm's reach); outside it the value is 0.
+    With the grid step at the field's own voxel size the interpolation error stays
+    well below the field's.
     """
 
-    def __init__(self, field: FieldFn, half_extent_m: float, step_m: float, chunk: int = 65536) -> None:
-        if step_m <= 0 or half_extent_m <= 0:
-            raise ValueError("FieldGrid needs a positive extent and step")
-        n = int(np.ceil(2 * half_extent_m / step_m)) + 1
+    def __init__(
+        self, field: FieldFn, lo_m: np.ndarray, hi_m: np.ndarray, step_m: float, chunk: int = 65536
+    ) -> None:
+        lo = np.asarray(lo_m, dtype=np.float64).reshape(3)
+        hi = np.asarray(hi_m, dtype=np.float64).reshape(3)
+        if step_m <= 0 or not np.all(hi > lo):
+            raise ValueError("FieldGrid needs a positive step and a box with hi > lo on every axis")
+        shape = tuple(int(v) for v in np.ceil((hi - lo) / step_m)) 
         self.step_m = float(step_m)
-        self.n = n
-        self.origin_m = np.full(3, -half_extent_m)
-        ax = self.origin_m[0] + np.arange(n) * step_m
-        pts = np.stack(np.meshgrid(ax, ax, ax, indexing="ij"), axis=-1).reshape(-1, 3)
+        self.shape = tuple(v + 2 for v in shape)  # one step of margin past hi
+        self.n = int(np.prod(self.shape))
+        self.origin_m = lo
+        axes = [lo[i] + np.arange(self.shape[i]) * step_m for i in range(3)]
+        pts = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
         vals = np.empty(pts.shape[0])
         for k in range(0, pts.shape[0], chunk):
             vals[k : k + chunk] = np.asarray(field(pts[k : k + chunk]), dtype=np.float64).reshape(-1)
-        self.values = np.clip(vals, 0.0, None).reshape(n, n, n)
+        self.values = np.clip(vals, 0.0, None).reshape(self.shape)
         self.values.setflags(write=False)
 
     def __call__(self, points: np.ndarray) -> np.ndarray:
         p = (np.asarray(points, dtype=np.float64).reshape(-1, 3) - self.origin_m) / self.step_m
         i0 = np.floor(p).astype(np.int64)
-        inside = np.all((i0 >= 0) & (i0 < self.n - 1), axis=1)
+        inside = np.all((i0 >= 0) & (i0 < np.asarray(self.shape) - 1), axis=1)
         out = np.zeros(p.shape[0])
         if not inside.any():
             return out
@@ -276,14 +288,14 @@ class FieldGrid:
 def reachability(points_base: np.ndarray, arms: Sequence[ArmField]) -> tuple[np.ndarray, np.ndarray]:
     """Best m̂ over the arms at base-frame points (N, 3), and which arm gave it (-1: none reaches).
 
-    Points beyond an arm's ``reach_m`` get no value from that arm.
+    Points outside an arm's ``reach`` (its reached-voxel mask) get no value from that arm.
     """
     n = points_base.shape[0]
     best = np.zeros(n)
     which = np.full(n, -1, dtype=np.int64)
     for i, arm in enumerate(arms):
         local = transform_points(invert_transform(arm.T_base_armbase), points_base)
-        inside = np.einsum("ij,ij->i", local, local) <= arm.reach_m**2
+        inside = np.asarray(arm.reach(local), dtype=bool).reshape(-1)
         if not inside.any():
             continue
         vals = np.zeros(n)
@@ -380,10 +392,10 @@ def reach_overlay(
     return OverlayResult(image=image, m_hat=m_hat, arm=arm, valid=valid, points_base=pts_base)
 
 
-def workspace_grid(reach_m: float, step_m: float, z_min_m: float = -np.inf) -> np.ndarray:
-    """Grid points (N, 3) inside a ball of ``reach_m`` around an arm base (for the 3D overlay)."""
-    ax = np.arange(-reach_m, reach_m + 1e-9, step_m)
-    g = np.stack(np.meshgrid(ax, ax, ax, indexing="ij"), axis=-1).reshape(-1, 3)
-    keep = (np.einsum("ij,ij->i", g, g) <= reach_m**2) & (g[:, 2] >= z_min_m)
-    out: np.ndarray = g[keep]
+def workspace_grid(arm: ArmField, step_m: float) -> np.ndarray:
+    """Grid points (N, 3) an arm reaches, in its base frame, every ``step_m`` (for the 3D overlay)."""
+    # On multiples of the step (as the slice view's layers are), within the reach's box.
+    axes = [step_m * np.arange(np.ceil(arm.reach_lo_m[i] / step_m), np.floor(arm.reach_hi_m[i] / step_m) + 1) for i in range(3)]
+    g = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+    out: np.ndarray = g[np.asarray(arm.reach(g), dtype=bool)]
     return out

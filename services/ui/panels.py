@@ -50,6 +50,10 @@ class StatusSnapshot:
     notes: tuple[str, ...] = field(default=())
     #: Half the ping round trip to each service: (p50, p99, round trips), None before the first echo.
     ping_one_way_ms: dict[str, tuple[float, float, int] | None] = field(default_factory=dict)
+    #: The station's newest fresh command (the leaders' joints), None when there is none.
+    command: m.WholeBodyCommand | None = None
+    #: The robot refuses TELEOP while any joint's leader-follower deviation exceeds this.
+    engage_max_deviation_rad: float = 0.8
 
 
 def _span(text: str, colour: str, bold: bool = False) -> str:
@@ -98,6 +102,35 @@ def command_latency_html(s: StatusSnapshot) -> str:
     return "<br>".join(parts)
 
 
+#: What to do when TELEOP is refused for the deviation, where the operator reads it.
+ALIGN_HINT = (
+    "TELEOP is refused while a leader joint is farther than {limit:.2f} rad from its follower: move the leader arms "
+    "to the follower's pose (red joints), then engage. In simulation: the scripted operator does this itself; "
+    "driving from the browser, press \u201cHands to the robot's pose\u201d."
+)
+
+
+def deviation_html(state: m.RobotState, cmd: m.WholeBodyCommand | None, limit_rad: float) -> str:
+    """Per-joint |leader - follower| (rad) of each arm, joints over the engage limit in red, and what to do."""
+    if cmd is None or cmd.arm_joint_names != state.arm_joint_names:
+        return _span("no fresh leader command", _GREY)
+    dev = np.abs(np.asarray(cmd.arm_q_rad, dtype=np.float64) - np.asarray(state.arm_q_rad, dtype=np.float64))
+    lines = []
+    n_arm = 6
+    for a in range(dev.size // n_arm):
+        name = html.escape(state.arm_joint_names[a * n_arm].rsplit("_", 1)[0])
+        cells = []
+        for j in range(n_arm):
+            d = float(dev[a * n_arm + j])
+            text = f"J{j + 1} {d:.2f}"
+            cells.append(_span(text, _RED, True) if d > limit_rad else html.escape(text))
+        lines.append(f"{name}: " + " ".join(cells))
+    out = "<br>".join(lines)
+    if float(dev.max(initial=0.0)) > limit_rad and state.mode not in ("TELEOP", "POLICY"):
+        out += "<br>" + _span(ALIGN_HINT.format(limit=limit_rad), _RED)
+    return out
+
+
 def status_html(s: StatusSnapshot) -> str:
     """The status panel's HTML: stale streams and missing services in red."""
     parts: list[str] = ['<div style="font-family:sans-serif">']
@@ -131,6 +164,7 @@ def status_html(s: StatusSnapshot) -> str:
                 + f" (seq {st.last_command_seq})",
             ],
             ["command latency", command_latency_html(s)],
+            ["leader − follower [rad]", deviation_html(st, s.command, s.engage_max_deviation_rad)],
             ["backend", html.escape(st.backend)],
         ]
         if st.faults:

@@ -158,11 +158,14 @@ class DashboardScene:
         kin.set_joints(np.zeros(kin.arm_qadr.size), np.zeros(len(kin.fingers)))
         self.robot_handles = [self._add_group(f"/base/robot/{g.kind}", g, kin) for g in self.groups]
         self.mesh_handles = self._add_meshes("/base/robot/mesh", self.meshes, kin)
+        #: The simulation scene's static geometry (walls, tables, obstacles), in the world (odometry) frame.
+        self.env_groups: list[InstanceGroup] = []
+        self.env_handles: list[viser.BatchedMeshHandle] = []
         if env_kin is not None:
-            env_groups, env_meshes = build_groups(env_kin.model, env_kin.env_geoms)
-            for g in env_groups:
-                self._add_group(f"/env/{g.kind}", g, env_kin)
+            self.env_groups, env_meshes = build_groups(env_kin.model, env_kin.env_geoms)
+            self.env_handles = [self._add_group(f"/env/{g.kind}", g, env_kin) for g in self.env_groups]
             self._add_meshes("/env/mesh", env_meshes, env_kin)
+            log.info("scene geometry: %d static geoms drawn", len(env_kin.env_geoms))
         self.lidar = sc.add_point_cloud(
             "/base/lidar", np.zeros((1, 3)), (0, 0, 0), point_size=0.03, point_shape="circle", visible=False
         )
@@ -244,7 +247,7 @@ class DashboardScene:
 
     def _add_field(self, arm: ArmField) -> tuple[viser.FrameHandle, np.ndarray, np.ndarray, viser.PointCloudHandle]:
         """Evaluate the arm's field once on a grid in its base frame (it is static there)."""
-        pts = workspace_grid(arm.reach_m, self.cfg.field_step_m)
+        pts = workspace_grid(arm, self.cfg.field_step_m)
         vals = np.clip(np.asarray(arm.field(pts), dtype=np.float64).reshape(-1), 0.0, None)
         keep = vals >= self.cfg.field_min
         pts, vals = pts[keep], vals[keep]

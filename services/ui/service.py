@@ -46,6 +46,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="ADDR",
         help="address to serve on (default 127.0.0.1); anything else lets that network drive the robot",
     )
+    g.add_argument(
+        "--scene",
+        metavar="NAME",
+        help="draw this simulation scene's walls, tables and obstacles in the 3D view: the robot's --scene "
+        "(default: ui.scene.environment, none; the real robot's world shows only as lidar points)",
+    )
 
 
 def overrides_from_args(args: argparse.Namespace) -> dict[str, Any]:
@@ -55,6 +61,8 @@ def overrides_from_args(args: argparse.Namespace) -> dict[str, Any]:
         out["ui.port"] = args.port
     if getattr(args, "host", None):
         out["ui.host"] = args.host
+    if getattr(args, "scene", None):
+        out["ui.scene.environment"] = args.scene
     return out
 
 

@@ -199,6 +199,20 @@ def _header(name: str, width: int, height: int) -> tuple[ET.Element, ET.Element]
     d_env = sub(default, "default", class_="env")
     sub(d_env, "geom", group=_xml.ENV_GROUP, contype=_xml.ENV_CONTYPE, conaffinity=_xml.ENV_CONAFFINITY)
     asset = sub(root, "asset")
+    # A backdrop: without one, everything above the 1 m walls renders black (a wrist camera looking over the
+    # table lost its top quarter). A small gradient skybox, pale sky-grey above to a light horizon, costs one
+    # textured cube per frame (measured in docs/hardware.md's camera figures... see _header's caller tests).
+    sub(
+        asset,
+        "texture",
+        name="backdrop",
+        type="skybox",
+        builtin="gradient",
+        rgb1=(0.72, 0.78, 0.86),
+        rgb2=(0.93, 0.93, 0.92),
+        width=8,
+        height=48,
+    )
     sub(asset, "material", name="floor_mat", rgba=(0.58, 0.58, 0.56, 1.0), reflectance=0.0, specular=0.1)
     world = sub(root, "worldbody")
     sub(world, "light", name="sun", directional=True, pos=(0.0, 0.0, 4.0), dir=(0.3, 0.2, -1.0), castshadow=False)

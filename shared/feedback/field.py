@@ -640,6 +640,23 @@ class ManipulabilityField:
             out[inside] = self._reach[np.ravel_multi_index(tuple(ijk[inside].T), self._reach_shape)]
         return out
 
+    @property
+    def has_reach_mask(self) -> bool:
+        """Whether the artifact carries the reached-voxel mask (artifacts made by ``tripilot field train`` do)."""
+        return self._reach is not None
+
+    def reach_bounds_m(self) -> tuple[np.ndarray, np.ndarray]:
+        """Lower and upper corners (3,) of the box around every reached voxel, in the arm base frame.
+
+        Raises ValueError without a mask (nothing bounds the reach then).
+        """
+        if self._reach is None:
+            raise ValueError("this manipulability field artifact has no reach mask; regenerate it with `tripilot field train`")
+        ijk = np.argwhere(self._reach.reshape(self._reach_shape))
+        lo: np.ndarray = self._reach_origin + ijk.min(axis=0) * self._reach_voxel
+        hi: np.ndarray = self._reach_origin + (ijk.max(axis=0) + 1) * self._reach_voxel
+        return lo, hi
+
     def value_masked(self, x_m: np.ndarray) -> np.ndarray:
         """m-hat at many positions, 0 where the arm cannot reach (the per-pixel reachability overlay)."""
         x = np.atleast_2d(np.asarray(x_m, dtype=np.float64))

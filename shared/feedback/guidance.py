@@ -11,6 +11,11 @@ torque on the x/y axes (bounded), and as an additive base-intent velocity
 v_intent (bounded by v_max = 0.05 m/s) that :func:`fuse_base_intent` adds to the
 pedal's command, u_b = u_pedal + v_intent.
 
+Our addition: before it is fused, v_intent is scaled by the free space along
+its own direction, with the pedal cue's r(d) and proximity ramp
+(:func:`gate_intent_by_clearance`), so the intent never drives the base into
+an obstacle the pedal would resist.
+
 Weights. tab:app_control gives "w_e, w_g = 1.0, 0.2: radial and gradient terms
 in d_i": d = w_e x/|x| + w_g g/|g|, which is eq. (2) scaled by w_e + w_g, so
 alpha = w_e / (w_e + w_g) = 0.833.
@@ -40,6 +45,7 @@ from ..config import setting
 from ..description.robot import T_base_armbase
 from ..messages import Twist2D
 from .field import ManipulabilityField
+from .pedal import PedalCueConfig, clearance_along, proximity_ramp
 
 log = logging.getLogger(__name__)
 
@@ -93,8 +99,31 @@ def guide_direction(x_m: np.ndarray, grad: np.ndarray, alpha: float, gradient_te
     return out
 
 
+def gate_intent_by_clearance(
+    v_intent: Twist2D, clearance_m: np.ndarray | None, pedal_cfg: PedalCueConfig
+) -> tuple[Twist2D, float]:
+    """Scale the base intent by the free space along its own direction; (gated intent, scale in [0, 1]).
+
+    Our addition (the paper adds v_intent to u_pedal unchecked): an arm stretched over a table would otherwise
+    creep the base into the table. The scale is 1 - w(r(d)) / w_max with d the intent's own direction and the
+    pedal cue's r(d) lookup and proximity ramp (:mod:`.pedal`): full intent beyond r_far, none at r_min or closer.
+    Without a fresh clearance profile (``None``) the intent is withheld altogether: no obstacle data, no creep.
+    """
+    vx, vy = v_intent.vx_mps, v_intent.vy_mps
+    if vx == 0.0 and vy == 0.0:
+        return v_intent, 1.0
+    if clearance_m is None:
+        return Twist2D(wz_radps=v_intent.wz_radps), 0.0
+    r = clearance_along(np.asarray(clearance_m), math.atan2(vy, vx))
+    k = 1.0 - proximity_ramp(r, pedal_cfg)
+    return Twist2D(vx_mps=k * vx, vy_mps=k * vy, wz_radps=v_intent.wz_radps), k
+
+
 def fuse_base_intent(u_pedal: Twist2D, v_intent: Twist2D) -> Twist2D:
-    """u_b = u_pedal + v_intent (tab:channels, "additive base-intent velocity")."""
+    """u_b = u_pedal + v_intent (tab:channels, "additive base-intent velocity"); gate v_intent first.
+
+    The station passes the intent through :func:`gate_intent_by_clearance` before fusing it.
+    """
     return Twist2D(
         vx_mps=u_pedal.vx_mps + v_intent.vx_mps,
         vy_mps=u_pedal.vy_mps + v_intent.vy_mps,

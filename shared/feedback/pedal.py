@@ -19,12 +19,14 @@ released pedal would settle there and, through the velocity map, command motion
 velocity map has a zero band [lo, hi] around neutral that always contains the
 pedal's effective rest point e = centre + tau_ff / K^p. The band expands at once
 to cover e, and shrinks by following the pedal back towards neutral, so a pedal
-returning from a released, shifted rest never commands motion. Beyond the band
-the map restarts from the band edge (with its deadband) and is rescaled to reach
-full speed at the clamp, so the command stays continuous and the operator can
-still drive anywhere at any speed; an edge the cue no longer needs while the foot
-pushes past it relaxes home at ``band_relax_radps``, so the normal map returns
-without a step. While the command is zero (pedal at rest
+returning from a released, shifted rest never commands motion. Past the band
+edge come the deadband and a short ramp (one deadband width at most) up to the
+*plain* map's value, and from there on the command is the plain map's: the
+command stays continuous, and a foot pushing past the band (backing away from
+the obstacle whose cue shifted the centre) drives at the same speed as with no
+cue at all, at once. The guard costs only the band and that ramp, never speed
+beyond them. An edge the cue no longer needs while the foot pushes past it
+relaxes home at ``band_relax_radps``, so the band itself does not linger. While the command is zero (pedal at rest
 in the band) the cue keeps the last commanded direction, so the cue does not
 switch off and on as the pedal settles. The cue only ever resists: resistance
 appears only when the commanded motion points towards an obstacle closer than
@@ -134,16 +136,27 @@ class PedalCueConfig:
 
 
 def _map_axis(q: float, lo: float, hi: float, clamp: float, db: float, vmax: float) -> float:
-    """One axis of the guarded map: zero band [lo, hi], deadband past its edge, full speed at the clamp."""
+    """One axis of the guarded map: zero band [lo, hi], then the plain map after a short ramp.
+
+    Past the band edge there is the deadband, then a ramp of at most one
+    deadband width (never wider than the band itself) over which the command
+    rises from zero to the *plain* map's value: beyond it the command is exactly
+    :func:`pedal_to_twist`'s, so backing away from an obstacle runs at full
+    speed at once. With an empty band this is the plain map.
+    """
     if q > hi:
-        x, span, sign = q - hi, clamp - hi, 1.0
+        a, edge, sign = q, hi, 1.0
     elif q < lo:
-        x, span, sign = lo - q, clamp + lo, -1.0
+        a, edge, sign = -q, -lo, -1.0
     else:
         return 0.0
-    if x <= db:
+    past = a - edge
+    if past <= db or a <= db:
         return 0.0
-    return sign * vmax * min(1.0, (x - db) / (span - db))
+    plain = vmax * min(1.0, (a - db) / (clamp - db))
+    ramp = min(db, edge)
+    gate = 1.0 if ramp <= 0.0 else min(1.0, (past - db) / ramp)
+    return sign * plain * gate
 
 
 def base_twist_with_cue(
@@ -214,9 +227,14 @@ def proximity_weight(r_m: float, cfg: PedalCueConfig) -> float:
     w_max/2 at the midpoint, and 1/8 * delta/(r_far - r_min) * w_max short of
     the ramp at each corner (0.0125 at r_far, 0.9875 at r_min with the defaults).
     """
+    return cfg.w_max * proximity_ramp(r_m, cfg)
+
+
+def proximity_ramp(r_m: float, cfg: PedalCueConfig) -> float:
+    """w(r) / w_max in [0, 1]: 0 beyond r_far, 1 at r_min (the shape of :func:`proximity_weight`)."""
     span = cfg.r_far_m - cfg.r_min_m
     w = (_smooth_relu(cfg.r_far_m - r_m, cfg.delta_m) - _smooth_relu(cfg.r_min_m - r_m, cfg.delta_m)) / span
-    return cfg.w_max * min(1.0, max(0.0, w))
+    return min(1.0, max(0.0, w))
 
 
 def _khatib_slope(r_m: float, cfg: PedalCueConfig) -> float:
