@@ -23,17 +23,17 @@ from tripilot.services.robot.service import FollowerGains, follower_dq
 from tripilot.shared import description as desc
 
 
-def sweep(speed_radps: float, gains: FollowerGains, seconds: float = 1.2) -> np.ndarray:
+def sweep(speed_radps: float, gains: FollowerGains) -> np.ndarray:
     """Steady-state |leader - follower| (N, 12) while every joint moves at ``speed_radps``."""
     b = MujocoBackend(MujocoBackendConfig(scene="empty", cameras_enabled=False))
     b.connect()
     try:
         dt = b.cfg.physics_dt_s
         start = np.tile(desc.PIPER.q_ready_rad, 2)
-        # Move towards the middle of each joint's range, so the sweep stays inside the limits.
-        mid = np.tile(0.5 * (desc.PIPER.q_min_rad + desc.PIPER.q_max_rad), 2)
-        direction = np.sign(mid - start)
-        direction[direction == 0] = 1.0
+        # Each joint moves towards its farther limit, and the sweep stops 0.1 rad short of the nearest one.
+        q_min, q_max = np.tile(desc.PIPER.q_min_rad, 2), np.tile(desc.PIPER.q_max_rad, 2)
+        direction = np.where(q_max - start >= start - q_min, 1.0, -1.0)
+        travel = float(np.min(np.where(direction > 0, q_max - start, start - q_min))) - 0.1
         kp, kd = np.full(12, gains.kp), np.full(12, gains.kd)
         hold = ArmTargets(start, np.zeros(12), kp, kd, np.zeros(12), np.zeros(2))
         b.write_arms(hold)
@@ -41,6 +41,7 @@ def sweep(speed_radps: float, gains: FollowerGains, seconds: float = 1.2) -> np.
         ramp_s = 0.3
         lags = []
         dq_max = np.tile(desc.PIPER.dq_max_radps, 2)
+        seconds = ramp_s + (travel - 0.5 * speed_radps * ramp_s) / speed_radps
         n = round(seconds / dt)
         for k in range(n):
             t = (k + 1) * dt
@@ -53,7 +54,7 @@ def sweep(speed_radps: float, gains: FollowerGains, seconds: float = 1.2) -> np.
             dq = direction * v
             b.write_arms(ArmTargets(q, follower_dq(dq, gains, dq_max, ramping=False), kp, kd, np.zeros(12), np.zeros(2)))
             b.step_n(1)
-            if t > ramp_s + 0.3:
+            if t > ramp_s + 0.2:
                 lags.append(np.abs(b.read().arm_q_rad - q))
         return np.asarray(lags)
     finally:

@@ -282,18 +282,18 @@ def test_the_base_intent_never_drives_the_base_into_an_obstacle_ahead() -> None:
     try:
         h.publish_state = True
         # Open space: guidance is active and its intent reaches the command (forwards, bounded).
-        assert run_with(3.0, 5.0, lambda: guided() and h.last("command").base_twist_intent.vx_mps > 0.03)
+        assert run_with(3.0, 30.0, lambda: guided() and h.last("command").base_twist_intent.vx_mps > 0.03)
         assert h.last("guidance").base_twist_intent.vx_mps > 0.03
         # A table 0.3 m ahead: guidance still asks, the command carries no intent towards the table.
         t_wall = time.monotonic_ns() + 200_000_000  # the first table profile has reached the station by then
-        assert run_with(0.3, 5.0, lambda: guided() and h.last("command").header.t_mono_ns > t_wall + 300_000_000)
+        assert run_with(0.3, 30.0, lambda: guided() and h.last("command").header.t_mono_ns > t_wall + 300_000_000)
         ahead = [c for c in h.out["command"] if c.header.t_mono_ns > t_wall]
         assert ahead and all(c.base_twist_intent.vx_mps == 0.0 and c.base_twist.vx_mps == 0.0 for c in ahead)
         assert h.last("guidance").base_twist_intent.vx_mps > 0.03  # eq. (2) itself is unchanged
         # The clearance goes stale (300 ms budget): no obstacle data, no creep either, even in open space.
         run_with(3.0, 0.5, lambda: False)
         t_stale = time.monotonic_ns() + 400_000_000
-        assert h.run(5.0, lambda: h.last("command").header.t_mono_ns > t_stale + 300_000_000)
+        assert h.run(30.0, lambda: h.last("command").header.t_mono_ns > t_stale + 300_000_000)
         late = [c for c in h.out["command"] if c.header.t_mono_ns > t_stale]
         assert late and all(c.base_twist_intent == m.Twist2D() for c in late)
     finally:

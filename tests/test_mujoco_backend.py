@@ -73,7 +73,7 @@ def test_config_is_validated() -> None:
 
 
 def test_free_space_tracking_error_is_small_under_gravity(arm_model: ArmModel) -> None:
-    """With the robot service's default gains the follower tracks within 0.02 rad, at rest and moving, anywhere.
+    """With the robot service's default gains the follower tracks within 0.02 rad, at rest and moving (2 rad/s).
 
     The targets are built as the robot service builds them from a leader's command (``follower_dq`` and the
     ``gains`` section's defaults), so this is the tracking a user gets out of the box.
@@ -93,13 +93,15 @@ def test_free_space_tracking_error_is_small_under_gravity(arm_model: ArmModel) -
     worst = 0.0
     worst_static = 0.0
     for pose in poses:
-        # A smooth 1 s move (peak ~2 rad/s on the largest joint) as a leader makes it, then a hold.
+        # A smooth move as a leader makes it, at least 1 s long and peaking at 2 rad/s on the largest joint
+        # (within every joint's speed limit, 3.1-3.9 rad/s), then a hold.
         start = q_now.copy()
-        steps = round(1.0 / dt)
+        duration = max(1.0, 0.5 * math.pi * float(np.abs(pose - start).max()) / 2.0)
+        steps = round(duration / dt)
         for k in range(steps + 300):
             s = min(1.0, (k + 1) / steps)
             blend = 0.5 - 0.5 * math.cos(math.pi * s)
-            rate = 0.5 * math.pi * math.sin(math.pi * s) / 1.0 if k < steps else 0.0
+            rate = 0.5 * math.pi * math.sin(math.pi * s) / duration if k < steps else 0.0
             q_des = start + (pose - start) * blend
             dq_des = (pose - start) * rate
             dq_cmd = follower_dq(np.concatenate([dq_des, dq_des]), gains, dq_max, ramping=False)

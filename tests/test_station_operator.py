@@ -24,7 +24,7 @@ def _run(op: ScriptedOperator, t0: float, seconds: float, follower: FollowerView
     outs = []
     t = t0
     for _ in range(round(seconds / DT)):
-        outs.append(op.step(t, np.zeros(3), follower))
+        outs.append(op.step(t, None, follower))
         t += DT
     return t, outs
 

@@ -9,6 +9,7 @@ sends. The browser tests and the ui benchmark reuse it.
 
 from __future__ import annotations
 
+import argparse
 import math
 import threading
 import time
@@ -1297,3 +1298,73 @@ def test_geometry_turns_geoms_into_posed_primitive_instances() -> None:
     assert kin.data.qpos[kin.fingers[0][0].qpos_adr] == pytest.approx(0.035)
     # The base joints stay at zero: the robot is drawn in its base frame.
     assert np.allclose(kin.data.qpos[kin.base_qadr], 0.0)
+
+
+def test_the_simulation_scene_is_drawn_static_geometry_only() -> None:
+    """scene.environment (the ui's --scene, set by the demo) draws the room's walls and table, not loose objects."""
+    import viser
+
+    from tripilot.services.ui.config import SceneConfig
+    from tripilot.services.ui.dashboard import load_kinematics
+    from tripilot.services.ui.geometry import instance_poses
+    from tripilot.services.ui.overlay import ReachColours
+    from tripilot.services.ui.scene import DashboardScene
+    from tripilot.services.ui.service import overrides_from_args
+    from tripilot.shared import description as desc
+
+    env = load_kinematics("room")
+    server = viser.ViserServer(host="127.0.0.1", port=free_port(), verbose=False)
+    try:
+        sc = DashboardScene(
+            server,
+            SceneConfig(environment="room"),
+            load_kinematics("empty"),
+            env,
+            (),
+            desc.SIDES,
+            lidar_z_m=0.3,
+            footprint=desc.ROBOT.base.footprint,
+            r_min_m=0.4,
+            r_far_m=0.5,
+            colours=ReachColours(),
+        )
+        boxes = next(g for g in sc.env_groups if g.kind == "box")
+        handle = sc.env_handles[sc.env_groups.index(boxes)]
+        pos, _ = instance_poses(boxes, env.xpos, env.xmat)
+        assert np.allclose(np.asarray(handle.batched_positions), pos)
+        r = desc.ROOM
+        names = {env.model.geom(int(g)).name: i for i, g in enumerate(boxes.geom_ids)}
+        top = pos[names["table_top"]]
+        assert top == pytest.approx([0.5 * (r["table_x_min_m"] + r["table_x_max_m"]), 0.0, r["table_top_z_m"] - 0.015])
+        assert {"room_wall_back", "room_wall_front", "room_wall_left", "room_wall_right", "box_a"} <= set(names)
+        assert not {"cube", "block"} & set(names)  # loose objects move: not drawn where they started
+    finally:
+        server.stop()
+    assert overrides_from_args(argparse.Namespace(scene="corridor"))["ui.scene.environment"] == "corridor"
+
+
+def test_status_shows_the_leader_follower_deviation_and_what_to_do() -> None:
+    import types
+
+    from tripilot.services.ui.panels import deviation_html
+    from tripilot.shared import description as desc
+
+    def _robot_state(mode: str, arm_q_rad: np.ndarray) -> Any:
+        return types.SimpleNamespace(mode=mode, arm_joint_names=desc.ARM_JOINT_NAMES, arm_q_rad=arm_q_rad)
+
+    def _command(arm_q_rad: np.ndarray) -> Any:
+        return types.SimpleNamespace(arm_joint_names=desc.ARM_JOINT_NAMES, arm_q_rad=arm_q_rad)
+
+    q_fol = np.zeros(12)
+    q_lead = np.zeros(12)
+    q_lead[1] = 1.42  # left J2 at 'ready', the follower still at rest
+    q_lead[7] = 0.3
+    state = _robot_state(mode="HOLD", arm_q_rad=q_fol)
+    cmd = _command(arm_q_rad=q_lead)
+    out = deviation_html(state, cmd, 0.8)
+    assert "J2 1.42" in out and "J2 0.30" in out
+    assert out.count("#c62828") == 2  # left J2 in red, and the hint
+    assert "move the leader arms to the follower" in out and "Hands to the robot" in out
+    engaged = deviation_html(_robot_state(mode="TELEOP", arm_q_rad=q_fol), _command(arm_q_rad=q_fol), 0.8)
+    assert "move the leader" not in engaged and "#c62828" not in engaged
+    assert "no fresh leader command" in deviation_html(state, None, 0.8)
