@@ -477,6 +477,27 @@ def test_camera_frames_and_depth_to_a_wall() -> None:
         b.close()
 
 
+@pytest.mark.parametrize("scene", ["room", "corridor", "empty"])
+def test_the_wrist_cameras_see_a_backdrop_not_black_above_the_walls(scene: str) -> None:
+    """Above the 1 m walls there was nothing to draw, so the top of a wrist image rendered solid black."""
+    import mujoco
+
+    model = mujoco.MjModel.from_xml_string(desc.robot_mjcf(scene))
+    data = mujoco.MjData(model)
+    for side in desc.SIDES:
+        for j, name in enumerate(desc.ARM_JOINTS):
+            data.qpos[model.joint(f"{side}_{name}").qposadr[0]] = desc.PIPER.q_ready_rad[j]
+    mujoco.mj_forward(model, data)
+    with mujoco.Renderer(model, 120, 160) as r:
+        for cam in desc.CAMERA_NAMES:
+            r.update_scene(data, camera=cam)
+            top = r.render()[:30].astype(np.int64)
+            black = float((top.sum(axis=2) < 15).mean())
+            assert black < 0.01, f"{scene} {cam}: {black:.0%} of the top quarter is black"
+    assert model.ntex >= 1 and model.tex_type[0] == mujoco.mjtTexture.mjTEXTURE_SKYBOX
+    assert model.vis.quality.shadowsize == 0  # and the backdrop casts no shadows: rendering stays cheap
+
+
 def test_cameras_off_means_no_render_thread() -> None:
     b = backend("empty")
     run_s(b, 0.1)

@@ -199,9 +199,22 @@ def _header(name: str, width: int, height: int) -> tuple[ET.Element, ET.Element]
     d_env = sub(default, "default", class_="env")
     sub(d_env, "geom", group=_xml.ENV_GROUP, contype=_xml.ENV_CONTYPE, conaffinity=_xml.ENV_CONAFFINITY)
     asset = sub(root, "asset")
-    # A backdrop: without one, everything above the 1 m walls renders black (a wrist camera looking over the
-    # table lost its top quarter). A small gradient skybox, pale sky-grey above to a light horizon, costs one
-    # textured cube per frame (measured in docs/hardware.md's camera figures... see _header's caller tests).
+    sub(asset, "material", name="floor_mat", rgba=(0.58, 0.58, 0.56, 1.0), reflectance=0.0, specular=0.1)
+    world = sub(root, "worldbody")
+    sub(world, "light", name="sun", directional=True, pos=(0.0, 0.0, 4.0), dir=(0.3, 0.2, -1.0), castshadow=False)
+    return root, world
+
+
+def _backdrop(root: ET.Element) -> None:
+    """A sky behind every scene: without one, everything above the 1 m walls renders black.
+
+    A wrist camera looking over the table lost its top quarter to black. A small gradient skybox (pale blue-grey
+    above to a light horizon) is the cheapest cover MuJoCo has: about +10 % per frame with llvmpipe (paired
+    measurement of three 320x240 frames on a loaded 2-core host: +20 to +38 ms on 225 to 300 ms); flat-shaded
+    backdrop planes cost twice that and left gaps. No shadows, no haze settings needed.
+    """
+    asset = root.find("asset")
+    assert asset is not None
     sub(
         asset,
         "texture",
@@ -213,10 +226,6 @@ def _header(name: str, width: int, height: int) -> tuple[ET.Element, ET.Element]
         width=8,
         height=48,
     )
-    sub(asset, "material", name="floor_mat", rgba=(0.58, 0.58, 0.56, 1.0), reflectance=0.0, specular=0.1)
-    world = sub(root, "worldbody")
-    sub(world, "light", name="sun", directional=True, pos=(0.0, 0.0, 4.0), dir=(0.3, 0.2, -1.0), castshadow=False)
-    return root, world
 
 
 def _to_text(root: ET.Element) -> str:
@@ -342,6 +351,7 @@ def robot_mjcf(scene: str = "empty", *, camera_width: int = 320, camera_height: 
         raise ConfigError(f"camera size must be positive, got {camera_width}x{camera_height}")
     desc = ROBOT
     root, world = _header(f"tripilot_ff_{sc.name}", camera_width, camera_height)
+    _backdrop(root)
     sub(world, "geom", name="floor", type="plane", size=(0.0, 0.0, 0.05), material="floor_mat", class_="env")
     base = _base(world, desc)
     mast = _mast(base, desc)
