@@ -52,7 +52,9 @@ def sweep(speed_radps: float, gains: FollowerGains) -> np.ndarray:
                 v, s = speed_radps, 0.5 * speed_radps * ramp_s + speed_radps * (t - ramp_s)
             q = start + direction * s
             dq = direction * v
-            b.write_arms(ArmTargets(q, follower_dq(dq, gains, dq_max, ramping=False), kp, kd, np.zeros(12), np.zeros(2)))
+            b.write_arms(
+                ArmTargets(q, follower_dq(dq, gains, dq_max, ramping=False), kp, kd, np.zeros(12), np.zeros(2))
+            )
             b.step_n(1)
             if t > ramp_s + 0.2:
                 lags.append(np.abs(b.read().arm_q_rad - q))

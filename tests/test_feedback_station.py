@@ -263,8 +263,12 @@ def test_the_base_intent_never_drives_the_base_into_an_obstacle_ahead() -> None:
     def profile(r_ahead_m: float) -> m.ClearanceProfile:
         r = np.where(np.abs(ang) < np.radians(40.0), r_ahead_m, 3.0)
         return m.ClearanceProfile(
-            header=clear_pub.header(), scan_seq=1, scan_t_mono_ns=time.monotonic_ns(), clearance_m=m.f64(r),
-            max_range_m=12.0, footprint=fp,
+            header=clear_pub.header(),
+            scan_seq=1,
+            scan_t_mono_ns=time.monotonic_ns(),
+            clearance_m=m.f64(r),
+            max_range_m=12.0,
+            footprint=fp,
         )
 
     def run_with(r_ahead_m: float | None, seconds: float, until: Callable[[], bool]) -> bool:

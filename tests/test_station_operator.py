@@ -10,9 +10,9 @@ from tripilot.services.station.operator import (
     SCRIPTS,
     FollowerView,
     OperatorConfig,
+    Script,
     ScriptedOperator,
     Step,
-    Script,
 )
 from tripilot.shared.feedback.pedal import PedalCueConfig
 
@@ -55,8 +55,14 @@ def test_a_robot_that_is_not_following_gets_the_leaders_brought_to_its_pose_firs
 
 
 def test_a_watchdog_hold_in_the_middle_of_a_move_pauses_the_script_there() -> None:
-    script = Script("t", (Step("settle", 0.5, arms=POSES["home"]), Step("big move", 2.0, arms=POSES["wide"]),
-                          Step("drive", 10.0, twist=(0.2, 0.0, 0.0))))
+    script = Script(
+        "t",
+        (
+            Step("settle", 0.5, arms=POSES["home"]),
+            Step("big move", 2.0, arms=POSES["wide"]),
+            Step("drive", 10.0, twist=(0.2, 0.0, 0.0)),
+        ),
+    )
     op = ScriptedOperator(script, OperatorConfig(), PedalCueConfig(), q_start=POSES["home"])
     t, outs = _run(op, 0.0, 1.5, FollowerView(True, np.zeros(12), "TELEOP"))  # half way through the big move
     mid = outs[-1].arm_q_rad.copy()

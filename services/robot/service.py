@@ -90,7 +90,9 @@ class FollowerGains:
     )
 
 
-def follower_dq(dq_leader_radps: np.ndarray, gains: FollowerGains, dq_max_radps: np.ndarray, *, ramping: bool) -> np.ndarray:
+def follower_dq(
+    dq_leader_radps: np.ndarray, gains: FollowerGains, dq_max_radps: np.ndarray, *, ramping: bool
+) -> np.ndarray:
     """dq* for the followers' MIT law: the leader's joint velocity, clamped to the joints' speed limits.
 
     The paper's follower is "high-gain position tracking with targets copied from the leader, and no

@@ -207,7 +207,10 @@ class OperatorConfig:
         "would; TELEOP is refused while a leader is far from its follower)",
     )
     align_speed_radps: float = setting(
-        0.8, "Joint speed at which the operator's hands bring the leaders to the followers' pose", min=0.05, max=3.0,
+        0.8,
+        "Joint speed at which the operator's hands bring the leaders to the followers' pose",
+        min=0.05,
+        max=3.0,
         unit="rad/s",
     )
 

@@ -547,10 +547,10 @@ class StationService:
         if bridge is None:
             return
         if self.script_operator is not None:
-            rec = self._state.fresh(0.5)
+            st = self._state.fresh(0.5)
             follower = (
-                FollowerView(rec.msg.mode == "TELEOP", np.asarray(rec.msg.arm_q_rad), rec.msg.mode)
-                if rec is not None and rec.msg.arm_joint_names == desc.ARM_JOINT_NAMES
+                FollowerView(st.msg.mode == "TELEOP", np.asarray(st.msg.arm_q_rad), st.msg.mode)
+                if st is not None and st.msg.arm_joint_names == desc.ARM_JOINT_NAMES
                 else None
             )
             out = self.script_operator.step(now_s, pedal_q, follower)

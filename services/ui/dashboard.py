@@ -85,7 +85,9 @@ def reach_arms(field: ManipulabilityField, cache_step_m: float) -> tuple[ArmFiel
     lo, hi = field.reach_bounds_m()
     t0 = time.perf_counter()
     fn = FieldGrid(batched_field(field), lo, hi, cache_step_m)
-    log.info("m̂ cache: %s grid points at %.3f m in %.2f s", "x".join(map(str, fn.shape)), fn.step_m, time.perf_counter() - t0)
+    log.info(
+        "m̂ cache: %s grid points at %.3f m in %.2f s", "x".join(map(str, fn.shape)), fn.step_m, time.perf_counter() - t0
+    )
     return tuple(
         ArmField(side, np.asarray(desc.T_base_armbase(side), dtype=np.float64), fn, field.reachable, lo, hi)
         for side in desc.SIDES

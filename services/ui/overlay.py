@@ -245,14 +245,12 @@ class FieldGrid:
     well below the field's.
     """
 
-    def __init__(
-        self, field: FieldFn, lo_m: np.ndarray, hi_m: np.ndarray, step_m: float, chunk: int = 65536
-    ) -> None:
+    def __init__(self, field: FieldFn, lo_m: np.ndarray, hi_m: np.ndarray, step_m: float, chunk: int = 65536) -> None:
         lo = np.asarray(lo_m, dtype=np.float64).reshape(3)
         hi = np.asarray(hi_m, dtype=np.float64).reshape(3)
         if step_m <= 0 or not np.all(hi > lo):
             raise ValueError("FieldGrid needs a positive step and a box with hi > lo on every axis")
-        shape = tuple(int(v) for v in np.ceil((hi - lo) / step_m)) 
+        shape = tuple(int(v) for v in np.ceil((hi - lo) / step_m))
         self.step_m = float(step_m)
         self.shape = tuple(v + 2 for v in shape)  # one step of margin past hi
         self.n = int(np.prod(self.shape))
@@ -395,7 +393,10 @@ def reach_overlay(
 def workspace_grid(arm: ArmField, step_m: float) -> np.ndarray:
     """Grid points (N, 3) an arm reaches, in its base frame, every ``step_m`` (for the 3D overlay)."""
     # On multiples of the step (as the slice view's layers are), within the reach's box.
-    axes = [step_m * np.arange(np.ceil(arm.reach_lo_m[i] / step_m), np.floor(arm.reach_hi_m[i] / step_m) + 1) for i in range(3)]
+    axes = [
+        step_m * np.arange(np.ceil(arm.reach_lo_m[i] / step_m), np.floor(arm.reach_hi_m[i] / step_m) + 1)
+        for i in range(3)
+    ]
     g = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
     out: np.ndarray = g[np.asarray(arm.reach(g), dtype=bool)]
     return out

@@ -651,7 +651,9 @@ class ManipulabilityField:
         Raises ValueError without a mask (nothing bounds the reach then).
         """
         if self._reach is None:
-            raise ValueError("this manipulability field artifact has no reach mask; regenerate it with `tripilot field train`")
+            raise ValueError(
+                "this manipulability field artifact has no reach mask; regenerate it with `tripilot field train`"
+            )
         ijk = np.argwhere(self._reach.reshape(self._reach_shape))
         lo: np.ndarray = self._reach_origin + ijk.min(axis=0) * self._reach_voxel
         hi: np.ndarray = self._reach_origin + (ijk.max(axis=0) + 1) * self._reach_voxel
