@@ -45,6 +45,9 @@ def test_a_robot_that_is_not_following_gets_the_leaders_brought_to_its_pose_firs
     assert speeds.max() <= OperatorConfig().align_speed_radps + 1e-9  # at a hand's pace, no jump
     assert np.abs(outs[-1].arm_q_rad - rest).max() < 1e-9
     assert op.align_events == 1 and outs[-1].step == "cruise forward"
+    # The robot's state goes missing for a while (a starved host): still waiting, not back to the script.
+    t, outs = _run(op, t, 1.0, None)
+    assert all(o.aligning for o in outs) and np.abs(outs[-1].arm_q_rad - rest).max() < 1e-9
     # Engaged: the script resumes where it paused, moving from the followers' pose on, without a jump.
     teleop = FollowerView(following=True, arm_q_rad=rest, mode="TELEOP")
     t, outs = _run(op, t, 3.0, teleop)

@@ -107,7 +107,7 @@ def test_teleop_engages_when_the_leaders_are_far_from_the_followers_at_start(sys
         wait_for(lambda: sub.get() is not None, 60, "robot state")
         assert np.abs(_state(sub).arm_q_rad - ready).max() > 0.8  # the followers start far from the leaders
         wait_for(lambda: _state(sub).mode == "TELEOP", 60, "TELEOP engaged")
-        wait_for(lambda: np.abs(_state(sub).arm_q_rad - ready).max() < 0.05, 30, "followers at 'ready'")
+        wait_for(lambda: np.abs(_state(sub).arm_q_rad - ready).max() < 0.05, 60, "followers at 'ready'")
         wait_for(lambda: _state(sub).base_twist.vx_mps > 0.1, 30, "the script drives on")
     finally:
         node.close()

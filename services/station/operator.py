@@ -265,6 +265,7 @@ class ScriptedOperator:
         self._last_now_s: float | None = None
         self.aligning = False
         self.align_events = 0
+        self._last_seen: FollowerView | None = None
         self._yielded = np.zeros(3, dtype=bool)
         self._felt_since: list[float | None] = [None, None, None]
         self.done = False
@@ -300,8 +301,13 @@ class ScriptedOperator:
             self._enter(0, now_s)
         dt = 0.0 if self._last_now_s is None else max(0.0, now_s - self._last_now_s)
         self._last_now_s = now_s
-        if self.cfg.align_before_engage and follower is not None and not follower.following and not self.done:
-            return self._align(now_s, dt, follower)
+        if self.cfg.align_before_engage and not self.done:
+            if follower is not None and not follower.following:
+                self._last_seen = follower
+                return self._align(now_s, dt, follower)
+            if follower is None and self.aligning and self._last_seen is not None:
+                # Lost sight of the robot while waiting for it: keep waiting; only seeing it follow resumes.
+                return self._align(now_s, dt, self._last_seen)
         if self.aligning:
             self.aligning = False
             # Move on from where the hands are now (the followers' pose) to the step's pose.
