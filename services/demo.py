@@ -4,7 +4,8 @@ Every piece runs as its own process and talks over Zenoh on loopback, exactly
 as it would across hosts. No display and no GPU are needed (MuJoCo renders
 with EGL in software). Open the printed URL in a browser to watch.
 
-    tripilot demo                         # until Ctrl-C; prints the dashboard URL
+    tripilot demo                         # loops the scripted route until Ctrl-C; prints the dashboard URL
+    tripilot demo --once                  # the route once, then the robot stands still
     tripilot demo --headless --duration 30    # no dashboard; prints a summary and exits 0
 
 The summary lists commands received by the robot, distance driven, watchdog
@@ -49,6 +50,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scene", default="room", help="MuJoCo scene (default: room)")
     p.add_argument("--script", default="demo", help="station operator script (default: demo), or a .toml path")
     p.add_argument(
+        "--once",
+        action="store_true",
+        help="run the scripted route once, then stand still (default: loop it until Ctrl-C or --duration)",
+    )
+    p.add_argument(
         "--operator",
         choices=("script", "dashboard"),
         default="script",
@@ -64,8 +70,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--camera-hz",
         type=float,
         metavar="HZ",
-        help="camera rate (default: the paper's 30 Hz, or 10 Hz on a host with 2 cores or fewer, where software "
-        "rendering of three cameras would starve the control loops)",
+        help="camera rate (default: the paper's 30 Hz, or 10 Hz on a host with 2 cores or fewer: software "
+        "rendering of three RGB-D cameras costs about 40-50 ms of CPU a frame set, 1.2-1.5 cores at 30 Hz)",
     )
     p.add_argument("--robot-id", default="demo", help="robot id (default: demo)")
     p.add_argument("--router-port", type=int, default=0, help="router TCP port on 127.0.0.1 (default: a free one)")
@@ -81,7 +87,9 @@ def camera_rate_hz(requested: float | None, cores: int | None = None) -> float:
         return requested
     n = cores if cores is not None else (os.cpu_count() or 1)
     if n <= 2:
-        log.info("demo: %d CPU cores: cameras at 10 Hz so the control loops keep their rates (--camera-hz 30)", n)
+        log.info(
+            "demo: %d CPU cores: cameras at 10 Hz (software rendering at 30 Hz needs 1.2-1.5 cores; --camera-hz 30)", n
+        )
         return 10.0
     return 30.0
 
@@ -200,6 +208,7 @@ class Demo:
             robot += ["--set", f"mujoco.camera_rate_hz={hz:g}", "--set", f"rates.camera_hz={hz:g}"]
         self._spawn("robot", robot)
         station = ["station", *net, "--set", f"operator.script={a.script}", "--set", f"operator_source={a.operator}"]
+        station += ["--set", f"operator.loop={'false' if a.once else 'true'}"]
         for ch in CHANNELS:
             station += ["--set", f"channels.{ch}={'true' if ch in self.channels else 'false'}"]
         self._spawn("station", station)

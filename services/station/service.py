@@ -55,7 +55,7 @@ from tripilot.shared.feedback.reflection import ForceReflection, ReflectionConfi
 from tripilot.shared.hardware.damiao import DmMitSent
 from tripilot.shared.hardware.piper import MitSent
 from tripilot.shared.hardware.piper.firmware import profile_for
-from tripilot.shared.loop import RateLoop
+from tripilot.shared.loop import RateLoop, raise_process_priority
 from tripilot.shared.runtime import ServiceBase
 from tripilot.shared.transport import Node, Received
 
@@ -97,6 +97,20 @@ class StationRatesConfig:
         "Nice value of the haptics and command threads: lower runs first on a busy host (needs CAP_SYS_NICE)",
         min=-20,
         max=19,
+    )
+    process_nice: int = setting(
+        -5,
+        "Nice value of every other thread of the station process (Zenoh, device threads): its loops wait for "
+        "whichever thread holds the GIL, so that one must not queue behind other work (needs CAP_SYS_NICE)",
+        min=-20,
+        max=19,
+    )
+    loop_rt_priority: int = setting(
+        0,
+        "SCHED_FIFO priority of the haptics and command threads (1-99; 0: off, loop_nice only). Needs "
+        "CAP_SYS_NICE or `ulimit -r`; each loop logs what it got",
+        min=0,
+        max=99,
     )
 
 
@@ -683,6 +697,19 @@ class StationService:
             )
         )
 
+    def _operator_progress(self) -> dict[str, Any]:
+        op = self.script_operator
+        if op is None:
+            return {}
+        index, steps, label, lap = op.progress
+        return {
+            "operator_step": label,
+            "operator_step_index": index,
+            "operator_steps": steps,
+            "operator_lap": lap,
+            "operator_done": op.done,
+        }
+
     def _publish_status(self, now_ns: int, ch: ChannelsConfig) -> None:
         snap = self.freshness.snapshot(now_ns)
         on = tuple(name for name, flag in (("pedal", ch.pedal), ("force", ch.force), ("guidance", ch.guidance)) if flag)
@@ -695,6 +722,7 @@ class StationService:
                 budget_ms=snap.budget_ms,
                 stale_events=snap.stale_events,
                 channels_enabled=on,
+                **self._operator_progress(),
             )
         )
         c = self.node.counters
@@ -744,6 +772,7 @@ class StationService:
 
 
 def run(cfg: StationServiceConfig, stop: threading.Event) -> int:
+    raise_process_priority(cfg.rates.process_nice, "station")  # before any thread starts: they inherit it
     devices = DEVICES[cfg.devices](cfg)
     devices.pedal.connect()
     devices.leaders.connect()
@@ -752,8 +781,9 @@ def run(cfg: StationServiceConfig, stop: threading.Event) -> int:
     try:
         node = Node("station", cfg.robot_id, cfg.zenoh, stop=stop)
         svc = StationService(cfg, devices, node)
-        haptics = RateLoop("station.haptics", cfg.rates.haptics_hz, nice=cfg.rates.loop_nice)
-        command = RateLoop("station.command", cfg.rates.command_hz, nice=cfg.rates.loop_nice)
+        nice, rt = cfg.rates.loop_nice, cfg.rates.loop_rt_priority
+        haptics = RateLoop("station.haptics", cfg.rates.haptics_hz, nice=nice, rt_priority=rt)
+        command = RateLoop("station.command", cfg.rates.command_hz, nice=nice, rt_priority=rt)
         node.loops += [haptics, command]
         t = threading.Thread(target=haptics.run, args=(svc.haptics_tick, stop), name="haptics", daemon=True)
         t.start()
