@@ -216,7 +216,7 @@ class Demo:
             rig = f"simulation: MuJoCo scene {a.scene}, script {a.script}"
             self._spawn("recorder", ["recorder", *net, "--dataset", str(a.record), "--set", f"recording.rig={rig}"])
         if not a.headless:
-            self._spawn("ui", ["ui", *net, "--set", f"ui.port={a.ui_port}"])
+            self._spawn("ui", ["ui", *net, "--set", f"ui.port={a.ui_port}", "--scene", a.scene])
 
     def wait_ready(self, node: Node, timeout_s: float = 60.0) -> None:
         wanted = {"router", "robot", "station"} | (set() if self.args.headless else {"ui"})
