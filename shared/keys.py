@@ -221,6 +221,16 @@ ALIVE = KeySpec(
     "Presence of each running service, seen come and go by the dashboard.",
 )
 
+POLICY_CHUNK = KeySpec(
+    "policy_chunk",
+    f"{_P}/policy/chunk",
+    "ActionChunk",
+    "policy",
+    "10 Hz",
+    "control",
+    "Predicted action chunk, stamped with the robot-clock time of the observation it came from.",
+)
+
 ALL: tuple[KeySpec, ...] = (
     COMMAND,
     ROBOT_STATE,
@@ -232,6 +242,7 @@ ALL: tuple[KeySpec, ...] = (
     GUIDANCE_CUE,
     CUE_STATUS,
     OPERATOR_INPUT,
+    POLICY_CHUNK,
     ESTOP,
     MODE,
     CARRY,

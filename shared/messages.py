@@ -674,6 +674,48 @@ class OperatorInput(Message, frozen=True):
         _check_joint_vector(self.arm_joint_names, arm_q_target_rad=self.arm_q_target_rad)
 
 
+# --------------------------------------------------------------------------- policy -> robot
+
+#: The 17-D policy action: base twist, then each arm's six joints and its gripper (qpos order).
+POLICY_ACTION_NAMES: tuple[str, ...] = (
+    "base_vx_mps",
+    "base_vy_mps",
+    "base_wz_radps",
+    *(f"left_joint{i}_rad" for i in range(1, 7)),
+    "left_gripper_m",
+    *(f"right_joint{i}_rad" for i in range(1, 7)),
+    "right_gripper_m",
+)
+
+
+@register
+class ActionChunk(Message, frozen=True):
+    """A predicted chunk of actions, published by the policy service at 10 Hz.
+
+    ``obs_t_mono_ns`` is the robot's own monotonic stamp of the state the prediction came from (the
+    ``RobotState`` header), so the robot aligns the chunk on its own clock, whatever host ran the policy:
+    ``actions_[i]`` is meant for robot time ``obs_t_mono_ns + i * dt_ms``. Rows follow ``action_names``.
+    """
+
+    TYPE: ClassVar[str] = "ActionChunk"
+    MAX_BYTES: ClassVar[int] = 128 * 1024
+
+    obs_t_mono_ns: Annotated[int, Meta(ge=0)]
+    obs_state_seq: Annotated[int, Meta(ge=0)]
+    dt_ms: Annotated[float, Meta(gt=0.0, le=1000.0)]
+    action_names: tuple[str, ...]
+    actions: np.ndarray
+    inference_ms: float = 0.0
+    model: Annotated[str, Meta(max_length=256)] = ""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.actions.ndim != 2 or self.actions.shape[1] != len(self.action_names) or self.actions.shape[0] < 1:
+            raise ValueError(f"actions has shape {self.actions.shape}, expected (n >= 1, {len(self.action_names)})")
+        if self.actions.shape[0] > 1000:
+            raise ValueError("a chunk holds at most 1000 actions")
+
+
 class LoopStats(Struct, frozen=True):
     """What :class:`tripilot.shared.loop.RateLoop` measured."""
 

@@ -10,7 +10,8 @@ hardware (hold the pose, zero the base).
 * The watchdog drops TELEOP to HOLD; fresh commands resume TELEOP only if the
   operator still requests it (``teleop`` in the command) and no HOLD was asked
   for since.
-* POLICY needs a policy source; this build has none, so it is refused with a reason.
+* POLICY executes the policy service's chunks; the robot service only asks for it once fresh chunks are
+  there (and holds, through :meth:`ModeMachine.watchdog_trip`, when they stop).
 """
 
 from __future__ import annotations
@@ -23,9 +24,9 @@ log = logging.getLogger(__name__)
 
 TRANSITIONS: dict[str, frozenset[str]] = {
     "DISABLED": frozenset({"HOLD", "ESTOP"}),
-    "HOLD": frozenset({"TELEOP", "ESTOP", "HOLD"}),
-    "TELEOP": frozenset({"HOLD", "ESTOP", "TELEOP"}),
-    "POLICY": frozenset({"HOLD", "ESTOP", "TELEOP"}),
+    "HOLD": frozenset({"TELEOP", "POLICY", "ESTOP", "HOLD"}),
+    "TELEOP": frozenset({"HOLD", "POLICY", "ESTOP", "TELEOP"}),
+    "POLICY": frozenset({"HOLD", "ESTOP", "TELEOP", "POLICY"}),
     "ESTOP": frozenset({"ESTOP"}),
 }
 
@@ -76,10 +77,6 @@ class ModeMachine:
                     return Decision(True, self.mode, "not in ESTOP; nothing to reset", False)
                 self.resume_teleop = False
                 return Decision(True, "HOLD", "reset from ESTOP", self._go("HOLD", "reset"))
-            if mode == "POLICY":
-                return Decision(
-                    False, self.mode, "POLICY needs a policy service, which this build does not have", False
-                )
             if mode not in TRANSITIONS[self.mode]:
                 hint = " (send RESET first)" if self.mode == "ESTOP" else ""
                 return Decision(False, self.mode, f"cannot go from {self.mode} to {mode}{hint}", False)

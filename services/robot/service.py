@@ -6,6 +6,7 @@ Data flow (see the README's architecture section)::
     control loop (500 Hz): backend.step -> watchdog -> base slew -> robot/state (100-200 Hz)
     lidar revolution -> robot/lidar/scan + clearance profile -> robot/lidar/clearance (10 Hz)
     camera thread: colour JPEG + depth zlib -> robot/camera/<name>/<stream> (30 Hz)
+    policy/chunk --(callback: buffer)--> POLICY mode, 50 Hz: aggregated action -> the same clamps as teleop
 
 Commands are applied in the Zenoh callback the moment they arrive, so the
 command path adds microseconds to the network's latency, not a loop period.
@@ -38,6 +39,7 @@ from tripilot.shared.transport import Node, Received
 from .backend import ArmTargets, CameraSource, LidarSource, RobotBackend
 from .modes import ModeMachine
 from .mujoco_backend import MujocoBackendConfig
+from .policy_executor import ChunkExecutor, PolicyExecConfig, split_action
 from .safety import CommandFilter, SafetyConfig
 
 log = logging.getLogger(__name__)
@@ -105,6 +107,7 @@ class RobotServiceConfig(ServiceBase):
     safety: SafetyConfig = section(SafetyConfig, "Clamps, rate limits and the start-up ramp")
     clearance: ClearanceConfig = section(ClearanceConfig, "Lidar clearance profile")
     carry: CarryConfig = section(CarryConfig, "Carried-object box")
+    policy: PolicyExecConfig = section(PolicyExecConfig, "POLICY mode: chunk execution and its freshness budget")
     start_mode: Literal["HOLD", "TELEOP"] = setting(
         "HOLD", "Mode after start-up; TELEOP only engages once fresh commands arrive within the deviation limit"
     )
@@ -205,6 +208,11 @@ class RobotService:
         node.queryable(keys.CARRY.key(node.robot_id), m.CarryRequest, self._on_carry_request)
         self._mode_stamp = node.header_stamper(m.ModeReply)
         self._carry_stamp = node.header_stamper(m.CarryRequest)
+        self.executor = ChunkExecutor(cfg.policy, len(m.POLICY_ACTION_NAMES))
+        self._policy_due = Every(cfg.policy.rate_hz)
+        self._policy_stamp = m.Stamper(m.source_name("robot.policy"))
+        self._policy_tick_ms = node.latency("policy_tick_ms")
+        self._chunks = node.latest(keys.POLICY_CHUNK, m.ActionChunk, on_message=self._on_chunk)
 
     # -- commands ------------------------------------------------------------------
 
@@ -312,14 +320,20 @@ class RobotService:
                         self.filter.check_engage(latest.msg.arm_q_rad, self.backend.read().arm_q_rad)
                     except SafetyError as exc:
                         return m.ModeReply(header=self._mode_stamp(), ok=False, mode=before, detail=str(exc))  # type: ignore[arg-type]
+            if req.mode == "POLICY" and before != "POLICY":
+                refusal = self._policy_refusal()
+                if refusal:
+                    return m.ModeReply(header=self._mode_stamp(), ok=False, mode=before, detail=refusal)  # type: ignore[arg-type]
             decision = self.modes.request(req.mode, req.reason or "request")
             if decision.changed:
-                if decision.mode == "TELEOP":
+                if decision.mode in ("TELEOP", "POLICY"):
                     self.filter.begin_ramp(self.backend.read().arm_q_rad, time.monotonic())
                     self._mode_t_s = time.monotonic()
                     self.watchdog_tripped = False
                 elif decision.mode in ("HOLD", "ESTOP"):
                     self._hold(req.reason or "request")
+                if decision.mode != "POLICY":
+                    self.executor.clear()
             return m.ModeReply(
                 header=self._mode_stamp(),
                 ok=decision.ok,
@@ -370,6 +384,8 @@ class RobotService:
                     self._base_applied = self.filter.base(self._base_target, now_s)
                     self.backend.write_base(self._base_applied)
                     self.watchdog_tripped = False
+            elif mode == "POLICY":
+                self._policy_control(now_s)
 
     def state_tick(self, now_s: float) -> None:
         sample = self.backend.read()
@@ -431,6 +447,70 @@ class RobotService:
         c["distance_driven_m"] = self.distance_m
         c["contacts_now"] = sample.contacts
         c["collision_events"] = float(getattr(self.backend, "collision_events", 0))
+        with self._lock:
+            c.update(self.executor.counters())
+
+    # -- policy (POLICY mode) ------------------------------------------------------
+
+    def _on_chunk(self, rec: Received[m.ActionChunk]) -> None:
+        chunk = rec.msg
+        if chunk.action_names != m.POLICY_ACTION_NAMES:
+            from tripilot.shared.errors import MessageError
+
+            self.node.bad_message(self._chunks.key, MessageError("invalid", f"action names {chunk.action_names[:4]}..."))
+            return
+        with self._lock:
+            ok = self.executor.add(chunk.actions, chunk.obs_t_mono_ns * 1e-9, chunk.dt_ms * 1e-3, rec.t_recv_ns * 1e-9)
+        if not ok:
+            log.debug("policy chunk %d dropped (late: %.0f ms after its observation)", chunk.header.seq,
+                      (rec.t_recv_ns - chunk.obs_t_mono_ns) * 1e-6)
+
+    def _policy_refusal(self) -> str:
+        """Why POLICY cannot engage now ("" if it can): fresh chunks, and their pose near the measured one."""
+        now = time.monotonic()
+        action = self.executor.action(now)
+        if action is None:
+            return "no fresh policy chunks (is `tripilot policy` running for this robot?)"
+        _, q, _ = split_action(action)
+        try:
+            self.filter.check_engage(q, self.backend.read().arm_q_rad)
+        except SafetyError as exc:
+            return f"policy pose too far from the robot's: {exc}"
+        return ""
+
+    def _policy_control(self, now_s: float) -> None:
+        """Called under the lock in POLICY mode: 50 Hz aggregated action through the teleop clamps, or hold."""
+        if self._policy_due.due(now_s):
+            t0 = time.perf_counter_ns()
+            action = self.executor.action(now_s)
+            if action is None:
+                if self.modes.watchdog_trip():
+                    self.watchdog_events += 1
+                    self.watchdog_tripped = True
+                    age = -1.0 if self.executor._last_accept_s is None else (now_s - self.executor._last_accept_s) * 1e3
+                    self.watchdog_trip_age_ms = age
+                    log.warning("policy: no fresh chunk covers now (newest accepted %.0f ms ago): holding", age)
+                    self._hold("policy stale")
+                    self.executor.clear()
+                return
+            base, q, g = split_action(action)
+            n = len(self.spec.arm_joint_names)
+            cmd = m.WholeBodyCommand(
+                header=self._policy_stamp(),
+                base_twist=m.Twist2D.from_array(base),
+                base_twist_pedal=m.Twist2D(),
+                base_twist_intent=m.Twist2D(),
+                arm_joint_names=self.spec.arm_joint_names,
+                arm_q_rad=q,
+                arm_dq_radps=np.zeros(n),
+                gripper_names=self.spec.gripper_names,
+                gripper_m=g,
+            )
+            self._apply(cmd, now_s)
+            self._policy_tick_ms.add((time.perf_counter_ns() - t0) * 1e-6)
+        elif self._base_target is not None:
+            self._base_applied = self.filter.base(self._base_target, now_s)
+            self.backend.write_base(self._base_applied)
 
     def lidar_tick(self) -> None:
         if not isinstance(self.backend, LidarSource):

@@ -105,10 +105,11 @@ class ModeChoice:
     hint: str
 
 
-#: The modes the dashboard offers, in button order. POLICY joins when the policy issue lands.
+#: The modes the dashboard offers, in button order.
 MODE_CHOICES: dict[str, ModeChoice] = {
     "HOLD": ModeChoice("Hold", "HOLD", "Arms hold their pose, base stopped"),
     "TELEOP": ModeChoice("Teleop", "TELEOP", "Follow the station's commands"),
+    "POLICY": ModeChoice("Policy", "POLICY", "Execute the policy service's action chunks (needs fresh chunks)"),
 }
 
 
