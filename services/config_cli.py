@@ -17,7 +17,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "service",
         nargs="?",
-        choices=("router", "robot", "station", "ui"),
+        choices=("router", "robot", "station", "ui", "policy"),
         help="service whose effective config to print",
     )
     p.add_argument("--config", metavar="FILE", help="the service's TOML file")
@@ -45,7 +45,7 @@ def reference() -> str:
         "`robot_id` fields. Unknown keys and out-of-range values are errors that name the field.",
         "",
     ]
-    for name in ("router", "robot", "station", "ui"):
+    for name in ("router", "robot", "station", "ui", "policy"):
         cmd = COMMANDS[name]
         cls = getattr(importlib.import_module(cmd.module), cmd.config_class)
         parts.append(config_mod.reference_markdown(cls, f"`tripilot {name}`"))

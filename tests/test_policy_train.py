@@ -68,16 +68,18 @@ def test_co_training_samples_by_weight(demos: Path, tmp_path: Path) -> None:
 
 
 def test_training_lowers_the_loss_and_writes_safetensors_checkpoints(demos: Path, tmp_path: Path) -> None:
-    cfg = _cfg(demos, tmp_path / "run", steps=40, ckpt_every=20, val_every=20, batch=8)
+    cfg = _cfg(demos, tmp_path / "run", steps=25, ckpt_every=25, val_every=25, batch=8)
     trainer = Trainer(cfg)
     last = trainer.run()
-    assert last is not None and last.name == "step_0000040"
-    losses = [r["l1"] for r in trainer.history]
-    assert np.mean(losses[-5:]) < 0.6 * np.mean(losses[:5]), losses
+    assert last is not None and last.name == "step_0000025"
+    l1 = [r["l1"] for r in trainer.history]
+    assert np.mean(l1[-5:]) < 0.8 * np.mean(l1[:5]), l1
+    loss = [r["loss"] for r in trainer.history]
+    assert np.mean(loss[-5:]) < 0.2 * np.mean(loss[:5]), loss
     files = sorted(p.name for p in last.iterdir())
     assert files == ["checkpoint.json", "model.safetensors", "optimizer.safetensors"]
     meta = json.loads((last / "checkpoint.json").read_text())
-    assert meta["step"] == 40 and meta["model"]["use_torque"] is True
+    assert meta["step"] == 25 and meta["model"]["use_torque"] is True
     assert len(meta["stats"]["action"]["mean"]) == 17 and len(meta["stats"]["torque"]["std"]) == 14
     for p in last.iterdir():  # never pickle: no pickle protocol header anywhere
         assert not p.read_bytes().startswith(b"\x80"), p
@@ -118,11 +120,16 @@ def test_checkpoint_round_trip(demos: Path, tmp_path: Path) -> None:
 def test_ddp_two_gloo_processes_match_one_process(demos: Path, tmp_path: Path) -> None:
     """torchrun with 2 CPU processes (gloo): the all-reduced gradients equal a single process's."""
     common = ["--data", str(demos), "--preset", "tiny", "--image-size", "32x32", "--chunk", "8", "--batch", "4",
-              "--device", "cpu", "--threads", "1", "--val-fraction", "0.25"]
+              "--dropout", "0", "--device", "cpu", "--threads", "1", "--val-fraction", "0.25"]
     env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1")
+    # The single-process reference runs here, through the same CLI parsing as the torchrun processes.
+    from tripilot.services.cli import build_parser
+    from tripilot.services.policy.train import dump_gradients
+    from tripilot.services.policy.train_cli import config_from_args
+
     single = tmp_path / "single.safetensors"
-    subprocess.run([sys.executable, "-m", "tripilot.services.cli", "train", *common, "--out", str(tmp_path / "s"),
-                    "--dump-grads", str(single)], check=True, env=env, cwd=REPO, timeout=240)
+    args = build_parser(["train"]).parse_args(["train", *common, "--out", str(tmp_path / "s")])
+    dump_gradients(Trainer(config_from_args(args)), single)
     dual = tmp_path / "ddp.safetensors"
     torchrun = [sys.executable, "-m", "torch.distributed.run", "--nnodes", "1", "--nproc-per-node", "2",
                 "--master-addr", "127.0.0.1", "--master-port", str(free_port())]

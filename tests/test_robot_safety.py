@@ -51,7 +51,9 @@ def test_modes_follow_the_documented_transitions():
     mm.request("HOLD")
     mm.watchdog_trip()
     assert mm.fresh_command(True) is False, "an explicit HOLD is not undone by fresh commands"
-    assert not mm.request("POLICY").ok
+    assert mm.request("POLICY").ok and mm.mode == "POLICY"
+    assert mm.watchdog_trip() and mm.mode == "HOLD"
+    assert not mm.resume_pending(), "a stale policy never resumes by itself"
 
 
 def test_estop_latches_until_reset():

@@ -94,7 +94,8 @@ def test_mode_requests_estop_latches_and_reset(robot):
         return node.request(keys.MODE.key(rid), m.ModeRequest(header=m.Stamper("t")(), mode=mode), m.ModeReply)
 
     assert ask("QUERY").mode == "HOLD"
-    assert not ask("POLICY").ok
+    refused = ask("POLICY")
+    assert not refused.ok and "no fresh policy chunks" in refused.detail and refused.mode == "HOLD"
     assert ask("ESTOP").mode == "ESTOP"
     refused = ask("TELEOP")
     assert not refused.ok and "RESET" in refused.detail

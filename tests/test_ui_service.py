@@ -737,7 +737,7 @@ def test_mode_buttons_come_from_one_registry(ui: UiUnderTest) -> None:
     from tripilot.services.ui.controls import MODE_CHOICES, RECORDING_ACTIONS
 
     assert tuple(ui.dash.mode_buttons.options) == tuple(c.label for c in MODE_CHOICES.values())
-    assert "POLICY" not in MODE_CHOICES
+    assert "POLICY" in MODE_CHOICES
     assert not RECORDING_ACTIONS  # no recorder yet: no recording buttons
 
 

@@ -44,6 +44,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     m.add_argument("--dec-layers", type=int, help="decoder layers (paper: 7); every one reaches the output")
     m.add_argument("--enc-layers", type=int)
     m.add_argument("--kl-weight", type=float)
+    m.add_argument("--dropout", type=float, help="transformer dropout (paper: 0.1)")
     m.add_argument("--backbone-weights", default="", metavar="FILE",
                    help="torchvision ResNet-18 ImageNet weights (.pth or .safetensors); default random init")
     t = p.add_argument_group("optimisation (tab:app_train defaults)")
@@ -74,6 +75,7 @@ def config_from_args(args: argparse.Namespace) -> Any:
         "dec_layers": args.dec_layers,
         "enc_layers": args.enc_layers,
         "kl_weight": args.kl_weight,
+        "dropout": args.dropout,
     }
     if args.no_torque:
         overrides["use_torque"] = False
