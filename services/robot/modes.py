@@ -86,13 +86,13 @@ class ModeMachine:
             self.resume_teleop = False
             return Decision(True, mode, "", self._go(mode, reason))
 
-    def watchdog_trip(self) -> bool:
-        """Commands went stale: TELEOP/POLICY -> HOLD, remembering to resume."""
+    def watchdog_trip(self, reason: str = "watchdog") -> bool:
+        """Commands (or policy chunks) went stale: TELEOP/POLICY -> HOLD; only TELEOP remembers to resume."""
         with self._lock:
             if self.mode not in ("TELEOP", "POLICY"):
                 return False
             self.resume_teleop = self.mode == "TELEOP"
-            return self._go("HOLD", "watchdog")
+            return self._go("HOLD", reason)
 
     def resume_pending(self) -> bool:
         """A watchdog hold that fresh commands may end (the operator never asked to stop)."""

@@ -484,7 +484,7 @@ class RobotService:
             t0 = time.perf_counter_ns()
             action = self.executor.action(now_s)
             if action is None:
-                if self.modes.watchdog_trip():
+                if self.modes.watchdog_trip("policy stale"):
                     self.watchdog_events += 1
                     self.watchdog_tripped = True
                     age = -1.0 if self.executor._last_accept_s is None else (now_s - self.executor._last_accept_s) * 1e3
