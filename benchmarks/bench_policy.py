@@ -63,9 +63,11 @@ def bench_inference(configs: list[str], engines: list[str], calls: int, device: 
     obs = _observation()
     for name in configs:
         cfg = PRESETS[name]
-        print(f"  config {name}: image {cfg.image_hw[0]}x{cfg.image_hw[1]}, hidden {cfg.hidden_dim}, "
-              f"ff {cfg.ff_dim}, layers {cfg.enc_layers}/{cfg.dec_layers}, chunk {cfg.chunk}, "
-              f"backbone width {cfg.backbone_width}")
+        print(
+            f"  config {name}: image {cfg.image_hw[0]}x{cfg.image_hw[1]}, hidden {cfg.hidden_dim}, "
+            f"ff {cfg.ff_dim}, layers {cfg.enc_layers}/{cfg.dec_layers}, chunk {cfg.chunk}, "
+            f"backbone width {cfg.backbone_width}"
+        )
         base_p50 = None
         for engine in engines:
             torch.manual_seed(0)
@@ -85,16 +87,24 @@ def bench_inference(configs: list[str], engines: list[str], calls: int, device: 
 def bench_training(steps: int) -> None:
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
     from tests.episode_fixture import write_dataset
-
-    from tripilot.services.policy.train import Trainer, TrainConfig
+    from tripilot.services.policy.train import TrainConfig, Trainer
 
     print("\n[2] training samples/s (synthetic native episodes, CPU)")
     with tempfile.TemporaryDirectory() as tmp:
         demos = write_dataset(Path(tmp) / "demos", episodes=4, n=60, hw=(96, 128))
         for name, batch in (("tiny", 8), ("reduced", 8)):
             model = replace(PRESETS[name], image_hw=PRESETS[name].image_hw)
-            cfg = TrainConfig(data=(str(demos),), out=str(Path(tmp) / name), model=model, steps=steps, batch=batch,
-                              val_fraction=0.0, device="cpu", ckpt_every=10**9, val_every=10**9)
+            cfg = TrainConfig(
+                data=(str(demos),),
+                out=str(Path(tmp) / name),
+                model=model,
+                steps=steps,
+                batch=batch,
+                val_fraction=0.0,
+                device="cpu",
+                ckpt_every=10**9,
+                val_every=10**9,
+            )
             tr = Trainer(cfg)
             tr.train_step()  # warm-up
             t0 = time.perf_counter()

@@ -91,7 +91,9 @@ COMMANDS: dict[str, Command] = {
         ),
         Command("doctor", "check a rig config against this machine and name what is wrong", "tripilot.services.doctor"),
         Command("field", "train or inspect the manipulability field artifact", "tripilot.services.field_cli"),
-        Command("train", "train (torque-augmented) ACT on recorded demonstrations", "tripilot.services.policy.train_cli"),
+        Command(
+            "train", "train (torque-augmented) ACT on recorded demonstrations", "tripilot.services.policy.train_cli"
+        ),
         Command(
             "policy",
             "run the ACT policy service: 10 Hz inference, action chunks for the robot's POLICY mode",

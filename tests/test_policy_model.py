@@ -71,8 +71,18 @@ def test_torque_off_is_plain_act() -> None:
     }
     assert off_keys == on_keys - torque_only, "plain ACT has exactly the torque model's parameters minus torque's"
     # The original ACT's module names (detr_vae.DETRVAE), so plain-ACT weights map one to one.
-    for name in ("cls_embed", "encoder_action_proj", "encoder_joint_proj", "latent_proj", "latent_out_proj",
-                 "input_proj", "input_proj_robot_state", "query_embed", "action_head", "additional_pos_embed"):
+    for name in (
+        "cls_embed",
+        "encoder_action_proj",
+        "encoder_joint_proj",
+        "latent_proj",
+        "latent_out_proj",
+        "input_proj",
+        "input_proj_robot_state",
+        "query_embed",
+        "action_head",
+        "additional_pos_embed",
+    ):
         assert any(k.startswith(name + ".") for k in off_keys), name
     assert off.additional_pos_embed.weight.shape[0] == 2 and on.additional_pos_embed.weight.shape[0] == 3
     # Same weights, built twice as plain ACT: the same outputs; and torque never reaches a plain model.
@@ -105,8 +115,13 @@ def test_every_decoder_layer_reaches_the_output(layers: int) -> None:
     act_loss(pred, x["actions"], x["is_pad"], mu, logvar, 10.0)["loss"].backward()
     for i, layer in enumerate(model.transformer.decoder.layers):
         # (Layer 0's self-attention value weights see the all-zero target of DETR's decoder: no gradient there.)
-        for name in ("multihead_attn.in_proj_weight", "multihead_attn.out_proj.weight", "linear1.weight",
-                     "linear2.weight", "norm3.weight"):
+        for name in (
+            "multihead_attn.in_proj_weight",
+            "multihead_attn.out_proj.weight",
+            "linear1.weight",
+            "linear2.weight",
+            "norm3.weight",
+        ):
             g = layer.get_parameter(name).grad
             assert g is not None and g.abs().sum() > 0, f"decoder layer {i}: {name} has no gradient"
     # Perturbing the first layer (the only one the original ACT used) and the last both change the output.
@@ -138,7 +153,9 @@ TORCHVISION_SAMPLE = {
 
 
 def _torchvision_like_state() -> dict:
-    state = {k: torch.randn(v.shape) if v.is_floating_point() else v.clone() for k, v in ResNet18().state_dict().items()}
+    state = {
+        k: torch.randn(v.shape) if v.is_floating_point() else v.clone() for k, v in ResNet18().state_dict().items()
+    }
     state["fc.weight"], state["fc.bias"] = torch.randn(1000, 512), torch.randn(1000)
     return state
 

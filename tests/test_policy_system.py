@@ -54,8 +54,18 @@ def test_closed_loop_policy_drives_and_holds_when_silent(procs, tmp_path: Path) 
     ep = f"tcp/127.0.0.1:{port}"
     net = ["--connect", ep, "--robot-id", rid]
     procs.append(Proc("router", ["router", "--listen", ep, "--robot-id", rid]))
-    cams = ["--set", "mujoco.camera_width=64", "--set", "mujoco.camera_height=48", "--set", "mujoco.camera_rate_hz=10",
-            "--set", "rates.camera_hz=10", "--set", "mujoco.depth_enabled=false"]
+    cams = [
+        "--set",
+        "mujoco.camera_width=64",
+        "--set",
+        "mujoco.camera_height=48",
+        "--set",
+        "mujoco.camera_rate_hz=10",
+        "--set",
+        "rates.camera_hz=10",
+        "--set",
+        "mujoco.depth_enabled=false",
+    ]
     budget = ["--set", "policy.freshness_ms=1500", "--set", "policy.max_latency_ms=1500"]  # a loaded 2-core host
     procs.append(Proc("robot", ["robot", *net, *cams, *budget]))
     node = Node("test", rid, zenoh_cfg(port))
@@ -64,8 +74,21 @@ def test_closed_loop_policy_drives_and_holds_when_silent(procs, tmp_path: Path) 
         chunks = node.latest(keys.POLICY_CHUNK, m.ActionChunk)
         wait_for(lambda: sub.get() is not None, 90, "robot state")
         ckpt = _checkpoint(tmp_path / "ckpt", sub.get().msg)
-        policy = Proc("policy", ["policy", *net, "--checkpoint", str(ckpt), "--set", "threads=1",
-                                 "--set", "max_obs_age_ms=1000", "--set", "max_frame_skew_ms=1000"])
+        policy = Proc(
+            "policy",
+            [
+                "policy",
+                *net,
+                "--checkpoint",
+                str(ckpt),
+                "--set",
+                "threads=1",
+                "--set",
+                "max_obs_age_ms=1000",
+                "--set",
+                "max_frame_skew_ms=1000",
+            ],
+        )
         procs.append(policy)
         first = wait_for(chunks.get, 120, "a policy chunk").msg
         assert first.actions.shape == (50, 17) and first.action_names == m.POLICY_ACTION_NAMES
@@ -76,7 +99,7 @@ def test_closed_loop_policy_drives_and_holds_when_silent(procs, tmp_path: Path) 
             return node.request(keys.MODE.key(rid), req, m.ModeReply, timeout_s=10)
 
         replies: list[m.ModeReply] = []
-        reply = wait_for(lambda: (r := ask("POLICY")).ok and r or replies.append(r), 60, "POLICY engages")
+        reply = wait_for(lambda: ((r := ask("POLICY")).ok and r) or replies.append(r), 60, "POLICY engages")
         assert reply.mode == "POLICY"
         x0 = sub.get().msg.base_pose.x_m
         wait_for(lambda: sub.get().msg.base_pose.x_m > x0 + 0.05, 60, "the policy drives the base forward")

@@ -20,7 +20,7 @@ from tests.episode_fixture import episode_arrays, write_dataset  # noqa: E402
 from tripilot.services.policy import checkpoint  # noqa: E402
 from tripilot.services.policy.data import ChunkSampler, compute_stats, load_dataset  # noqa: E402
 from tripilot.services.policy.model import TINY  # noqa: E402
-from tripilot.services.policy.train import Trainer, TrainConfig  # noqa: E402
+from tripilot.services.policy.train import TrainConfig, Trainer  # noqa: E402
 
 CAMS = ("head", "left_wrist", "right_wrist")
 MODEL = replace(TINY, image_hw=(32, 32), chunk=8)
@@ -32,8 +32,20 @@ def demos(tmp_path_factory) -> Path:
 
 
 def _cfg(demos: Path, out: Path, **kw) -> TrainConfig:
-    base = dict(data=(str(demos),), out=str(out), model=MODEL, steps=4, batch=4, lr=1e-3, backbone_lr=1e-3,
-                val_fraction=0.25, val_every=2, ckpt_every=2, device="cpu", threads=1)
+    base = dict(
+        data=(str(demos),),
+        out=str(out),
+        model=MODEL,
+        steps=4,
+        batch=4,
+        lr=1e-3,
+        backbone_lr=1e-3,
+        val_fraction=0.25,
+        val_every=2,
+        ckpt_every=2,
+        device="cpu",
+        threads=1,
+    )
     base.update(kw)
     return TrainConfig(**base)
 
@@ -119,8 +131,26 @@ def test_checkpoint_round_trip(demos: Path, tmp_path: Path) -> None:
 @pytest.mark.slow
 def test_ddp_two_gloo_processes_match_one_process(demos: Path, tmp_path: Path) -> None:
     """torchrun with 2 CPU processes (gloo): the all-reduced gradients equal a single process's."""
-    common = ["--data", str(demos), "--preset", "tiny", "--image-size", "32x32", "--chunk", "8", "--batch", "4",
-              "--dropout", "0", "--device", "cpu", "--threads", "1", "--val-fraction", "0.25"]
+    common = [
+        "--data",
+        str(demos),
+        "--preset",
+        "tiny",
+        "--image-size",
+        "32x32",
+        "--chunk",
+        "8",
+        "--batch",
+        "4",
+        "--dropout",
+        "0",
+        "--device",
+        "cpu",
+        "--threads",
+        "1",
+        "--val-fraction",
+        "0.25",
+    ]
     env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1")
     # The single-process reference runs here, through the same CLI parsing as the torchrun processes.
     from tripilot.services.cli import build_parser
@@ -131,10 +161,36 @@ def test_ddp_two_gloo_processes_match_one_process(demos: Path, tmp_path: Path) -
     args = build_parser(["train"]).parse_args(["train", *common, "--out", str(tmp_path / "s")])
     dump_gradients(Trainer(config_from_args(args)), single)
     dual = tmp_path / "ddp.safetensors"
-    torchrun = [sys.executable, "-m", "torch.distributed.run", "--nnodes", "1", "--nproc-per-node", "2",
-                "--master-addr", "127.0.0.1", "--master-port", str(free_port())]
-    subprocess.run([*torchrun, "-m", "tripilot.services.cli", "train", *common, "--out", str(tmp_path / "d"),
-                    "--dump-grads", str(dual)], check=True, env=env, cwd=REPO, timeout=240)
+    torchrun = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--nnodes",
+        "1",
+        "--nproc-per-node",
+        "2",
+        "--master-addr",
+        "127.0.0.1",
+        "--master-port",
+        str(free_port()),
+    ]
+    subprocess.run(
+        [
+            *torchrun,
+            "-m",
+            "tripilot.services.cli",
+            "train",
+            *common,
+            "--out",
+            str(tmp_path / "d"),
+            "--dump-grads",
+            str(dual),
+        ],
+        check=True,
+        env=env,
+        cwd=REPO,
+        timeout=240,
+    )
     from safetensors.torch import load_file
 
     g1, g2 = load_file(str(single)), load_file(str(dual))

@@ -18,6 +18,7 @@ import logging
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -131,7 +132,7 @@ def _decode_video(path: Path) -> tuple[np.ndarray, list[np.ndarray]]:
     with av.open(str(path)) as container:
         stream = container.streams.video[0]
         for frame in container.decode(stream):
-            times.append(float(frame.pts * stream.time_base) if frame.pts is not None else len(times) / 30.0)
+            times.append(frame.time if frame.time is not None else len(times) / 30.0)
             images.append(frame.to_ndarray(format="rgb24"))
     return np.asarray(times), images
 
@@ -163,9 +164,12 @@ def read_lerobot(root: Path, cameras: Sequence[str]) -> list[Episode]:
     video_tpl = info.get("video_path", "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4")
     cache: dict[Path, tuple[np.ndarray, list[np.ndarray]]] = {}
     out = []
+
+    def stack(rows: Any, col: str) -> np.ndarray:
+        return np.stack(rows[col].to_numpy()).astype(np.float32)
+
     for ep, rows in data.sort_values("index").groupby("episode_index"):
-        stack = lambda col: np.stack(rows[col].to_numpy()).astype(np.float32)  # noqa: E731
-        proprio = np.concatenate([stack("observation.state"), stack("observation.base_velocity")], axis=1)
+        proprio = np.concatenate([stack(rows, "observation.state"), stack(rows, "observation.base_velocity")], axis=1)
         ts = rows["timestamp"].to_numpy(dtype=np.float64)
         frames: dict[str, list[bytes]] = {}
         meta = episodes_meta.loc[ep]
@@ -182,7 +186,9 @@ def read_lerobot(root: Path, cameras: Sequence[str]) -> list[Episode]:
             times, images = cache[path]
             idx = np.clip(np.searchsorted(times, t0 + ts - 1e-4), 0, len(images) - 1)
             frames[cam] = [_jpeg(images[i]) for i in idx]
-        out.append(Episode(f"episode_{int(ep):06d}", proprio, stack("observation.effort"), stack("action"), frames))
+        out.append(
+            Episode(f"episode_{int(ep):06d}", proprio, stack(rows, "observation.effort"), stack(rows, "action"), frames)
+        )
     return out
 
 
@@ -213,7 +219,7 @@ def compute_stats(episodes: Sequence[Episode]) -> Stats:
 def split(episodes: Sequence[Episode], val_fraction: float, seed: int) -> tuple[list[Episode], list[Episode]]:
     """Whole episodes go to validation (frames of one episode are too alike to test generalisation)."""
     order = np.random.default_rng(seed).permutation(len(episodes))
-    n_val = int(round(val_fraction * len(episodes)))
+    n_val = round(val_fraction * len(episodes))
     if len(episodes) > 1:
         n_val = min(max(n_val, 1 if val_fraction > 0 else 0), len(episodes) - 1)
     else:
@@ -232,7 +238,7 @@ def decode_jpeg(data: bytes, hw: tuple[int, int]) -> np.ndarray:
         return np.zeros((3, h, w), dtype=np.float32)
     img = Image.open(io.BytesIO(data)).convert("RGB")
     if img.size != (w, h):
-        img = img.resize((w, h), Image.BILINEAR)
+        img = img.resize((w, h), Image.Resampling.BILINEAR)
     return np.asarray(img, dtype=np.float32).transpose(2, 0, 1) / 255.0
 
 

@@ -52,7 +52,8 @@ def _torch_runner(graph: torch.nn.Module, device: torch.device, mode: str) -> Ru
         with ctx:
             img = torch.from_numpy(images).to(device)
             out = graph(img, torch.from_numpy(proprio).to(device), torch.from_numpy(torque).to(device))
-        return out.float().cpu().numpy()
+        result: np.ndarray = out.float().cpu().numpy()
+        return result
 
     return run
 
@@ -66,8 +67,8 @@ def _inference(model: ACT, device: torch.device) -> Runner:
 
 
 def _channels_last(model: ACT, device: torch.device) -> Runner:
-    model.backbone.to(memory_format=torch.channels_last)
-    model.input_proj.to(memory_format=torch.channels_last)
+    model.backbone.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
+    model.input_proj.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
     return _torch_runner(_InferenceGraph(model).eval(), device, "inference")
 
 
@@ -90,8 +91,13 @@ def _onnx(model: ACT, device: torch.device) -> Runner:
     graph = _InferenceGraph(model.cpu()).eval()
     with torch.no_grad():
         torch.onnx.export(
-            graph, example, str(path), input_names=["images", "proprio", "torque"], output_names=["actions"],
-            dynamo=False, opset_version=17,
+            graph,
+            example,
+            str(path),
+            input_names=["images", "proprio", "torque"],
+            output_names=["actions"],
+            dynamo=False,
+            opset_version=17,
         )
     model.to(device)
     opts = ort.SessionOptions()
@@ -152,7 +158,9 @@ class Predictor:
         ck = ckpt_mod.load(path)
         model = ACT(ck.model_cfg)
         model.load_state_dict(ck.model_state(), strict=True)
-        log.info("policy: loaded %s (step %d, %s)", ck.path, ck.step, "ACT+torque" if ck.model_cfg.use_torque else "ACT")
+        log.info(
+            "policy: loaded %s (step %d, %s)", ck.path, ck.step, "ACT+torque" if ck.model_cfg.use_torque else "ACT"
+        )
         return Predictor(model, ck.stats, engine, device)
 
     def prepare(self, obs: Observation) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -30,7 +30,6 @@ from pathlib import Path
 from typing import Any
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor, nn
 
 log = logging.getLogger(__name__)
@@ -149,15 +148,14 @@ class BasicBlock(nn.Module):
         self.bn2 = nn.BatchNorm2d(planes)
         self.downsample: nn.Sequential | None = None
         if stride != 1 or inplanes != planes:
-            self.downsample = nn.Sequential(
-                nn.Conv2d(inplanes, planes, 1, stride, bias=False), nn.BatchNorm2d(planes)
-            )
+            self.downsample = nn.Sequential(nn.Conv2d(inplanes, planes, 1, stride, bias=False), nn.BatchNorm2d(planes))
 
     def forward(self, x: Tensor) -> Tensor:
         identity = x if self.downsample is None else self.downsample(x)
         out = self.relu(self.bn1(self.conv1(x)))
         out = self.bn2(self.conv2(out))
-        return self.relu(out + identity)
+        result: Tensor = self.relu(out + identity)
+        return result
 
 
 class ResNet18(nn.Module):
@@ -195,7 +193,8 @@ class ResNet18(nn.Module):
 
     def forward(self, x: Tensor) -> Tensor:
         x = self.maxpool(self.relu(self.bn1(self.conv1(x))))
-        return self.layer4(self.layer3(self.layer2(self.layer1(x))))
+        out: Tensor = self.layer4(self.layer3(self.layer2(self.layer1(x))))
+        return out
 
 
 def load_backbone_weights(backbone: ResNet18, path: str | Path) -> None:
@@ -248,8 +247,9 @@ class EncoderLayer(nn.Module):
     def forward(self, src: Tensor, pos: Tensor | None, pad_mask: Tensor | None = None) -> Tensor:
         q = k = _with_pos(src, pos)
         src = self.norm1(src + self.dropout1(self.self_attn(q, k, src, key_padding_mask=pad_mask)[0]))
-        ff = self.linear2(self.dropout(F.relu(self.linear1(src))))
-        return self.norm2(src + self.dropout2(ff))
+        ff = self.linear2(self.dropout(torch.relu(self.linear1(src))))
+        out: Tensor = self.norm2(src + self.dropout2(ff))
+        return out
 
 
 class DecoderLayer(nn.Module):
@@ -272,8 +272,9 @@ class DecoderLayer(nn.Module):
         tgt = self.norm1(tgt + self.dropout1(self.self_attn(q, k, tgt)[0]))
         attn = self.multihead_attn(tgt + query_pos, memory + pos, memory)[0]
         tgt = self.norm2(tgt + self.dropout2(attn))
-        ff = self.linear2(self.dropout(F.relu(self.linear1(tgt))))
-        return self.norm3(tgt + self.dropout3(ff))
+        ff = self.linear2(self.dropout(torch.relu(self.linear1(tgt))))
+        out: Tensor = self.norm3(tgt + self.dropout3(ff))
+        return out
 
 
 class TransformerEncoder(nn.Module):
@@ -298,7 +299,8 @@ class TransformerDecoder(nn.Module):
     def forward(self, tgt: Tensor, memory: Tensor, pos: Tensor, query_pos: Tensor) -> Tensor:
         for layer in self.layers:
             tgt = layer(tgt, memory, pos, query_pos)
-        return self.norm(tgt)
+        result: Tensor = self.norm(tgt)
+        return result
 
 
 class Transformer(nn.Module):
@@ -316,7 +318,8 @@ class Transformer(nn.Module):
         memory = self.encoder(src, pos)
         query_pos = query.unsqueeze(1).expand(-1, src.shape[1], -1)
         tgt = torch.zeros_like(query_pos)
-        return self.decoder(tgt, memory, pos, query_pos).transpose(0, 1)
+        result: Tensor = self.decoder(tgt, memory, pos, query_pos).transpose(0, 1)
+        return result
 
 
 def sine_table(n: int, d: int) -> Tensor:
@@ -349,6 +352,11 @@ class ACT(nn.Module):
     ``images`` (B, n_cams, 3, H, W), ``proprio`` (B, 17), ``torque`` (B, 14) or None when torque is off,
     ``actions`` (B, chunk, 17) and ``is_pad`` (B, chunk) during training only.
     """
+
+    vae_pos_table: Tensor
+    image_pos: Tensor
+    image_mean: Tensor
+    image_std: Tensor
 
     def __init__(self, cfg: ActConfig) -> None:
         super().__init__()

@@ -34,20 +34,23 @@ log = logging.getLogger(__name__)
 @dataclass(frozen=True)
 class PolicyServiceConfig(ServiceBase):
     checkpoint: str = setting("", "Checkpoint directory (or a training run directory: its newest checkpoint)")
-    rate_hz: float = setting(10.0, "Inference rate (tab:app_timing: 10 Hz update, 50 Hz execution)", min=0.1,
-                             max=100.0, unit="Hz")
+    rate_hz: float = setting(
+        10.0, "Inference rate (tab:app_timing: 10 Hz update, 50 Hz execution)", min=0.1, max=100.0, unit="Hz"
+    )
     engine: Literal["eager", "inference", "channels_last", "compile", "onnx"] = setting(
         "inference", "Inference engine (benchmarks/bench_policy.py compares them)"
     )
     device: str = setting("auto", "auto (CUDA if present), cpu, cuda, cuda:N")
     threads: int = setting(0, "torch CPU threads (0: torch's default)", min=0, max=256)
-    max_obs_age_ms: float = setting(100.0, "Skip a tick whose newest robot state is older than this on arrival",
-                                    min=1.0, max=5000.0, unit="ms")
+    max_obs_age_ms: float = setting(
+        100.0, "Skip a tick whose newest robot state is older than this on arrival", min=1.0, max=5000.0, unit="ms"
+    )
     max_frame_skew_ms: float = setting(
         150.0, "Use a camera frame only within this of the state's robot-clock stamp", min=1.0, max=5000.0, unit="ms"
     )
-    dt_ms: float = setting(20.0, "Time between a chunk's actions (the recorder's 50 Hz)", min=1.0, max=1000.0,
-                           unit="ms")
+    dt_ms: float = setting(
+        20.0, "Time between a chunk's actions (the recorder's 50 Hz)", min=1.0, max=1000.0, unit="ms"
+    )
 
     def validate(self) -> None:
         super().validate()
@@ -102,7 +105,11 @@ class PolicyService:
         self.skipped[why] += 1
         self.node.counters[f"skipped_{why}"] = float(self.skipped[why])
 
-    def tick(self, now_s: float) -> m.ActionChunk | None:
+    def tick(self, now_s: float) -> None:
+        self.step(now_s)
+
+    def step(self, now_s: float) -> m.ActionChunk | None:
+        """One inference from the newest fresh observation; the chunk published, or None (skipped, counted)."""
         rec = self.state.get()
         if rec is None:
             self._skip("no_state")
@@ -163,8 +170,14 @@ def run(cfg: PolicyServiceConfig, stop: threading.Event) -> int:
         log.info("policy: running %s on %s at %.0f Hz (%s engine)", cfg.checkpoint, device, cfg.rate_hz, cfg.engine)
         loop.run(svc.tick, stop)
         p50, p99, _, n = svc.infer_ms.summary()
-        log.info("policy: %d chunks published, inference p50 %.1f ms p99 %.1f ms (%d), skipped %s",
-                 svc.published, p50, p99, n, svc.skipped)
+        log.info(
+            "policy: %d chunks published, inference p50 %.1f ms p99 %.1f ms (%d), skipped %s",
+            svc.published,
+            p50,
+            p99,
+            n,
+            svc.skipped,
+        )
     finally:
         node.close()
     return 0

@@ -25,10 +25,12 @@ class Stat:
         return Stat(mean=x.mean(axis=0), std=np.maximum(x.std(axis=0), MIN_STD))
 
     def norm(self, x: np.ndarray) -> np.ndarray:
-        return ((np.asarray(x, dtype=np.float64) - self.mean) / self.std).astype(np.float32)
+        out: np.ndarray = ((np.asarray(x, dtype=np.float64) - self.mean) / self.std).astype(np.float32)
+        return out
 
     def denorm(self, x: np.ndarray) -> np.ndarray:
-        return np.asarray(x, dtype=np.float64) * self.std + self.mean
+        out: np.ndarray = np.asarray(x, dtype=np.float64) * self.std + self.mean
+        return out
 
 
 @dataclass(frozen=True)

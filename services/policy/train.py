@@ -132,22 +132,23 @@ class Trainer:
         resumed = ckpt_mod.load(resume_from) if resume_from is not None else None
         # Statistics come from the training set (all datasets sampled), or from the checkpoint on resume.
         self.stats = resumed.stats if resumed else compute_stats([e for d in datasets for e in d])
-        self.sampler = ChunkSampler(datasets, weights, self.stats, mcfg.chunk, mcfg.cameras, mcfg.image_hw,
-                                    mcfg.latent_dim)
+        self.sampler = ChunkSampler(
+            datasets, weights, self.stats, mcfg.chunk, mcfg.cameras, mcfg.image_hw, mcfg.latent_dim
+        )
         self.val_sampler = (
             ChunkSampler([self.val_eps], [1.0], self.stats, mcfg.chunk, mcfg.cameras, mcfg.image_hw, mcfg.latent_dim)
             if self.val_eps
             else None
         )
         torch.manual_seed(cfg.seed)  # identical initial weights on every rank (DDP also broadcasts rank 0's)
-        weights = cfg.backbone_weights if resumed is None and cfg.backbone_weights else None  # resume: from checkpoint
-        self.model: ACT = build(mcfg, weights).to(self.device)
+        bb_file = cfg.backbone_weights if resumed is None and cfg.backbone_weights else None  # resume: checkpoint's
+        self.model: ACT = build(mcfg, bb_file).to(self.device)
         self.module: torch.nn.Module = self.model
         if self.dist.world > 1:
-            from torch.nn.parallel import DistributedDataParallel as DDP
+            from torch.nn.parallel import DistributedDataParallel
 
             ids = [self.device.index] if self.device.type == "cuda" else None
-            self.module = DDP(self.model, device_ids=ids)
+            self.module = DistributedDataParallel(self.model, device_ids=ids)
         self.opt = torch.optim.AdamW(self.model.param_groups(cfg.lr, cfg.backbone_lr, cfg.weight_decay))
         self.step = 0
         if resumed is not None:
@@ -174,11 +175,14 @@ class Trainer:
         self.opt.zero_grad(set_to_none=True)
         t = to_tensors(self.global_batch(step), self.device)
         with self._autocast():
-            pred, mu, logvar = self.module(t["images"], t["proprio"], t["torque"], t["actions"], t["is_pad"], t["noise"])
+            pred, mu, logvar = self.module(
+                t["images"], t["proprio"], t["torque"], t["actions"], t["is_pad"], t["noise"]
+            )
             assert mu is not None and logvar is not None
-            losses = act_loss(pred.float(), t["actions"], t["is_pad"], mu.float(), logvar.float(),
-                              self.cfg.model.kl_weight)
-        losses["loss"].backward()
+            losses = act_loss(
+                pred.float(), t["actions"], t["is_pad"], mu.float(), logvar.float(), self.cfg.model.kl_weight
+            )
+        losses["loss"].backward()  # type: ignore[no-untyped-call]
         return {k: v.detach() for k, v in losses.items()}
 
     def train_step(self) -> dict[str, float]:
@@ -196,8 +200,9 @@ class Trainer:
         for b in self.val_sampler.fixed(32):
             t = to_tensors(b, self.device)
             with self._autocast():
-                pred, mu, logvar = self.model(t["images"], t["proprio"], t["torque"], t["actions"], t["is_pad"],
-                                              t["noise"])
+                pred, mu, logvar = self.model(
+                    t["images"], t["proprio"], t["torque"], t["actions"], t["is_pad"], t["noise"]
+                )
                 prior, _, _ = self.model(t["images"], t["proprio"], t["torque"])
             assert mu is not None and logvar is not None
             l1s.append(float(act_loss(pred.float(), t["actions"], t["is_pad"], mu, logvar, 0.0)["l1"]))
@@ -273,7 +278,7 @@ class Trainer:
             w = csv.DictWriter(f, fieldnames=cols, extrasaction="ignore")
             w.writeheader()
             for r in self.history:
-                w.writerow({k: (r[k] if k in r else "") for k in cols})
+                w.writerow({k: r.get(k, "") for k in cols})
         plot_curves(self.history, self.run_dir / "loss.png")
 
 
@@ -308,7 +313,9 @@ def dump_gradients(trainer: Trainer, path: Path) -> None:
 
     trainer.gradients(0)
     if trainer.dist.main:
-        grads = {n: p.grad.detach().cpu().contiguous() for n, p in trainer.model.named_parameters() if p.grad is not None}
+        grads = {
+            n: p.grad.detach().cpu().contiguous() for n, p in trainer.model.named_parameters() if p.grad is not None
+        }
         save_file(grads, str(path))
 
 

@@ -45,8 +45,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     m.add_argument("--enc-layers", type=int)
     m.add_argument("--kl-weight", type=float)
     m.add_argument("--dropout", type=float, help="transformer dropout (paper: 0.1)")
-    m.add_argument("--backbone-weights", default="", metavar="FILE",
-                   help="torchvision ResNet-18 ImageNet weights (.pth or .safetensors); default random init")
+    m.add_argument(
+        "--backbone-weights",
+        default="",
+        metavar="FILE",
+        help="torchvision ResNet-18 ImageNet weights (.pth or .safetensors); default random init",
+    )
     t = p.add_argument_group("optimisation (tab:app_train defaults)")
     t.add_argument("--steps", type=int, default=20000)
     t.add_argument("--batch", type=int, default=32, help="global batch (split across DDP processes)")

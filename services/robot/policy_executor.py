@@ -33,8 +33,9 @@ from tripilot.shared.config import setting
 
 @dataclass(frozen=True)
 class PolicyExecConfig:
-    rate_hz: float = setting(50.0, "Rate at which policy actions are executed (tab:app_timing)", min=1.0, max=500.0,
-                             unit="Hz")
+    rate_hz: float = setting(
+        50.0, "Rate at which policy actions are executed (tab:app_timing)", min=1.0, max=500.0, unit="Hz"
+    )
     aggregation_k: float = setting(
         0.01, "Temporal-aggregation decay k in w_j = exp(-k j), j = 0 for the oldest covering chunk", min=0.0
     )
@@ -42,8 +43,11 @@ class PolicyExecConfig:
         300.0, "Drop a chunk that arrives later than this after its observation", min=1.0, max=5000.0, unit="ms"
     )
     freshness_ms: float = setting(
-        300.0, "Hold when no chunk was accepted for this long (the policy's freshness budget)", min=10.0,
-        max=5000.0, unit="ms"
+        300.0,
+        "Hold when no chunk was accepted for this long (the policy's freshness budget)",
+        min=10.0,
+        max=5000.0,
+        unit="ms",
     )
     max_chunks: int = setting(32, "Chunks kept for aggregation (older ones are forgotten)", min=1, max=1000)
 
@@ -56,7 +60,7 @@ class _Chunk:
     order: int
 
     def row(self, now_s: float) -> int | None:
-        i = int(math.floor((now_s - self.t_obs_s) / self.dt_s + 0.5))
+        i = math.floor((now_s - self.t_obs_s) / self.dt_s + 0.5)
         return i if 0 <= i < len(self.actions) else None
 
     @property

@@ -457,13 +457,18 @@ class RobotService:
         if chunk.action_names != m.POLICY_ACTION_NAMES:
             from tripilot.shared.errors import MessageError
 
-            self.node.bad_message(self._chunks.key, MessageError("invalid", f"action names {chunk.action_names[:4]}..."))
+            self.node.bad_message(
+                self._chunks.key, MessageError("invalid", f"action names {chunk.action_names[:4]}...")
+            )
             return
         with self._lock:
             ok = self.executor.add(chunk.actions, chunk.obs_t_mono_ns * 1e-9, chunk.dt_ms * 1e-3, rec.t_recv_ns * 1e-9)
         if not ok:
-            log.debug("policy chunk %d dropped (late: %.0f ms after its observation)", chunk.header.seq,
-                      (rec.t_recv_ns - chunk.obs_t_mono_ns) * 1e-6)
+            log.debug(
+                "policy chunk %d dropped (late: %.0f ms after its observation)",
+                chunk.header.seq,
+                (rec.t_recv_ns - chunk.obs_t_mono_ns) * 1e-6,
+            )
 
     def _policy_refusal(self) -> str:
         """Why POLICY cannot engage now ("" if it can): fresh chunks, and their pose near the measured one."""
