@@ -100,7 +100,10 @@ _DEG_Q = math.radians(0.001)  # joint angle feedback resolution
 class MujocoBackendConfig:
     """The simulated robot: scene, physics rate, sensors, and how wire gains map to joint gains."""
 
-    scene: str = setting("empty", "Scene to build: empty, room or corridor (tripilot.shared.description.SCENES)")
+    scene: str = setting(
+        "empty",
+        "Scene to build: empty, room, corridor, cube_transfer or cube_pick_place (tripilot.shared.description.SCENES)",
+    )
     physics_dt_s: float = setting(0.001, "Physics time step (at least 500 Hz)", min=0.0001, max=0.002, unit="s")
     cameras_enabled: bool = setting(True, "Render the head and wrist cameras (a dedicated render thread)")
     camera_names: tuple[str, ...] = setting(desc.CAMERA_NAMES, "Which cameras to render")

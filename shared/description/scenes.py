@@ -10,6 +10,10 @@ group and collide with the robot. Names of documented positions are in ``landmar
   with three small objects in front of the start pose, for the demo.
 * ``corridor``: a 2 m wide lane along +x with obstacle faces at known x in front of
   the start pose and a 0.70 m passage, for the feedback on/off experiment.
+* ``cube_transfer``: a table in reach of both arms with a 4 cm cube in front of the right arm
+  (CubeTransfer; the task randomises the cube within the documented box at reset).
+* ``cube_pick_place``: the same start table and cube, and a goal table 1.0 m to the robot's left
+  with a marked 12 cm goal square (CubePickPlace: base motion and both arms).
 """
 
 from __future__ import annotations
@@ -160,6 +164,80 @@ def _build_corridor(world: ET.Element) -> None:
     env_box(world, "passage_right", (0.5 * (p0 + p1), -0.5 * (g + y_w), 0.3), half, (0.3, 0.5, 0.7, 1))
 
 
+# --------------------------------------------------------------------------- policy tasks (docs/tasks.md)
+
+TASK_TABLE = MappingProxyType(
+    {
+        "table_x_min_m": 0.45,
+        "table_x_max_m": 1.05,
+        "table_y_half_m": 0.45,
+        "table_top_z_m": 0.75,
+        "cube_half_m": 0.02,
+        "cube_x_m": 0.62,  # nominal; reset samples x in [0.58, 0.66], y in [-0.26, -0.14]
+        "cube_y_m": -0.20,
+        "cube_x_range_m": 0.04,
+        "cube_y_range_m": 0.06,
+        "goal_table_x_m": 0.0,
+        "goal_table_y_m": 1.0,
+        "goal_table_half_m": 0.3,
+        "goal_x_m": 0.0,
+        "goal_y_m": 1.0,
+        "goal_half_m": 0.06,
+    }
+)
+
+
+def _task_table(world: ET.Element, prefix: str, cx: float, cy: float, hx: float, hy: float) -> None:
+    top_z, top_t = TASK_TABLE["table_top_z_m"], 0.015
+    wood = (0.55, 0.38, 0.22, 1.0)
+    env_box(world, f"{prefix}table_top", (cx, cy, top_z - top_t), (hx, hy, top_t), wood)
+    leg_h = 0.5 * (top_z - 2 * top_t)
+    for i, (sx, sy) in enumerate(((-1, -1), (-1, 1), (1, -1), (1, 1))):
+        lx, ly = cx + sx * (hx - 0.04), cy + sy * (hy - 0.04)
+        env_box(world, f"{prefix}table_leg{i}", (lx, ly, leg_h), (0.02, 0.02, leg_h), wood)
+
+
+def _task_cube(world: ET.Element) -> None:
+    t = TASK_TABLE
+    h = t["cube_half_m"]
+    free_body(
+        world,
+        "cube",
+        (t["cube_x_m"], t["cube_y_m"], t["table_top_z_m"] + h),
+        {"type": "box", "size": (h, h, h), "rgba": (0.85, 0.15, 0.12, 1.0), "friction": (1.5, 0.01, 0.001)},
+        0.05,
+    )
+
+
+def _build_cube_transfer(world: ET.Element) -> None:
+    t = TASK_TABLE
+    x0, x1 = t["table_x_min_m"], t["table_x_max_m"]
+    _task_table(world, "", 0.5 * (x0 + x1), 0.0, 0.5 * (x1 - x0), t["table_y_half_m"])
+    _task_cube(world)
+
+
+def _build_cube_pick_place(world: ET.Element) -> None:
+    _build_cube_transfer(world)
+    t = TASK_TABLE
+    g = t["goal_table_half_m"]
+    _task_table(world, "goal_", t["goal_table_x_m"], t["goal_table_y_m"], g, g)
+    # The goal square: a visual marker only (no collision), 1 mm above the goal table.
+    ET.SubElement(
+        world,
+        "geom",
+        {
+            "name": "goal_marker",
+            "type": "box",
+            "pos": f"{t['goal_x_m']} {t['goal_y_m']} {t['table_top_z_m'] + 0.001}",
+            "size": f"{t['goal_half_m']} {t['goal_half_m']} 0.001",
+            "rgba": "0.2 0.8 0.3 0.6",
+            "contype": "0",
+            "conaffinity": "0",
+            "group": "2",
+        },
+    )
+
+
 SCENES: dict[str, Scene] = {
     "empty": Scene("empty", "Floor only.", _build_empty),
     "room": Scene(
@@ -175,6 +253,19 @@ SCENES: dict[str, Scene] = {
         "end wall at x = 4.5 m.",
         _build_corridor,
         landmarks=CORRIDOR,
+    ),
+    "cube_transfer": Scene(
+        "cube_transfer",
+        "CubeTransfer: table (top 0.75 m, x = 0.45 to 1.05 m) in reach of both arms, 4 cm cube in front of the "
+        "right arm.",
+        _build_cube_transfer,
+        landmarks=TASK_TABLE,
+    ),
+    "cube_pick_place": Scene(
+        "cube_pick_place",
+        "CubePickPlace: the CubeTransfer table and cube, plus a goal table 1.0 m to the left with a 12 cm goal square.",
+        _build_cube_pick_place,
+        landmarks=TASK_TABLE,
     ),
 }
 
