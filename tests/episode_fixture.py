@@ -100,3 +100,79 @@ def write_dataset(root: Path, episodes: int = 4, n: int = 40, seed: int = 0, **k
     for i in range(episodes):
         write_episode(root / f"episode_{i:06d}.hdf5", n=n, seed=seed + i, **kw)  # type: ignore[arg-type]
     return root
+
+
+def write_lerobot(root: Path, episodes: int = 2, n: int = 20, fps: int = 50, hw: tuple[int, int] = (48, 64)) -> Path:
+    """A LeRobotDataset v3 folder as the recorder's export writes it (INTERFACES.md): parquet + one mp4 per camera."""
+    import av
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    (root / "meta" / "episodes" / "chunk-000").mkdir(parents=True, exist_ok=True)
+    (root / "data" / "chunk-000").mkdir(parents=True, exist_ok=True)
+    cols: dict[str, list] = {
+        k: []
+        for k in (
+            "action",
+            "observation.state",
+            "observation.effort",
+            "observation.base_velocity",
+            "timestamp",
+            "frame_index",
+            "episode_index",
+            "index",
+            "task_index",
+        )
+    }
+    ep_rows: dict[str, list] = {"episode_index": [], "length": []}
+    h, w = hw
+    for ci, cam in enumerate(CAMS):
+        key = f"observation.images.{cam}"
+        path = root / "videos" / key / "chunk-000" / "file-000.mp4"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with av.open(str(path), "w") as out:
+            stream = out.add_stream("mpeg4", rate=fps)
+            stream.width, stream.height, stream.pix_fmt = w, h, "yuv420p"
+            k = 0
+            for _ep in range(episodes):
+                for i in range(n):
+                    img = np.zeros((h, w, 3), dtype=np.uint8)
+                    img[..., ci] = int(255 * i / max(n - 1, 1))
+                    frame = av.VideoFrame.from_ndarray(img, format="rgb24")
+                    frame.pts = k
+                    k += 1
+                    for pkt in stream.encode(frame):
+                        out.mux(pkt)
+            for pkt in stream.encode():
+                out.mux(pkt)
+        ep_rows[f"videos/{key}/chunk_index"] = [0] * episodes
+        ep_rows[f"videos/{key}/file_index"] = [0] * episodes
+        ep_rows[f"videos/{key}/from_timestamp"] = [ep * n / fps for ep in range(episodes)]
+        ep_rows[f"videos/{key}/to_timestamp"] = [(ep + 1) * n / fps for ep in range(episodes)]
+    for ep in range(episodes):
+        a = episode_arrays(n, seed=ep)
+        for i in range(n):
+            cols["action"].append(np.concatenate([a["base_action"][i], a["action"][i]]).tolist())
+            cols["observation.state"].append(a["qpos"][i].tolist())
+            cols["observation.effort"].append(a["effort"][i].tolist())
+            cols["observation.base_velocity"].append(a["base_velocity"][i].tolist())
+            cols["timestamp"].append(i / fps)
+            cols["frame_index"].append(i)
+            cols["episode_index"].append(ep)
+            cols["index"].append(ep * n + i)
+            cols["task_index"].append(0)
+        ep_rows["episode_index"].append(ep)
+        ep_rows["length"].append(n)
+    pq.write_table(pa.table(cols), root / "data" / "chunk-000" / "file-000.parquet")
+    pq.write_table(pa.table(ep_rows), root / "meta" / "episodes" / "chunk-000" / "file-000.parquet")
+    pq.write_table(pa.table({"task_index": [0], "task": ["synthetic"]}), root / "meta" / "tasks.parquet")
+    info = {
+        "codebase_version": "v3.0",
+        "fps": fps,
+        "data_path": "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet",
+        "video_path": "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4",
+        "total_episodes": episodes,
+        "total_frames": episodes * n,
+    }
+    (root / "meta" / "info.json").write_text(json.dumps(info))
+    return root

@@ -16,7 +16,7 @@ torch = pytest.importorskip("torch")
 pytest.importorskip("h5py")
 
 from tests.conftest import REPO, free_port  # noqa: E402
-from tests.episode_fixture import episode_arrays, write_dataset  # noqa: E402
+from tests.episode_fixture import episode_arrays, write_dataset, write_lerobot  # noqa: E402
 from tripilot.services.policy import checkpoint  # noqa: E402
 from tripilot.services.policy.data import ChunkSampler, compute_stats, load_dataset  # noqa: E402
 from tripilot.services.policy.model import TINY  # noqa: E402
@@ -66,6 +66,24 @@ def test_native_episode_layout(demos: Path) -> None:
     assert actions.shape == (8, 17) and is_pad.tolist() == [False] * 5 + [True] * 3
     assert np.allclose(stats.action.denorm(actions[4:]), e.action[29]), "padding repeats the last action"
     assert s.sample(e, 3)[0][1].max() == 0.0, "a missing frame is a black image"
+
+
+def test_lerobot_v3_folder_reads_like_native_episodes(tmp_path: Path) -> None:
+    pytest.importorskip("av")
+    pytest.importorskip("pyarrow")
+    eps = load_dataset(write_lerobot(tmp_path / "lr", episodes=2, n=20), CAMS)
+    assert [len(e) for e in eps] == [20, 20]
+    a = episode_arrays(20, seed=1)
+    e = eps[1]
+    assert np.allclose(e.proprio, np.concatenate([a["qpos"], a["base_velocity"]], axis=1), atol=1e-6)
+    assert np.allclose(e.action, np.concatenate([a["base_action"], a["action"]], axis=1), atol=1e-6)
+    assert np.allclose(e.torque, a["effort"], atol=1e-6)
+    # Frames come from the right episode and time: the fixture's brightness ramps within each episode.
+    from tripilot.services.policy.data import decode_jpeg
+
+    first, last = decode_jpeg(e.frames["head"][0], (48, 64)), decode_jpeg(e.frames["head"][19], (48, 64))
+    assert first[0].mean() < 0.15 and last[0].mean() > 0.85
+    assert decode_jpeg(e.frames["left_wrist"][19], (48, 64))[1].mean() > 0.85, "each camera its own video"
 
 
 def test_co_training_samples_by_weight(demos: Path, tmp_path: Path) -> None:

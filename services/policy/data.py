@@ -18,7 +18,6 @@ import logging
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
@@ -147,6 +146,7 @@ def _jpeg(rgb: np.ndarray) -> bytes:
 
 def read_lerobot(root: Path, cameras: Sequence[str]) -> list[Episode]:
     """A LeRobotDataset v3 folder (meta/info.json, data/*.parquet, videos/<key>/*.mp4; INTERFACES.md)."""
+    import pyarrow as pa
     import pyarrow.parquet as pq
 
     info_path = root / "meta" / "info.json"
@@ -156,28 +156,38 @@ def read_lerobot(root: Path, cameras: Sequence[str]) -> list[Episode]:
     version = str(info.get("codebase_version", ""))
     if not version.startswith("v3"):
         raise DatasetError(f"{root}: codebase_version {version!r}, this reader speaks v3.x")
-    data = pq.read_table(sorted((root / "data").glob("chunk-*/file-*.parquet"))[0].parent.parent).to_pandas()
+    data_files = sorted((root / "data").glob("chunk-*/file-*.parquet"))
+    ep_files = sorted((root / "meta" / "episodes").glob("chunk-*/file-*.parquet"))
+    if not data_files or not ep_files:
+        raise DatasetError(f"{root}: no data/chunk-*/file-*.parquet or meta/episodes/chunk-*/file-*.parquet")
+    data = pa.concat_tables([pq.read_table(p) for p in data_files])
     for col in ("action", "observation.state", "observation.effort", "observation.base_velocity", "episode_index"):
-        if col not in data.columns:
+        if col not in data.column_names:
             raise DatasetError(f"{root}: data has no column {col!r}")
-    episodes_meta = pq.read_table(root / "meta" / "episodes").to_pandas().set_index("episode_index")
+    meta = pa.concat_tables([pq.read_table(p) for p in ep_files]).to_pydict()
+    meta_row = {int(e): i for i, e in enumerate(meta["episode_index"])}
     video_tpl = info.get("video_path", "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4")
+    ep_index = np.asarray(data.column("episode_index").to_numpy())
+    order = np.argsort(np.asarray(data.column("index").to_numpy()), kind="stable")
+
+    def column(name: str, rows: np.ndarray) -> np.ndarray:
+        return np.asarray(data.column(name).take(pa.array(rows)).to_pylist(), dtype=np.float32)
+
     cache: dict[Path, tuple[np.ndarray, list[np.ndarray]]] = {}
     out = []
-
-    def stack(rows: Any, col: str) -> np.ndarray:
-        return np.stack(rows[col].to_numpy()).astype(np.float32)
-
-    for ep, rows in data.sort_values("index").groupby("episode_index"):
-        proprio = np.concatenate([stack(rows, "observation.state"), stack(rows, "observation.base_velocity")], axis=1)
-        ts = rows["timestamp"].to_numpy(dtype=np.float64)
+    for ep in sorted(set(ep_index.tolist())):
+        rows = order[ep_index[order] == ep]
+        proprio = np.concatenate([column("observation.state", rows), column("observation.base_velocity", rows)], 1)
+        ts = np.asarray(data.column("timestamp").take(pa.array(rows)).to_pylist(), dtype=np.float64)
         frames: dict[str, list[bytes]] = {}
-        meta = episodes_meta.loc[ep]
+        if ep not in meta_row:
+            raise DatasetError(f"{root}: episode {ep} is not in meta/episodes")
+        r = meta_row[ep]
         for cam in cameras:
             key = f"observation.images.{cam}"
             try:
-                chunk, file = int(meta[f"videos/{key}/chunk_index"]), int(meta[f"videos/{key}/file_index"])
-                t0 = float(meta[f"videos/{key}/from_timestamp"])
+                chunk, file = int(meta[f"videos/{key}/chunk_index"][r]), int(meta[f"videos/{key}/file_index"][r])
+                t0 = float(meta[f"videos/{key}/from_timestamp"][r])
             except KeyError:
                 raise DatasetError(f"{root}: meta/episodes has no video entry for {key!r}") from None
             path = root / video_tpl.format(video_key=key, chunk_index=chunk, file_index=file)
@@ -186,9 +196,8 @@ def read_lerobot(root: Path, cameras: Sequence[str]) -> list[Episode]:
             times, images = cache[path]
             idx = np.clip(np.searchsorted(times, t0 + ts - 1e-4), 0, len(images) - 1)
             frames[cam] = [_jpeg(images[i]) for i in idx]
-        out.append(
-            Episode(f"episode_{int(ep):06d}", proprio, stack(rows, "observation.effort"), stack(rows, "action"), frames)
-        )
+        effort, action = column("observation.effort", rows), column("action", rows)
+        out.append(Episode(f"episode_{int(ep):06d}", proprio, effort, action, frames))
     return out
 
 
