@@ -35,7 +35,7 @@ def _checkpoint(path: Path, state: m.RobotState) -> Path:
     q, g = state.arm_q_rad, state.gripper_m
     qpos = np.concatenate([q[0:6], g[0:1], q[6:12], g[1:2]])
     action_mean = np.concatenate([[VX, 0.0, 0.0], qpos])
-    cfg = replace(TINY, image_hw=(32, 32), chunk=50)
+    cfg = replace(TINY, image_hw=(32, 32), chunk=100)  # 2 s: covers the latency of a loaded 2-core host
     torch.manual_seed(0)
     model = ACT(cfg)
     tiny = np.full(17, 1e-4)  # the network's output barely moves the action off its mean
@@ -84,14 +84,14 @@ def test_closed_loop_policy_drives_and_holds_when_silent(procs, tmp_path: Path) 
                 "--set",
                 "threads=1",
                 "--set",
-                "max_obs_age_ms=1000",
+                "max_obs_age_ms=400",
                 "--set",
                 "max_frame_skew_ms=1000",
             ],
         )
         procs.append(policy)
         first = wait_for(chunks.get, 120, "a policy chunk").msg
-        assert first.actions.shape == (50, 17) and first.action_names == m.POLICY_ACTION_NAMES
+        assert first.actions.shape == (100, 17) and first.action_names == m.POLICY_ACTION_NAMES
         assert np.allclose(first.actions[:, 0], VX, atol=1e-3)
 
         def ask(mode: str) -> m.ModeReply:
