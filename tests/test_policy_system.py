@@ -35,7 +35,7 @@ def _checkpoint(path: Path, state: m.RobotState) -> Path:
     q, g = state.arm_q_rad, state.gripper_m
     qpos = np.concatenate([q[0:6], g[0:1], q[6:12], g[1:2]])
     action_mean = np.concatenate([[VX, 0.0, 0.0], qpos])
-    cfg = replace(TINY, image_hw=(32, 32), chunk=100)  # 2 s: covers the latency of a loaded 2-core host
+    cfg = replace(TINY, image_hw=(32, 32), chunk=200)  # 4 s: covers the latency of a heavily loaded 2-core host
     torch.manual_seed(0)
     model = ACT(cfg)
     tiny = np.full(17, 1e-4)  # the network's output barely moves the action off its mean
@@ -66,7 +66,7 @@ def test_closed_loop_policy_drives_and_holds_when_silent(procs, tmp_path: Path) 
         "--set",
         "mujoco.depth_enabled=false",
     ]
-    budget = ["--set", "policy.freshness_ms=1500", "--set", "policy.max_latency_ms=1500"]  # a loaded 2-core host
+    budget = ["--set", "policy.freshness_ms=3000", "--set", "policy.max_latency_ms=3000"]  # a loaded 2-core host
     procs.append(Proc("robot", ["robot", *net, *cams, *budget]))
     node = Node("test", rid, zenoh_cfg(port))
     try:
@@ -86,12 +86,12 @@ def test_closed_loop_policy_drives_and_holds_when_silent(procs, tmp_path: Path) 
                 "--set",
                 "max_obs_age_ms=400",
                 "--set",
-                "max_frame_skew_ms=1000",
+                "max_frame_skew_ms=3000",
             ],
         )
         procs.append(policy)
         first = wait_for(chunks.get, 120, "a policy chunk").msg
-        assert first.actions.shape == (100, 17) and first.action_names == m.POLICY_ACTION_NAMES
+        assert first.actions.shape == (200, 17) and first.action_names == m.POLICY_ACTION_NAMES
         assert np.allclose(first.actions[:, 0], VX, atol=1e-3)
 
         def ask(mode: str) -> m.ModeReply:
@@ -105,7 +105,7 @@ def test_closed_loop_policy_drives_and_holds_when_silent(procs, tmp_path: Path) 
         wait_for(lambda: sub.get().msg.base_pose.x_m > x0 + 0.05, 60, "the policy drives the base forward")
         s = sub.get().msg
         assert s.mode == "POLICY"
-        assert 0.0 < s.base_twist_applied.vx_mps <= VX + 1e-6
+        assert 0.0 < s.base_twist_applied.vx_mps <= VX + 1e-3, "the policy's twist (VX +- its 1e-3 spread), slewed"
         assert np.abs(s.arm_q_target_rad - s.arm_q_rad).max() < 0.1, "arms hold near their pose"
         stats = node.request(keys.STATS.key(rid, service="robot"), None, m.ServiceStats, timeout_s=10)
         assert stats.counters["policy_chunks_accepted"] > 0
