@@ -101,6 +101,11 @@ COMMANDS: dict[str, Command] = {
             service=True,
             config_class="PolicyServiceConfig",
         ),
+        Command(
+            "calibrate",
+            "calibrate the head and wrist cameras (ChArUco board, SE(3) solve) and write the calibration file",
+            "tripilot.services.calibrate",
+        ),
     )
 }
 
