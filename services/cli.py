@@ -121,6 +121,16 @@ COMMANDS: dict[str, Command] = {
         Command("doctor", "check a rig config against this machine and name what is wrong", "tripilot.services.doctor"),
         Command("field", "train or inspect the manipulability field artifact", "tripilot.services.field_cli"),
         Command(
+            "train", "train (torque-augmented) ACT on recorded demonstrations", "tripilot.services.policy.train_cli"
+        ),
+        Command(
+            "policy",
+            "run the ACT policy service: 10 Hz inference, action chunks for the robot's POLICY mode",
+            "tripilot.services.policy.service",
+            service=True,
+            config_class="PolicyServiceConfig",
+        ),
+        Command(
             "calibrate",
             "calibrate the head and wrist cameras (ChArUco board, SE(3) solve) and write the calibration file",
             "tripilot.services.calibrate",
