@@ -62,6 +62,21 @@ class Samples:
             self.count = 0
 
 
+def raise_thread_priority(name: str, nice: int | None) -> None:
+    """Give the calling thread a higher scheduling weight (a lower nice value), if we may.
+
+    A safety loop (watchdog, haptics) that a busy host starves is late exactly when it matters; on
+    Linux a thread's nice value is set through its thread id. Without the privilege (CAP_SYS_NICE) the
+    thread runs at normal priority and says so once.
+    """
+    if nice is None or not hasattr(os, "setpriority"):
+        return
+    try:
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), nice)
+    except OSError as exc:
+        log.info("loop %s: runs at normal priority (nice %d not permitted: %s)", name, nice, exc)
+
+
 class RateLoop:
     """Run ``body(now_s)`` at ``rate_hz`` until ``stop`` is set.
 
@@ -87,18 +102,7 @@ class RateLoop:
         self.nice = nice
 
     def _raise_priority(self) -> None:
-        """Give this loop's thread a higher scheduling weight (a lower nice value), if we may.
-
-        A safety loop (watchdog, haptics) that a busy host starves is late exactly when it matters; on
-        Linux a thread's nice value is set through its thread id. Without the privilege (CAP_SYS_NICE) the
-        loop runs at normal priority and says so once.
-        """
-        if self.nice is None or not hasattr(os, "setpriority"):
-            return
-        try:
-            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), self.nice)
-        except OSError as exc:
-            log.info("loop %s: runs at normal priority (nice %d not permitted: %s)", self.name, self.nice, exc)
+        raise_thread_priority(self.name, self.nice)
 
     def run(self, body: Callable[[float], None], stop: threading.Event) -> None:
         self._raise_priority()

@@ -109,13 +109,19 @@ class Struct(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=Tr
 
 
 class Header(Struct, frozen=True):
-    """Stamped by the sender's publisher; see :class:`Stamper`."""
+    """Stamped by the sender's publisher; see :class:`Stamper`.
+
+    ``session`` is a random id drawn once per sending process (:data:`PROCESS_SESSION`): ``seq`` is ordered
+    within one (source, session), so a publisher restarted under the same source name (same host name and
+    PID, as in a container) starts a new sequence that receivers accept instead of dropping as replays.
+    """
 
     schema: Annotated[int, Meta(ge=0)]
     source: Annotated[str, Meta(max_length=256)]
     seq: Annotated[int, Meta(ge=0)]
     t_mono_ns: Annotated[int, Meta(ge=0)]
     t_wall_ns: Annotated[int, Meta(ge=0)]
+    session: Annotated[int, Meta(ge=0, le=(1 << 63) - 1)] = 0
 
 
 class Message(Struct, frozen=True):
@@ -161,7 +167,26 @@ def encode(msg: Message) -> bytes:
 
 
 def decode(payload: bytes | bytearray | memoryview, expect: type[M] | None = None) -> M:
-    """Decode and validate a payload; raise :class:`MessageError` on any problem."""
+    """Decode and validate a payload; raise :class:`MessageError` on any problem, never anything else.
+
+    Nesting depth is bounded by the decoder: msgspec stops at the interpreter's recursion limit and
+    raises ``RecursionError`` (a 1 KB "nesting bomb" of a thousand nested arrays does that), which is
+    reported as ``malformed`` ("nested too deeply"); the payload size limits bound the work before that.
+    Every other exception the decoder or a validator can raise becomes a :class:`MessageError` too, so
+    a callback that catches ``MessageError`` has caught everything a hostile payload can cause. (A
+    pre-scan of the nesting in Python would cost more than the decode itself on the command path.)
+    """
+    try:
+        return _decode(payload, expect)
+    except MessageError:
+        raise
+    except RecursionError:
+        raise MessageError("malformed", "nested too deeply") from None
+    except Exception as exc:  # anything else a hostile payload can provoke is still a bad payload
+        raise MessageError("malformed", f"{type(exc).__name__}: {str(exc)[:200]}") from None
+
+
+def _decode(payload: bytes | bytearray | memoryview, expect: type[M] | None) -> M:
     if len(payload) > MAX_PAYLOAD_BYTES:
         raise MessageError("oversized", f"{len(payload)} bytes > {MAX_PAYLOAD_BYTES}")
     try:
@@ -190,15 +215,33 @@ def decode(payload: bytes | bytearray | memoryview, expect: type[M] | None = Non
     return msg  # type: ignore[no-any-return]
 
 
+def _new_session() -> int:
+    return int.from_bytes(os.urandom(8), "little") >> 1 or 1
+
+
+#: This process's session id (see :class:`Header`); a forked child draws its own.
+PROCESS_SESSION = _new_session()
+
+
+def _after_fork() -> None:
+    global PROCESS_SESSION
+    PROCESS_SESSION = _new_session()
+
+
+os.register_at_fork(after_in_child=_after_fork)
+
+
 class Stamper:
-    """Makes headers for one publisher: one sequence counter, this process's source name.
+    """Makes headers for one publisher: one sequence counter, this process's source name and session.
 
     Safe to call from several threads (the counter is an ``itertools.count``, atomic in CPython).
+    ``session`` defaults to :data:`PROCESS_SESSION`; tests pass their own to play a restarted process.
     """
 
-    def __init__(self, source: str, version: int = 1) -> None:
+    def __init__(self, source: str, version: int = 1, *, session: int | None = None) -> None:
         self.source = source
         self.version = version
+        self.session = PROCESS_SESSION if session is None else session
         self._counter = itertools.count(1)
 
     def __call__(self) -> Header:
@@ -208,6 +251,7 @@ class Stamper:
             seq=next(self._counter),
             t_mono_ns=time.monotonic_ns(),
             t_wall_ns=time.time_ns(),
+            session=self.session,
         )
 
 

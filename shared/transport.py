@@ -22,6 +22,7 @@ import re
 import struct
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Generic, Literal, TypeVar
@@ -186,13 +187,62 @@ _QOS: dict[str, dict[str, Any]] = {
 
 @dataclass(frozen=True)
 class Received(Generic[M]):
-    """A decoded message and when it arrived, on the receiver's monotonic clock."""
+    """A decoded message and when it arrived, on the receiver's monotonic clock.
+
+    ``excess_ns`` is how much longer this message took than the quickest one seen from its sender
+    (:class:`SenderClock`): a message buffered through a stall arrives with the stall as excess. Ages
+    count from ``t_sent_ns``, the arrival time less that excess, so a message is never younger than it
+    was when its sender stamped it, whatever its arrival time says.
+    """
 
     msg: M
     t_recv_ns: int
+    excess_ns: int = 0
+
+    @property
+    def t_sent_ns(self) -> int:
+        """When the sender stamped it, on our clock (plus the sender's quickest observed delivery)."""
+        return self.t_recv_ns - self.excess_ns
 
     def age_s(self, now_ns: int | None = None) -> float:
-        return ((now_ns if now_ns is not None else time.monotonic_ns()) - self.t_recv_ns) * 1e-9
+        return ((now_ns if now_ns is not None else time.monotonic_ns()) - self.t_sent_ns) * 1e-9
+
+
+class SenderClock:
+    """Judges a message's age on its sender's clock without assuming the two clocks are synchronised.
+
+    For each sender (source, session) it keeps the smallest ``arrival - send`` offset observed, i.e.
+    clock offset plus the quickest delivery. A message's *excess delay* is its own offset minus that
+    minimum: zero on an idle network, the stall's length for a message buffered through a stall. The
+    minimum is taken over the last ``window`` one-second buckets that saw traffic (not wall time), so
+    it survives a stall of any length, follows clock drift, and re-baselines within about ``window``
+    seconds after a lasting change of path latency (until then such messages count as late: safe).
+    The first message of a sender has excess 0: it can only look as old as its arrival, never younger.
+    """
+
+    BUCKET_NS = 1_000_000_000
+
+    def __init__(self, window: int = 10, max_senders: int = 64) -> None:
+        self.window = window
+        self.max_senders = max_senders
+        self._buckets: dict[tuple[str, int], deque[list[int]]] = {}
+
+    def excess_ns(self, sender: tuple[str, int], t_sent_ns: int, t_recv_ns: int) -> int:
+        offset = t_recv_ns - t_sent_ns
+        buckets = self._buckets.get(sender)
+        if buckets is None:
+            if len(self._buckets) >= self.max_senders:
+                self._buckets.pop(next(iter(self._buckets)))
+            buckets = self._buckets[sender] = deque(maxlen=self.window)
+        if not buckets or t_recv_ns - buckets[-1][0] >= self.BUCKET_NS:
+            buckets.append([t_recv_ns, offset])
+        elif offset < buckets[-1][1]:
+            buckets[-1][1] = offset
+        best = min(b[1] for b in buckets)
+        return max(0, offset - best)
+
+    def forget(self, sender: tuple[str, int]) -> None:
+        self._buckets.pop(sender, None)
 
 
 class Publisher(Generic[M]):
@@ -220,10 +270,15 @@ class Publisher(Generic[M]):
 class Latest(Generic[M]):
     """Latest-value subscriber: keeps only the newest message, never a queue.
 
-    Out-of-order or replayed messages from the same source (sequence not
-    increasing) are dropped and counted. ``on_message`` (optional) runs in
-    Zenoh's thread right after a message is accepted; keep it short.
+    Out-of-order or replayed messages from the same sender (source and session; sequence not
+    increasing) are dropped and counted. A new session under a known source name (a restarted
+    process) starts its own sequence and is accepted; late messages of the sessions it replaced are
+    dropped. Every accepted message carries its excess delay by the sender's clock (:class:`SenderClock`).
+    ``on_message`` (optional) runs in Zenoh's thread right after a message is accepted; keep it short.
     """
+
+    #: Sessions remembered per source as replaced (their late messages are dropped).
+    RETIRED_SESSIONS = 4
 
     def __init__(
         self,
@@ -238,11 +293,14 @@ class Latest(Generic[M]):
         self._node = node
         self._lock = threading.Lock()
         self._latest: Received[M] | None = None
-        self._last_seq: dict[str, int] = {}
+        self._last_seq: dict[str, tuple[int, int]] = {}  # source -> (session, last seq)
+        self._retired: dict[str, deque[int]] = {}
+        self.clock = SenderClock()
         self._on_message = on_message
         self.received = 0
         self.dropped_old = 0
         self.gaps = 0
+        self.new_sessions = 0
         self._sub = node.session.declare_subscriber(key, self._handle)
 
     def _handle(self, sample: zenoh.Sample) -> None:
@@ -252,30 +310,44 @@ class Latest(Generic[M]):
         except MessageError as exc:
             self._node.bad_message(str(sample.key_expr), exc)
             return
+        except Exception as exc:  # decode promises MessageError only; never let a payload raise in zenoh's thread
+            self._node.bad_message(str(sample.key_expr), MessageError("malformed", type(exc).__name__))
+            return
         h = msg.header
         with self._lock:
-            last = self._last_seq.get(h.source)
-            if last is not None and h.seq <= last:
+            known = self._last_seq.get(h.source)
+            if known is not None and known[0] != h.session:
+                retired = self._retired.setdefault(h.source, deque(maxlen=self.RETIRED_SESSIONS))
+                if h.session in retired:
+                    self.dropped_old += 1  # a late message of a session that has been replaced
+                    return
+                retired.append(known[0])
+                self.clock.forget((h.source, known[0]))
+                self.new_sessions += 1
+                log.info("%s: %s restarted (new session): its sequence starts again", self.key, h.source)
+                known = None
+            if known is not None and h.seq <= known[1]:
                 self.dropped_old += 1
                 return
-            if last is not None and h.seq > last + 1:
-                self.gaps += h.seq - last - 1
-            self._last_seq[h.source] = h.seq
-            rec = Received(msg, t_recv)
+            if known is not None and h.seq > known[1] + 1:
+                self.gaps += h.seq - known[1] - 1
+            self._last_seq[h.source] = (h.session, h.seq)
+            excess = self.clock.excess_ns((h.source, h.session), h.t_mono_ns, t_recv)
+            rec = Received(msg, t_recv, excess)
             self._latest = rec
             self.received += 1
         if self._on_message is not None:
             try:
                 self._on_message(rec)
-            except Exception:  # a handler bug must not kill zenoh's thread silently
-                log.exception("handler for %s failed", self.key)
+            except Exception as exc:  # a handler bug must not kill zenoh's thread, nor flood the log
+                self._node.handler_failed(self.key, exc)
 
     def get(self) -> Received[M] | None:
         with self._lock:
             return self._latest
 
     def fresh(self, max_age_s: float, now_ns: int | None = None) -> Received[M] | None:
-        """The latest message if it arrived within ``max_age_s`` (receiver clock), else None."""
+        """The latest message if it is at most ``max_age_s`` old (receiver clock, less its excess delay), else None."""
         rec = self.get()
         if rec is None or rec.age_s(now_ns) > max_age_s:
             return None
@@ -306,6 +378,7 @@ class Node:
         self._bad_lock = threading.Lock()
         self.bad_counts: dict[str, int] = {}
         self._bad_logged: set[tuple[str, str]] = set()
+        self.handler_errors: dict[str, int] = {}
         self.loops: list[RateLoop] = []
         self.counters: dict[str, float] = {}
         self.latencies: dict[str, Samples] = {}
@@ -344,16 +417,19 @@ class Node:
                     if query.payload is None:
                         raise MessageError("malformed", "empty request")
                     req = m.decode(query.payload.to_bytes(), expect=request_cls)
-                reply = handler(req)
+                reply = m.encode(handler(req))
             except MessageError as exc:
                 self.bad_message(key, exc)
-                query.reply_err(str(exc).encode())
+                with contextlib.suppress(zenoh.ZError):
+                    query.reply_err(str(exc).encode())
                 return
             except Exception as exc:
-                log.exception("%s: query handler for %s failed", self.service, key)
-                query.reply_err(f"internal error: {exc}".encode())
+                self.handler_failed(key, exc)
+                with contextlib.suppress(zenoh.ZError):
+                    query.reply_err(f"internal error: {type(exc).__name__}".encode())
                 return
-            query.reply(key, m.encode(reply))
+            with contextlib.suppress(zenoh.ZError):
+                query.reply(key, reply)
 
         self._declared.append(self.session.declare_queryable(key, on_query))
 
@@ -394,6 +470,25 @@ class Node:
         else:
             log.debug("%s: rejected payload on %s: %s", self.service, key, exc)
 
+    def handler_failed(self, key: str, exc: BaseException) -> None:
+        """A callback raised (a bug, not a bad payload): count it; the traceback once per (key, type), then debug."""
+        what = type(exc).__name__
+        with self._bad_lock:
+            n = self.handler_errors.get(key, 0) + 1
+            self.handler_errors[key] = n
+            first = (what, key) not in self._bad_logged
+            self._bad_logged.add((what, key))
+        if first:
+            log.error(
+                "%s: handler for %s failed (%s); further failures of this kind are counted, not logged",
+                self.service,
+                key,
+                what,
+                exc_info=exc,
+            )
+        else:
+            log.debug("%s: handler for %s failed again (%d): %s", self.service, key, n, exc)
+
     @property
     def bad_total(self) -> int:
         with self._bad_lock:
@@ -418,7 +513,7 @@ class Node:
             uptime_s=time.monotonic() - self.t_start,
             loops=tuple(lp.stats() for lp in self.loops),
             bad_messages=bad,
-            counters=dict(self.counters),
+            counters={**self.counters, "handler_errors": float(sum(self.handler_errors.values()))},
             latencies_ms={k: v.summary() for k, v in self.latencies.items()},
         )
 

@@ -467,3 +467,22 @@ def test_random_commands_never_produce_nan(scene: str) -> None:
         assert s.faults == ()
         assert (np.abs(s.arm_tau_nm) <= np.tile(desc.PIPER.tau_max_nm, 2) + 0.01).all()
     b.close()
+
+
+@pytest.mark.parametrize("vx, vy", [(1000.0, 1000.0), (-3.0, 0.4), (0.0, -7.0), (0.9, 0.9)])
+def test_the_simulated_base_limits_planar_speed_like_the_ranger_driver(vx: float, vy: float) -> None:
+    """Simulation and hardware agree: both limit the norm of (v_x, v_y), not each axis."""
+    from tripilot.shared.hardware.ranger.driver import plan_twist
+    from tripilot.shared.hardware.ranger.protocol import MotionMode
+    from tripilot.shared.hardware.rig import RangerConfig
+
+    b = backend("empty")
+    b.write_base(Twist2D(vx_mps=vx, vy_mps=vy))
+    sim_vx, sim_vy, _ = b._base_cmd
+    b.close()
+    cfg = RangerConfig()
+    hw = plan_twist(vx, vy, 0.0, MotionMode.PARALLEL, cfg)
+    assert cfg.max_linear_mps == pytest.approx(desc.ROBOT.base.v_max_mps)
+    assert math.hypot(sim_vx, sim_vy) == pytest.approx(min(math.hypot(vx, vy), desc.ROBOT.base.v_max_mps))
+    assert math.hypot(sim_vx, sim_vy) == pytest.approx(abs(hw.command.linear_mps), abs=1e-6)
+    assert math.atan2(sim_vy, sim_vx) == pytest.approx(math.atan2(vy, vx)), "direction kept"

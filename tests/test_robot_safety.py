@@ -128,3 +128,33 @@ def test_base_twist_is_clamped_and_slewed():
         out = f.base(Twist2D(vx_mps=5.0), t)
     assert out.vx_mps == pytest.approx(1.0)
     assert f.base(None, t + 0.01) == Twist2D()
+
+
+def test_a_burst_of_commands_within_one_millisecond_moves_the_target_one_millisecond_worth():
+    # An outside client sending thousands of commands a second: each must not earn its own time budget.
+    f = CommandFilter(spec(), SafetyConfig())
+    start = f.arm(np.full(12, 0.0), 0.0)
+    t = 0.010
+    out = f.arm(np.full(12, 1.5), t)
+    for _ in range(100):  # 100 commands in the next 1 ms
+        t += 10e-6
+        out = f.arm(np.full(12, 1.5), t)
+    moved = out - start
+    assert np.all(moved <= 3.0 * t + 1e-9), f"target ran ahead of the 3 rad/s limit: {moved[0]:.4f} rad in {t:.4f} s"
+    assert moved[0] == pytest.approx(3.0 * t)
+
+
+def test_the_base_speed_limit_is_on_the_planar_norm():
+    f = CommandFilter(spec(), SafetyConfig(base_v_max_mps=1.0, base_a_max_mps2=1.0))
+    f.base(Twist2D(), 0.0)
+    t = 0.0
+    for _ in range(400):
+        t += 0.01
+        out = f.base(Twist2D(vx_mps=1000.0, vy_mps=1000.0), t)
+    assert np.hypot(out.vx_mps, out.vy_mps) == pytest.approx(1.0)
+    assert out.vx_mps == pytest.approx(out.vy_mps), "direction kept"
+    # The slew is on the norm too: a diagonal start accelerates no faster than a straight one.
+    g = CommandFilter(spec(), SafetyConfig(base_v_max_mps=1.0, base_a_max_mps2=1.0))
+    g.base(Twist2D(), 0.0)
+    step = g.base(Twist2D(vx_mps=1.0, vy_mps=1.0), 0.01)
+    assert np.hypot(step.vx_mps, step.vy_mps) == pytest.approx(0.01)

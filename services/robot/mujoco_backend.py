@@ -511,13 +511,17 @@ class MujocoBackend:
             self._pending_arms = targets
 
     def write_base(self, twist: Twist2D) -> None:
-        """Store the base twist (base frame), clamped to the base's own limits."""
+        """Store the base twist (base frame), clamped to the base's own limits.
+
+        The planar speed is limited on the norm of (v_x, v_y), as the Ranger driver limits its one
+        ``linear_mps`` (``shared/hardware/ranger/driver.py: plan_twist``), so simulation and hardware agree.
+        """
         b = desc.ROBOT.base
-        cmd = (
-            max(-b.v_max_mps, min(b.v_max_mps, twist.vx_mps)),
-            max(-b.v_max_mps, min(b.v_max_mps, twist.vy_mps)),
-            max(-b.w_max_radps, min(b.w_max_radps, twist.wz_radps)),
-        )
+        vx, vy = twist.vx_mps, twist.vy_mps
+        speed = math.hypot(vx, vy)
+        if speed > b.v_max_mps:
+            vx, vy = vx * b.v_max_mps / speed, vy * b.v_max_mps / speed
+        cmd = (vx, vy, max(-b.w_max_radps, min(b.w_max_radps, twist.wz_radps)))
         with self._targets_lock:
             self._base_cmd = cmd
 

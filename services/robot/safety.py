@@ -6,11 +6,16 @@ latest command are reported in the robot state.
 
 * Joint positions are clamped to the description's limits minus a margin.
 * Joint targets move no faster than the joint velocity limits (a jump guard:
-  a glitching leader cannot fling the follower).
+  a glitching leader cannot fling the follower). The step is the robot's own
+  elapsed time since the previous target times the limit, with no floor: a
+  burst of N commands inside one millisecond moves the target by one
+  millisecond's worth, not N, whatever the command rate.
 * On engaging TELEOP the follower ramps from its measured pose to the
   leader's at ``start_ramp_speed_radps``; it refuses to engage at all when
   the two differ by more than ``start_max_deviation_rad`` (as GELLO does).
-* The base twist is clamped to speed limits and slewed to acceleration limits.
+* The base twist is clamped to speed limits and slewed to acceleration limits, both
+  on the planar norm of (v_x, v_y) (a diagonal command is no faster than a
+  straight one), and on the yaw rate separately.
 """
 
 from __future__ import annotations
@@ -43,10 +48,12 @@ class SafetyConfig:
         1.0, "Fraction of each joint's velocity limit a target may move at", min=0.05, max=1.0
     )
     base_v_max_mps: float = setting(
-        1.0, "Base translational speed limit per axis (<= the base's own)", min=0.0, unit="m/s"
+        1.0, "Base planar speed limit, on the norm of (v_x, v_y) (<= the base's own)", min=0.0, unit="m/s"
     )
     base_w_max_radps: float = setting(1.5708, "Base yaw-rate limit (<= the base's own)", min=0.0, unit="rad/s")
-    base_a_max_mps2: float = setting(1.5, "Base translational acceleration limit", min=0.05, unit="m/s^2")
+    base_a_max_mps2: float = setting(
+        1.5, "Base planar acceleration limit, on the norm of (a_x, a_y)", min=0.05, unit="m/s^2"
+    )
     base_alpha_max_radps2: float = setting(4.0, "Base yaw acceleration limit", min=0.05, unit="rad/s^2")
     start_max_deviation_rad: float = setting(
         0.8, "Refuse to engage when leader and follower differ by more than this on any joint", min=0.01, unit="rad"
@@ -90,19 +97,11 @@ class CommandFilter:
         self._dq_max = self.spec.arm_dq_max_radps * self.cfg.joint_velocity_scale
         self._names = np.array(self.spec.arm_joint_names)
         s = self.spec
-        self._v_max = np.array(
-            [
-                min(self.cfg.base_v_max_mps, s.base_v_max_mps),
-                min(self.cfg.base_v_max_mps, s.base_v_max_mps),
-                min(self.cfg.base_w_max_radps, s.base_w_max_radps),
-            ]
-        )
-        self._a_max = np.array(
-            [
-                min(self.cfg.base_a_max_mps2, s.base_a_max_mps2),
-                min(self.cfg.base_a_max_mps2, s.base_a_max_mps2),
-                min(self.cfg.base_alpha_max_radps2, s.base_alpha_max_radps2),
-            ]
+        # (planar norm limit, yaw limit): the first applies to |(v_x, v_y)|, the second to |omega|.
+        self._v_max = (min(self.cfg.base_v_max_mps, s.base_v_max_mps), min(self.cfg.base_w_max_radps, s.base_w_max_radps))
+        self._a_max = (
+            min(self.cfg.base_a_max_mps2, s.base_a_max_mps2),
+            min(self.cfg.base_alpha_max_radps2, s.base_alpha_max_radps2),
         )
 
     # -- arms --------------------------------------------------------------------
@@ -142,7 +141,8 @@ class CommandFilter:
             self.q_prev, self.t_prev_s = q_lim.copy(), now_s
             self.clamped_now = tuple(str(n) for n in self._names[clamped])
             return q_lim
-        dt = float(np.clip(now_s - self.t_prev_s, 1e-3, 0.05))
+        # The robot's own elapsed time, no floor: commands arriving together share one time budget.
+        dt = float(np.clip(now_s - self.t_prev_s, 0.0, 0.05))
         if self.ramping:
             step = np.full(q.shape, self.cfg.start_ramp_speed_radps * dt)
         else:
@@ -179,13 +179,22 @@ class CommandFilter:
             self.t_base_prev_s = now_s
             return Twist2D()
         v = target.as_array()
-        v_lim = np.clip(v, -self._v_max, self._v_max)
+        v_lim = _limit_planar(v, *self._v_max)
         if (v_lim != v).any():
             self.tally.base_velocity += 1
         dt = 0.0 if self.t_base_prev_s is None else float(np.clip(now_s - self.t_base_prev_s, 0.0, 0.05))
-        step = self._a_max * dt
-        out = self.base_prev + np.clip(v_lim - self.base_prev, -step, step)
-        if np.abs(out - v_lim).max() > 1e-9 and np.abs(v_lim - self.base_prev).max() > step.max() + 1e-9:
+        out = self.base_prev + _limit_planar(v_lim - self.base_prev, self._a_max[0] * dt, self._a_max[1] * dt)
+        if np.abs(out - v_lim).max() > 1e-9:
             self.tally.base_acceleration += 1
         self.base_prev, self.t_base_prev_s = out, now_s
         return Twist2D.from_array(out)
+
+
+def _limit_planar(v: np.ndarray, planar_max: float, yaw_max: float) -> np.ndarray:
+    """Scale (v_x, v_y) down to ``planar_max`` in norm (direction kept), clip the yaw part to ``yaw_max``."""
+    out = np.array(v, dtype=np.float64)
+    norm = float(np.hypot(out[0], out[1]))
+    if norm > planar_max:
+        out[:2] *= planar_max / norm
+    out[2] = float(np.clip(out[2], -yaw_max, yaw_max))
+    return out

@@ -9,9 +9,20 @@ Data flow (see the README's architecture section)::
 
 Commands are applied in the Zenoh callback the moment they arrive, so the
 command path adds microseconds to the network's latency, not a loop period.
-The watchdog runs in the control loop on this host's monotonic clock: when
-the newest command is older than ``watchdog.deadline_ms`` the base twist goes
-to zero and the arms hold their current pose, and the state says so.
+
+A command's age is judged on its sender's clock (:class:`~tripilot.shared.transport.SenderClock`:
+arrival time less the excess delay over the quickest delivery seen from that
+sender), never by its arrival alone, so commands buffered through a network
+stall or a flood arrive old and are dropped, not applied, and never feed the
+watchdog. One sender costs at most one apply per control period: a command that
+arrives sooner than that after the same sender's last applied one waits, as that
+sender's newest, for the next control tick (a flood drains to its newest command).
+
+The watchdog has its own thread, which sleeps until the newest command's
+deadline and holds the moment it passes: base twist to zero, arms hold their
+measured pose, and the state says so. The one grace: when the watchdog thread
+itself woke more than half a deadline late (this process was stalled), it waits
+``watchdog.stall_grace_ms`` more for the commands queued meanwhile.
 """
 
 from __future__ import annotations
@@ -31,7 +42,7 @@ from tripilot.shared import messages as m
 from tripilot.shared.config import section, setting
 from tripilot.shared.errors import ConfigError, DeviceError, SafetyError
 from tripilot.shared.feedback.clearance import ClearanceConfig, clearance_profile
-from tripilot.shared.loop import Every, RateLoop
+from tripilot.shared.loop import Every, RateLoop, raise_thread_priority
 from tripilot.shared.runtime import ServiceBase
 from tripilot.shared.transport import Node, Received
 
@@ -46,7 +57,26 @@ log = logging.getLogger(__name__)
 @dataclass(frozen=True)
 class WatchdogConfig:
     deadline_ms: float = setting(
-        100.0, "Hold when the newest station command is older than this", min=5.0, max=2000.0, unit="ms"
+        100.0,
+        "Hold when the newest station command is older than this (its age on the sender's clock); commands "
+        "older than this on arrival are dropped",
+        min=5.0,
+        max=2000.0,
+        unit="ms",
+    )
+    stall_grace_ms: float = setting(
+        5.0,
+        "Only after this process itself stalled (the watchdog thread woke more than half a deadline late): wait "
+        "this much longer for the commands queued meanwhile before holding. Never twice in a row",
+        min=0.0,
+        max=50.0,
+        unit="ms",
+    )
+    nice: int = setting(
+        -10,
+        "Nice value of the watchdog thread: lower runs first on a busy host (needs CAP_SYS_NICE)",
+        min=-20,
+        max=19,
     )
 
 
@@ -176,12 +206,19 @@ class RobotService:
         self._g_target = np.full(len(self.spec.gripper_names), self.spec.gripper_max_m)
         self._base_target: m.Twist2D | None = None
         self._base_applied = m.Twist2D()
-        self._last_cmd_t_ns: int | None = None
+        self._last_cmd_t_ns: int | None = None  # newest fresh command's send time, on our clock
         self._last_cmd_seq = 0
+        self._accepted: Received[m.WholeBodyCommand] | None = None  # newest fresh, accepted command
+        self._deadline_ns = int(cfg.watchdog.deadline_ms * 1e6)
+        self._apply_interval_ns = int(1e9 / cfg.rates.control_hz)
+        self._sender_applied_ns: dict[tuple[str, int], int] = {}
+        self._pending: dict[tuple[str, int], Received[m.WholeBodyCommand]] = {}
+        self.commands_stale = 0
+        self.commands_coalesced = 0
+        self._stale_logged_s = -1e9
         self._mode_t_s = time.monotonic()
         self.watchdog_events = 0
         self.own_stalls = 0
-        self._prev_tick_s: float | None = None
         self._graced = False
         self.watchdog_tripped = False
         self.watchdog_trip_age_ms = -1.0
@@ -221,24 +258,71 @@ class RobotService:
                 ),
             )
             return
-        now_s = rec.t_recv_ns * 1e-9
+        now_ns = time.monotonic_ns()
+        if now_ns - rec.t_sent_ns > self._deadline_ns:
+            self._drop_stale(rec, now_ns)
+            return
+        sender = (cmd.header.source, cmd.header.session)
         with self._lock:
             self.commands_received += 1
-            self._last_cmd_t_ns = rec.t_recv_ns
+            self._last_cmd_t_ns = max(self._last_cmd_t_ns or 0, rec.t_sent_ns)
             self._last_cmd_seq = cmd.header.seq
-            if cmd.teleop and self.modes.resume_pending() and not self._resume(cmd, now_s):
+            self._accepted = rec
+            if rec.t_recv_ns - self._sender_applied_ns.get(sender, -(1 << 62)) < self._apply_interval_ns:
+                # This sender's previous command was applied less than a control period ago: this one waits,
+                # as its newest, for the next control tick (a flood drains to its newest command).
+                if self._pending.pop(sender, None) is not None:
+                    self.commands_coalesced += 1
+                self._pending[sender] = rec
                 return
-            mode, _ = self.modes.snapshot()
-            if mode != "TELEOP":
+            applied = self._take(sender, rec)
+        if applied:
+            t_applied = time.monotonic_ns()
+            self._cmd_handling.add((t_applied - rec.t_recv_ns) * 1e-6)
+            if m.same_host(cmd.header.source):
+                self._cmd_latency.add((t_applied - cmd.header.t_mono_ns) * 1e-6)
+
+    def _drop_stale(self, rec: Received[m.WholeBodyCommand], now_ns: int) -> None:
+        """A command older than the deadline on its sender's clock: never applied, never feeds the watchdog."""
+        self.commands_stale += 1
+        now_s = now_ns * 1e-9
+        if now_s - self._stale_logged_s >= 5.0:  # one line per 5 s at most, however many arrive
+            self._stale_logged_s = now_s
+            log.warning(
+                "dropping stale commands from %s: %.0f ms old by the sender's clock (> %.0f ms; %d so far)",
+                rec.msg.header.source,
+                (now_ns - rec.t_sent_ns) * 1e-6,
+                self.cfg.watchdog.deadline_ms,
+                self.commands_stale,
+            )
+
+    def _take(self, sender: tuple[str, int], rec: Received[m.WholeBodyCommand]) -> bool:
+        """Act on one fresh command (under the lock): resume, hold on release, or apply. True if applied."""
+        cmd = rec.msg
+        now_s = rec.t_recv_ns * 1e-9
+        self._sender_applied_ns[sender] = rec.t_recv_ns
+        if cmd.teleop and self.modes.resume_pending() and not self._resume(cmd, now_s):
+            return False
+        mode, _ = self.modes.snapshot()
+        if mode != "TELEOP":
+            return False
+        if not cmd.teleop:
+            self._hold("operator released")
+            return False
+        self._apply(cmd, now_s)
+        return True
+
+    def _apply_pending(self, now_ns: int) -> None:
+        """Control tick: each sender's newest waiting command, if it is still fresh."""
+        with self._lock:
+            if not self._pending:
                 return
-            if not cmd.teleop:
-                self._hold("operator released")
-                return
-            self._apply(cmd, now_s)
-        t_applied = time.monotonic_ns()
-        self._cmd_handling.add((t_applied - rec.t_recv_ns) * 1e-6)
-        if m.same_host(cmd.header.source):
-            self._cmd_latency.add((t_applied - cmd.header.t_mono_ns) * 1e-6)
+            pending, self._pending = self._pending, {}
+            for sender, rec in pending.items():
+                if now_ns - rec.t_sent_ns > self._deadline_ns:
+                    self.commands_stale += 1
+                elif self._take(sender, rec):
+                    self._cmd_handling.add((time.monotonic_ns() - rec.t_recv_ns) * 1e-6)
 
     def _apply(self, cmd: m.WholeBodyCommand, now_s: float) -> None:
         q = self.filter.arm(cmd.arm_q_rad, now_s)
@@ -306,12 +390,19 @@ class RobotService:
                 return m.ModeReply(header=self._mode_stamp(), ok=True, mode=mode, detail="e-stop latched")  # type: ignore[arg-type]
             before, _ = self.modes.snapshot()
             if req.mode == "TELEOP" and before != "TELEOP":
-                latest = self._commands.fresh(self.cfg.watchdog.deadline_ms * 1e-3)
-                if latest is not None:
-                    try:
-                        self.filter.check_engage(latest.msg.arm_q_rad, self.backend.read().arm_q_rad)
-                    except SafetyError as exc:
-                        return m.ModeReply(header=self._mode_stamp(), ok=False, mode=before, detail=str(exc))  # type: ignore[arg-type]
+                # Only against a fresh command this robot accepted: without one there is nothing to check the
+                # start deviation against, and the watchdog would take the mode away again at once.
+                latest = self._accepted
+                if latest is None or latest.age_s() * 1e3 > self.cfg.watchdog.deadline_ms:
+                    detail = (
+                        f"no command accepted in the last {self.cfg.watchdog.deadline_ms:.0f} ms: TELEOP needs a "
+                        "station sending fresh commands (same --robot-id) first"
+                    )
+                    return m.ModeReply(header=self._mode_stamp(), ok=False, mode=before, detail=detail)  # type: ignore[arg-type]
+                try:
+                    self.filter.check_engage(latest.msg.arm_q_rad, self.backend.read().arm_q_rad)
+                except SafetyError as exc:
+                    return m.ModeReply(header=self._mode_stamp(), ok=False, mode=before, detail=str(exc))  # type: ignore[arg-type]
             decision = self.modes.request(req.mode, req.reason or "request")
             if decision.changed:
                 if decision.mode == "TELEOP":
@@ -335,41 +426,60 @@ class RobotService:
 
     # -- control loop ------------------------------------------------------------
 
-    def control_tick(self, now_s: float) -> None:
-        self.backend.step(now_s)
-        now_ns = int(now_s * 1e9)
-        # A tick that comes long after the previous one means this process itself was stalled (host
-        # scheduler, swap): the commands that arrived meanwhile are still queued behind it. Judge their age
-        # on the next tick, once the subscriber has run, rather than blame the station for our own stall.
-        # One tick of grace, never two in a row: a loop that is always this late still trips.
-        gap_ms = 0.0 if self._prev_tick_s is None else (now_s - self._prev_tick_s) * 1e3
-        stalled = gap_ms > self.cfg.watchdog.deadline_ms / 2 and not self._graced
-        self._graced = stalled
-        self._prev_tick_s = now_s
-        if stalled:
-            self.own_stalls += 1
+    def watchdog_check(self, now_s: float, late_s: float = 0.0) -> float:
+        """Hold if the newest fresh command is past the deadline; return the seconds until the next check.
+
+        ``late_s`` is how late this check runs against its plan: more than half a deadline means this
+        process itself was stalled, and the commands that arrived meanwhile may still be queued behind it,
+        so it waits ``stall_grace_ms`` once for them (never twice in a row) instead of blaming the station.
+        """
+        deadline_s = self.cfg.watchdog.deadline_ms * 1e-3
         with self._lock:
             mode, _ = self.modes.snapshot()
-            if mode == "TELEOP":
-                ref_ns = self._last_cmd_t_ns if self._last_cmd_t_ns is not None else int(self._mode_t_s * 1e9)
-                ref_ns = max(ref_ns, int(self._mode_t_s * 1e9))
-                if (now_ns - ref_ns) * 1e-6 > self.cfg.watchdog.deadline_ms and not stalled:
-                    if self.modes.watchdog_trip():
-                        self.watchdog_events += 1
-                        self.watchdog_tripped = True
-                        age = (now_ns - ref_ns) * 1e-6
-                        self.watchdog_trip_age_ms = age
-                        self._publish_now = True
-                        log.warning(
-                            "watchdog: newest command is %.0f ms old (> %.0f ms): base stopped, arms holding",
-                            age,
-                            self.cfg.watchdog.deadline_ms,
-                        )
-                        self._hold("watchdog")
-                elif self._base_target is not None:
-                    self._base_applied = self.filter.base(self._base_target, now_s)
-                    self.backend.write_base(self._base_applied)
-                    self.watchdog_tripped = False
+            if mode != "TELEOP":
+                self._graced = False
+                return deadline_s
+            ref_s = max(self._mode_t_s, -1.0 if self._last_cmd_t_ns is None else self._last_cmd_t_ns * 1e-9)
+            age_s = now_s - ref_s
+            if age_s <= deadline_s:
+                self._graced = False
+                return max(deadline_s - age_s, 1e-4)
+            if late_s > deadline_s / 2 and not self._graced:
+                self._graced = True
+                self.own_stalls += 1
+                return self.cfg.watchdog.stall_grace_ms * 1e-3
+            self._graced = False
+            if self.modes.watchdog_trip():
+                self.watchdog_events += 1
+                self.watchdog_tripped = True
+                self.watchdog_trip_age_ms = age_s * 1e3
+                log.warning(
+                    "watchdog: newest command is %.0f ms old (> %.0f ms): base stopped, arms holding",
+                    age_s * 1e3,
+                    self.cfg.watchdog.deadline_ms,
+                )
+                self._hold("watchdog")
+            return deadline_s
+
+    def watchdog_loop(self, stop: threading.Event) -> None:
+        """The watchdog's own thread: sleeps until the newest command's deadline, then checks at once."""
+        raise_thread_priority("robot.watchdog", self.cfg.watchdog.nice)
+        due = time.monotonic()
+        while not stop.is_set():
+            now = time.monotonic()
+            wait_s = self.watchdog_check(now, late_s=now - due)
+            due = now + wait_s
+            stop.wait(wait_s)
+
+    def control_tick(self, now_s: float) -> None:
+        self.backend.step(now_s)
+        self._apply_pending(int(now_s * 1e9))
+        with self._lock:
+            mode, _ = self.modes.snapshot()
+            if mode == "TELEOP" and self._base_target is not None:
+                self._base_applied = self.filter.base(self._base_target, now_s)
+                self.backend.write_base(self._base_applied)
+                self.watchdog_tripped = False
 
     def state_tick(self, now_s: float) -> None:
         sample = self.backend.read()
@@ -428,6 +538,8 @@ class RobotService:
         c["commands_applied"] = self.commands_applied
         c["watchdog_events"] = self.watchdog_events
         c["own_stalls"] = self.own_stalls
+        c["commands_stale"] = self.commands_stale
+        c["commands_coalesced"] = self.commands_coalesced
         c["distance_driven_m"] = self.distance_m
         c["contacts_now"] = sample.contacts
         c["collision_events"] = float(getattr(self.backend, "collision_events", 0))
@@ -553,6 +665,8 @@ def run(cfg: RobotServiceConfig, stop: threading.Event) -> int:
             if lidar_due.due(now):
                 svc.lidar_tick()
 
+        watchdog_thread = threading.Thread(target=svc.watchdog_loop, args=(stop,), name="watchdog", daemon=True)
+        watchdog_thread.start()
         cam_thread = None
         if isinstance(backend, CameraSource) and backend.camera_names:
             cam_loop = RateLoop("robot.cameras", cfg.rates.camera_hz, warn_overruns=False)
@@ -575,6 +689,7 @@ def run(cfg: RobotServiceConfig, stop: threading.Event) -> int:
             return 3
         finally:
             stop.set()
+            watchdog_thread.join(timeout=2.0)
             if cam_thread is not None:
                 cam_thread.join(timeout=2.0)
             backend.safe_stop()

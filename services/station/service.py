@@ -361,8 +361,10 @@ class StationService:
         self._arm_outs: list[Any] = [None, None]
         self._ticks = 0
         self._haptic_ticks = 0
-        self._engaged_source: str | None = None
+        self._engaged_source: tuple[str, int] | None = None  # the robot process (source, session) we engaged
+        self._lost_teleop: str | None = None  # why that robot left TELEOP, once we noticed
         self._last_engage_try = 0.0
+        self._last_refusal = ""
         self._commands_sent = 0
         self.pedal_health = _FaultLatch("pedal", "base twist zeroed until it clears")
         self.leader_health = _FaultLatch("leader arms", "asking the robot to hold (teleop off) until it clears")
@@ -427,12 +429,13 @@ class StationService:
     # -- inputs --------------------------------------------------------------------
 
     def _on_state(self, rec: Received[m.RobotState]) -> None:
-        self.freshness.update(fresh_mod.FOLLOWER_EFFORT, rec.t_recv_ns)
-        self.freshness.update(fresh_mod.JOINT_STATE, rec.t_recv_ns)
+        # Fresh by the robot's clock (arrival less the excess delay), so states buffered through a stall are old.
+        self.freshness.update(fresh_mod.FOLLOWER_EFFORT, rec.t_sent_ns)
+        self.freshness.update(fresh_mod.JOINT_STATE, rec.t_sent_ns)
         self._on_state_reflect(rec)
 
     def _on_clearance(self, rec: Received[m.ClearanceProfile]) -> None:
-        self.freshness.update(fresh_mod.CLEARANCE, rec.t_recv_ns)
+        self.freshness.update(fresh_mod.CLEARANCE, rec.t_sent_ns)
 
     def _on_channels(self, req: m.ChannelsRequest) -> m.ChannelsReply:
         with self._lock:
@@ -699,24 +702,48 @@ class StationService:
         c["leader_fault_events"] = float(self.leader_health.events)
         c["leader_faulted"] = float(bool(self.leader_health.faults))
         c["follower_fault_events"] = float(sum(h.events for h in self._follower_health))
+        c["implausible_efforts"] = float(sum(r.implausible_samples for r in self.reflection))
+
+    #: Hold reasons the robot's own safety chose (not a person): while the operator still asks to move, the
+    #: station asks for TELEOP again. Any other HOLD (the dashboard, a RESET, a fault) is someone's decision.
+    REENGAGE_AFTER = frozenset({"watchdog", "start deviation"})
 
     def _maybe_engage(self, now_s: float) -> None:
-        """Request TELEOP once per robot instance (a restarted robot starts in HOLD)."""
+        """Request TELEOP once per robot process, and again when the robot's own safety took it away.
+
+        Called only while the operator asks to move. A restarted robot (a new session) starts in HOLD and
+        is engaged again; a robot that drops out of TELEOP is noticed and logged once.
+        """
         rec = self._state.get()
         if rec is None or self._commands_sent < 20:
             return
         st = rec.msg
+        robot = (st.header.source, st.header.session)
         if st.mode == "TELEOP":
-            self._engaged_source = st.header.source
+            if self._engaged_source == robot and self._lost_teleop is not None:
+                log.info("station: robot back in TELEOP")
+            self._engaged_source, self._lost_teleop = robot, None
             return
-        if self._engaged_source == st.header.source or st.mode == "ESTOP":
-            return  # we engaged this robot before; a HOLD now is someone's decision (or the watchdog's)
+        if st.mode == "ESTOP":
+            return
+        if self._engaged_source == robot:
+            why = f"{st.mode}: {st.hold_reason or 'no reason given'}"
+            if self._lost_teleop != why:
+                self._lost_teleop = why
+                again = st.hold_reason in self.REENGAGE_AFTER
+                log.warning(
+                    "station: robot left TELEOP (%s); %s",
+                    why,
+                    "asking for TELEOP again while the operator requests it" if again else "not asking again",
+                )
+            if st.hold_reason not in self.REENGAGE_AFTER:
+                return  # a HOLD someone chose
         if now_s - self._last_engage_try < 2.0:
             return
         self._last_engage_try = now_s
-        threading.Thread(target=self._request_teleop, args=(st.header.source,), daemon=True).start()
+        threading.Thread(target=self._request_teleop, args=(robot,), daemon=True).start()
 
-    def _request_teleop(self, source: str) -> None:
+    def _request_teleop(self, source: tuple[str, int]) -> None:
         try:
             reply = self.node.request(
                 keys.MODE.key(self.node.robot_id),
@@ -728,10 +755,13 @@ class StationService:
             log.warning("station: TELEOP request failed: %s", exc)
             return
         if reply.ok and reply.mode == "TELEOP":
-            self._engaged_source = source
+            self._engaged_source, self._lost_teleop, self._last_refusal = source, None, ""
             log.info("station: robot engaged in TELEOP")
-        else:
+        elif reply.detail != self._last_refusal:  # the same refusal every 2 s is logged once
+            self._last_refusal = reply.detail
             log.warning("station: robot refused TELEOP: %s", reply.detail)
+        else:
+            log.debug("station: robot refused TELEOP again: %s", reply.detail)
 
 
 def run(cfg: StationServiceConfig, stop: threading.Event) -> int:

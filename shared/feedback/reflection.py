@@ -28,6 +28,16 @@ When the follower effort is stale (None) or the channel is off, the leader
 gets gravity compensation only, ``tau_ff = g(q_lead)``: "stale inputs render
 zero cue". The filter restarts from the first fresh sample afterwards.
 
+Two guards of ours (not the paper's) stand between the network and the
+operator's hands. An effort sample beyond ``effort_plausible_nm`` on any joint
+(the PiPER's rated joint torque, 32 N·m on J1-3 and 8 N·m on J4-6, with a
+margin: a sensor glitch or a hostile RobotState, never a real follower) is
+rejected, counted, and rendered like a stale one. And the reflected term
+``-(tau_r - g(q_fol)) s`` changes by at most ``tau_rate_max_nmps`` per second
+(from zero after a stale spell), so no single sample can jerk the leader.
+The leader's own gravity compensation is not rate-limited: it follows the
+leader's pose, not the network.
+
 The leader's MIT target. The leader is commanded with q* = q_lead (its own
 current joints) and dq* = 0, so its MIT law reduces to
 ``tau = -K_d dq + tau_ff`` plus a spring ``K_p (q_lead(t_cmd) - q)`` that spans
@@ -86,6 +96,19 @@ class ReflectionConfig:
         (0.5, 0.15, 0.6, 0.5, 0.15, 0.6), "Reflection strength s_i per joint", min=0.0, max=1.0
     )
     tau_max_nm: float = setting(18.0, "Leader torque limit: clip the final feed-forward", min=0.0, unit="N·m")
+    effort_plausible_nm: tuple[float, float, float, float, float, float] = setting(
+        (48.0, 48.0, 48.0, 12.0, 12.0, 12.0),
+        "Reject a follower effort sample beyond this on any joint (the PiPER's rated 32 / 8 N·m on J1-3 / J4-6, "
+        "x1.5): it is counted and rendered as stale",
+        min=0.0,
+        unit="N·m",
+    )
+    tau_rate_max_nmps: float = setting(
+        100.0,
+        "Rate limit on the reflected torque term (per joint), from zero after a stale spell; 0 = off",
+        min=0.0,
+        unit="N·m/s",
+    )
     firmware: str = setting(
         "S-V1.8-7",
         "Leader arms' firmware (decides the MIT torque field's range and scale) for leaders that do not report "
@@ -147,6 +170,11 @@ class ForceReflection:
         # One code of the MIT torque field, in joint N·m.
         self._code_nm = self._field_limit * 2.0 / float((1 << self.profile.mit_t_bits) - 1)
         self._zeros = np.zeros(_J)
+        self._plausible = np.asarray(self.cfg.effort_plausible_nm, dtype=np.float64)
+        self._reflected = np.zeros(_J)  # the rate-limited reflected term last rendered
+        self._t_last_s: float | None = None
+        self.implausible_samples = 0
+        self._implausible_logged_s = -1e9
         self._tau_r: np.ndarray | None = None
         self._last_sample: np.ndarray | None = None
         self._last_id: int | None = None
@@ -164,10 +192,30 @@ class ForceReflection:
         return self._field_limit.copy()
 
     def reset(self) -> None:
-        """Forget the filtered effort (the next fresh sample starts it again)."""
+        """Forget the filtered effort (the next fresh sample starts it again); the reflected term ramps from 0."""
         self._tau_r = None
         self._last_sample = None
         self._last_id = None
+        self._reflected = np.zeros(_J)
+
+    def _implausible(self, tau_fol: np.ndarray, now_s: float) -> bool:
+        """An effort no PiPER joint can produce: count it, say so (at most every 5 s), treat it as stale."""
+        over = np.abs(tau_fol) > self._plausible
+        if not over.any():
+            return False
+        self.implausible_samples += 1
+        if now_s - self._implausible_logged_s >= 5.0:
+            self._implausible_logged_s = now_s
+            j = int(np.argmax(np.abs(tau_fol) - self._plausible))
+            log.warning(
+                "force reflection: rejected a follower effort of %.3g N·m on J%d (plausible up to %.0f N·m): "
+                "rendering gravity only (%d such samples so far)",
+                tau_fol[j],
+                j + 1,
+                self._plausible[j],
+                self.implausible_samples,
+            )
+        return True
 
     def _filter(self, tau_fol: np.ndarray, sample_id: int | None) -> np.ndarray:
         is_new = (
@@ -204,6 +252,10 @@ class ForceReflection:
         """
         q_lead = np.asarray(q_lead, dtype=np.float64)
         g_lead = self.model.gravity(q_lead)
+        if tau_fol is not None and enabled and self._implausible(np.asarray(tau_fol, dtype=np.float64), now_s):
+            tau_fol = None
+        dt = None if self._t_last_s is None else max(0.0, now_s - self._t_last_s)
+        self._t_last_s = now_s
         stale = tau_fol is None or q_fol is None
         if stale or not enabled:
             self.reset()
@@ -216,7 +268,12 @@ class ForceReflection:
             tau_r = self._filter(np.asarray(tau_fol, dtype=np.float64), sample_id)
             g_fol = self.model.gravity(np.asarray(q_fol, dtype=np.float64))
             residual = tau_r - g_fol
-            requested = g_lead - residual * self._s
+            target = residual * self._s
+            if dt is not None and self.cfg.tau_rate_max_nmps > 0.0:
+                step = self.cfg.tau_rate_max_nmps * dt
+                target = self._reflected + np.clip(target - self._reflected, -step, step)
+            self._reflected = target
+            requested = g_lead - target
         if enabled and stale != self._was_stale and self._was_stale is not None:
             log.info("force reflection %s", "gravity only: an input is stale" if stale else "reflecting again")
         self._was_stale = stale if enabled else None

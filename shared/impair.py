@@ -1,0 +1,325 @@
+"""A user-space TCP proxy that impairs one link on loopback: delay, jitter, stalls, flaps, bandwidth.
+
+Tests (and benchmarks) put it between a Zenoh client and its router to see what the services do when the
+network misbehaves, with no root, no netem and no network namespace::
+
+    with ImpairedLink(router_port) as link:          # listens on 127.0.0.1:<link.port>
+        station = Node("station", rid, zenoh_cfg(link.port))
+        link.set(delay_ms=20, jitter_ms=5)             # one-way, each direction
+        link.stall(2.0)                                # hold every byte for 2 s, then release them in order
+        link.flap(1.0)                                 # cut every connection, refuse new ones for 1 s
+        link.set(bandwidth_bps=200_000)                # cap each direction's throughput
+
+API (all thread-safe, callable while traffic flows):
+
+* ``ImpairedLink(target_port, *, target_host="127.0.0.1", listen_port=0, delay_ms=0, jitter_ms=0,
+  bandwidth_bps=None, seed=None)``: forward ``127.0.0.1:listen_port`` (0 = pick a free one) to the target.
+* ``start()`` / ``close()``, or use it as a context manager. ``port`` and ``endpoint`` ("tcp/127.0.0.1:PORT")
+  say where to connect.
+* ``set(delay_ms=, jitter_ms=, bandwidth_bps=)``: change the impairment; None leaves a value as it is
+  (``bandwidth_bps=0`` removes the cap).
+* ``stall(seconds)``: from now on, forward nothing in either direction for ``seconds``; bytes keep being
+  read (so the senders' sockets do not back up) and are released in order when the stall ends - what a
+  blocked TCP path does to a latest-value stream. ``stalled`` says whether one is in progress.
+* ``disconnect()``: close every open connection at once (both ends see the connection drop).
+* ``flap(down_s)``: ``disconnect()`` and refuse new connections for ``down_s`` seconds.
+* ``stats()``: bytes forwarded per direction, connections accepted, connections cut.
+
+Semantics. Each direction of each connection is a FIFO of chunks stamped with a release time
+``arrival + delay + uniform(-jitter, +jitter)``, never earlier than the previous chunk's (a TCP stream is
+never reordered: jitter bunches bytes, it does not shuffle them). The bandwidth cap is a token bucket per
+direction. Delay applies one way, so a round trip sees twice the delay.
+
+Loopback only, on purpose: it listens on 127.0.0.1 and refuses non-loopback targets. Emulating links
+between network-namespace hosts (loss, per-packet effects) needs ``tc netem`` inside the namespaces; this
+class is the portable, unprivileged part of that toolkit and is meant to grow the same controls there.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ipaddress
+import logging
+import random
+import socket
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from types import TracebackType
+
+log = logging.getLogger(__name__)
+
+_CHUNK = 64 * 1024
+
+
+@dataclass
+class LinkStats:
+    bytes_up: int = 0  # client -> target
+    bytes_down: int = 0  # target -> client
+    accepted: int = 0
+    cut: int = 0
+    refused: int = 0
+
+
+@dataclass
+class _Pipe:
+    """One direction of one connection: a reader fills ``queue``, a writer drains it on schedule."""
+
+    src: socket.socket
+    dst: socket.socket
+    up: bool
+    queue: deque[tuple[float, bytes]] = field(default_factory=deque)
+    cond: threading.Condition = field(default_factory=threading.Condition)
+    eof: bool = False
+    last_release_s: float = 0.0
+    tokens: float = 0.0
+    tokens_t_s: float = 0.0
+
+
+def _is_loopback(host: str) -> bool:
+    try:
+        return ipaddress.ip_address(socket.gethostbyname(host)).is_loopback
+    except (OSError, ValueError):
+        return False
+
+
+class ImpairedLink:
+    """Forward one loopback TCP port to another through delay, jitter, stalls, flaps and a bandwidth cap."""
+
+    def __init__(
+        self,
+        target_port: int,
+        *,
+        target_host: str = "127.0.0.1",
+        listen_port: int = 0,
+        delay_ms: float = 0.0,
+        jitter_ms: float = 0.0,
+        bandwidth_bps: float | None = None,
+        seed: int | None = None,
+    ) -> None:
+        if not _is_loopback(target_host):
+            raise ValueError(f"ImpairedLink is loopback only; {target_host!r} is not a loopback address")
+        self.target = (target_host, int(target_port))
+        self._listen_port = listen_port
+        self._lock = threading.Lock()
+        self._delay_s = 0.0
+        self._jitter_s = 0.0
+        self._bw: float | None = None
+        self.set(delay_ms=delay_ms, jitter_ms=jitter_ms, bandwidth_bps=bandwidth_bps or 0)
+        self._rng = random.Random(seed)
+        self._stall_until_s = 0.0
+        self._refuse_until_s = 0.0
+        self._closed = threading.Event()
+        self._server: socket.socket | None = None
+        self._threads: list[threading.Thread] = []
+        self._conns: list[tuple[socket.socket, socket.socket, list[_Pipe]]] = []
+        self._stats = LinkStats()
+        self.port = 0
+
+    # -- lifecycle -------------------------------------------------------------------
+
+    @property
+    def endpoint(self) -> str:
+        """The Zenoh locator to connect to instead of the target."""
+        return f"tcp/127.0.0.1:{self.port}"
+
+    def start(self) -> ImpairedLink:
+        srv = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        srv.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        srv.bind(("127.0.0.1", self._listen_port))
+        srv.listen(16)
+        srv.settimeout(0.2)
+        self._server = srv
+        self.port = srv.getsockname()[1]
+        self._spawn(self._accept_loop, "impair-accept")
+        log.info("impaired link 127.0.0.1:%d -> %s:%d up", self.port, *self.target)
+        return self
+
+    def close(self) -> None:
+        self._closed.set()
+        if self._server is not None:
+            with contextlib.suppress(OSError):
+                self._server.close()
+        self.disconnect(count=False)
+        for t in self._threads:
+            t.join(timeout=2.0)
+        self._threads.clear()
+
+    def __enter__(self) -> ImpairedLink:
+        return self.start()
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.close()
+
+    # -- controls --------------------------------------------------------------------
+
+    def set(
+        self, *, delay_ms: float | None = None, jitter_ms: float | None = None, bandwidth_bps: float | None = None
+    ) -> None:
+        """Change the one-way delay, its jitter, or the per-direction bandwidth cap (0 = no cap)."""
+        with self._lock:
+            if delay_ms is not None:
+                if delay_ms < 0:
+                    raise ValueError("delay_ms must be >= 0")
+                self._delay_s = delay_ms * 1e-3
+            if jitter_ms is not None:
+                if jitter_ms < 0:
+                    raise ValueError("jitter_ms must be >= 0")
+                self._jitter_s = jitter_ms * 1e-3
+            if bandwidth_bps is not None:
+                if bandwidth_bps < 0:
+                    raise ValueError("bandwidth_bps must be >= 0")
+                self._bw = float(bandwidth_bps) or None
+
+    def stall(self, seconds: float) -> None:
+        """Forward nothing for ``seconds`` (bytes are kept and released in order afterwards)."""
+        with self._lock:
+            self._stall_until_s = max(self._stall_until_s, time.monotonic() + seconds)
+        self._wake_all()
+
+    @property
+    def stalled(self) -> bool:
+        with self._lock:
+            return time.monotonic() < self._stall_until_s
+
+    def disconnect(self, *, count: bool = True) -> None:
+        """Close every open connection now."""
+        with self._lock:
+            conns, self._conns = self._conns, []
+            if count:
+                self._stats.cut += len(conns)
+        for a, b, pipes in conns:
+            for s in (a, b):
+                with contextlib.suppress(OSError):
+                    s.shutdown(socket.SHUT_RDWR)
+                with contextlib.suppress(OSError):
+                    s.close()
+            for p in pipes:
+                with p.cond:
+                    p.eof = True
+                    p.queue.clear()
+                    p.cond.notify_all()
+
+    def flap(self, down_s: float) -> None:
+        """Cut every connection and refuse new ones for ``down_s`` seconds (the link goes down, then up)."""
+        with self._lock:
+            self._refuse_until_s = time.monotonic() + down_s
+        self.disconnect()
+
+    def stats(self) -> LinkStats:
+        with self._lock:
+            return LinkStats(**vars(self._stats))
+
+    # -- machinery -------------------------------------------------------------------
+
+    def _spawn(self, target: object, name: str, *args: object) -> None:
+        t = threading.Thread(target=target, args=args, name=name, daemon=True)  # type: ignore[arg-type]
+        t.start()
+        self._threads.append(t)
+
+    def _wake_all(self) -> None:
+        with self._lock:
+            pipes = [p for _, _, ps in self._conns for p in ps]
+        for p in pipes:
+            with p.cond:
+                p.cond.notify_all()
+
+    def _accept_loop(self) -> None:
+        assert self._server is not None
+        while not self._closed.is_set():
+            try:
+                client, _ = self._server.accept()
+            except TimeoutError:
+                continue
+            except OSError:
+                return
+            with self._lock:
+                refuse = time.monotonic() < self._refuse_until_s
+                if refuse:
+                    self._stats.refused += 1
+            if refuse:
+                client.close()
+                continue
+            try:
+                upstream = socket.create_connection(self.target, timeout=2.0)
+            except OSError:
+                client.close()
+                continue
+            for s in (client, upstream):
+                s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+                s.settimeout(None)
+            pipes = [_Pipe(client, upstream, up=True), _Pipe(upstream, client, up=False)]
+            with self._lock:
+                self._conns.append((client, upstream, pipes))
+                self._stats.accepted += 1
+            for p in pipes:
+                self._spawn(self._reader, "impair-read", p)
+                self._spawn(self._writer, "impair-write", p)
+
+    def _reader(self, p: _Pipe) -> None:
+        while True:
+            try:
+                data = p.src.recv(_CHUNK)
+            except OSError:
+                data = b""
+            now = time.monotonic()
+            with self._lock:
+                delay = self._delay_s + (self._rng.uniform(-self._jitter_s, self._jitter_s) if self._jitter_s else 0.0)
+            with p.cond:
+                if not data:
+                    p.eof = True
+                    p.cond.notify_all()
+                    return
+                release = max(now + max(delay, 0.0), p.last_release_s)
+                p.last_release_s = release
+                p.queue.append((release, data))
+                p.cond.notify_all()
+
+    def _writer(self, p: _Pipe) -> None:
+        while True:
+            with p.cond:
+                while not p.queue and not p.eof:
+                    p.cond.wait(0.5)
+                if not p.queue:
+                    break  # eof and drained
+                release, data = p.queue[0]
+                with self._lock:
+                    hold = max(release, self._stall_until_s)
+                wait = hold - time.monotonic()
+                if wait > 0:
+                    p.cond.wait(min(wait, 0.05))
+                    continue
+                p.queue.popleft()
+            if not self._throttle(p, len(data)):
+                break
+            try:
+                p.dst.sendall(data)
+            except OSError:
+                break
+            with self._lock:
+                if p.up:
+                    self._stats.bytes_up += len(data)
+                else:
+                    self._stats.bytes_down += len(data)
+        with contextlib.suppress(OSError):
+            p.dst.shutdown(socket.SHUT_WR)
+
+    def _throttle(self, p: _Pipe, n: int) -> bool:
+        """Token bucket: wait until ``n`` bytes may go (False if the link closed meanwhile)."""
+        while True:
+            with self._lock:
+                bw = self._bw
+            if bw is None:
+                return True
+            now = time.monotonic()
+            burst = max(bw * 0.05, float(_CHUNK))  # up to 50 ms worth at once
+            p.tokens = min(burst, p.tokens + (now - p.tokens_t_s) * bw) if p.tokens_t_s else burst
+            p.tokens_t_s = now
+            if p.tokens >= n or p.tokens >= burst:
+                p.tokens -= n
+                return True
+            if self._closed.wait(min((n - p.tokens) / bw, 0.05)) or p.eof:
+                return False
