@@ -328,3 +328,89 @@ def test_fuzz_single_byte_corruption_of_a_valid_command(pos, value):
 def test_fuzz_round_trip_of_arbitrary_finite_joint_vectors(values):
     cmd = command(np.array(values))
     np.testing.assert_array_equal(m.decode(m.encode(cmd)).arm_q_rad, cmd.arm_q_rad)
+
+
+# --------------------------------------------------------------------------- hostile nesting and every exception type
+
+
+def _envelope(type_name: str, body: object) -> bytes:
+    return msgspec.msgpack.encode(["TP", type_name, m.message_types()[type_name].VERSION, body])
+
+
+def _nest(depth: int, inner: object = None) -> object:
+    x = inner
+    for _ in range(depth):
+        x = [x]
+    return x
+
+
+@pytest.mark.parametrize("depth", [20, 1_000, 5_000])
+def test_a_nesting_bomb_is_a_counted_malformed_message_not_a_recursion_error(depth):
+    # About 1 KB of nested arrays: msgspec gives up at the interpreter's recursion limit.
+    bomb = b"\x94\xa2TP\xb0WholeBodyCommand\x01" + b"\x91" * depth + b"\xc0"
+    assert kind_of(bomb) in ("malformed", "invalid")
+    body = msgspec.msgpack.decode(m.encode(command()))[3]
+    body["arm_q_rad"] = {"dtype": "<f8", "shape": _nest(min(depth, 400)), "data": b""}
+    assert kind_of(_envelope("WholeBodyCommand", body)) in ("malformed", "invalid")
+
+
+_msgpack_values = st.recursive(
+    st.none()
+    | st.booleans()
+    | st.integers(min_value=-(1 << 63), max_value=(1 << 64) - 1)
+    | st.floats()
+    | st.text(max_size=20)
+    | st.binary(max_size=64),
+    lambda children: st.lists(children, max_size=4) | st.dictionaries(st.text(max_size=12), children, max_size=4),
+    max_leaves=30,
+)
+
+
+@settings(max_examples=400, deadline=None)
+@given(
+    name=st.sampled_from(sorted(m.message_types())),
+    field_index=st.integers(min_value=0, max_value=64),
+    value=_msgpack_values,
+    depth=st.integers(min_value=0, max_value=1500),
+)
+def test_fuzz_every_registered_type_with_arbitrary_field_values(name, field_index, value, depth):
+    """Any value (deeply nested or not) in any field of any type: a valid message or a MessageError, nothing else."""
+    example = next(x for x in examples() if x.TYPE == name)
+    body = msgspec.msgpack.decode(m.encode(example))[3]
+    fields = sorted(body)
+    body[fields[field_index % len(fields)]] = _nest(depth % 50 if depth < 1400 else depth, value)
+    try:
+        out = m.decode(_envelope(name, body))
+    except MessageError as exc:
+        assert exc.kind in MESSAGE_ERROR_KINDS
+    else:
+        assert type(out).TYPE == name
+
+
+_EXCEPTIONS = [
+    RecursionError,
+    MemoryError,
+    OverflowError,
+    KeyError,
+    IndexError,
+    AttributeError,
+    UnicodeDecodeError("utf-8", b"\xff", 0, 1, "bad"),
+    ZeroDivisionError,
+    AssertionError,
+    RuntimeError,
+    msgspec.DecodeError,
+    msgspec.ValidationError,
+    TypeError,
+    ValueError,
+]
+
+
+@pytest.mark.parametrize("exc", _EXCEPTIONS, ids=lambda e: type(e).__name__ if isinstance(e, BaseException) else e.__name__)
+def test_any_exception_inside_the_decoder_becomes_a_message_error(monkeypatch, exc):
+    def explode(_payload, _expect):
+        raise exc
+
+    monkeypatch.setattr(m, "_decode", explode)
+    with pytest.raises(MessageError) as info:
+        m.decode(m.encode(command()))
+    assert info.value.kind in MESSAGE_ERROR_KINDS

@@ -8,12 +8,15 @@ import time
 
 import numpy as np
 import pytest
+import zenoh
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from tests.conftest import free_port, wait_for, zenoh_cfg
 from tripilot.shared import keys
 from tripilot.shared import messages as m
 from tripilot.shared.errors import TransportError
-from tripilot.shared.transport import Node, ZenohConfig, open_session
+from tripilot.shared.transport import Latest, Node, SenderClock, ZenohConfig, open_session
 
 
 @pytest.fixture
@@ -60,6 +63,7 @@ def test_old_or_replayed_messages_are_dropped(router):
             seq=h_new.seq - 1 if h_new.seq > 1 else 0,
             t_mono_ns=h_new.t_mono_ns,
             t_wall_ns=h_new.t_wall_ns,
+            session=h_new.session,
         )
         pub.put(m.EStop(header=h_new, reason="new"))
         wait_for(lambda: sub.get() is not None, 3.0, "first message")
@@ -213,3 +217,156 @@ def test_a_router_whose_port_is_taken_fails_at_once_and_says_why():
         with pytest.raises(TransportError, match="Address already in use"):
             open_session(ZenohConfig(mode="peer", connect=(), listen=(ep,)), mode="router", what="router")
         assert time.monotonic() - t0 < 5.0  # no retry loop for a listener
+
+
+# --------------------------------------------------------------------------- restarted publishers, sender clocks
+
+
+def test_a_restarted_publisher_with_the_same_source_name_is_accepted(router):
+    """Same host name and PID (as in a container): a new session starts its own sequence."""
+    a = Node("station", "r1", zenoh_cfg(router))
+    b = Node("robot", "r1", zenoh_cfg(router))
+    try:
+        sub = b.latest(keys.ESTOP, m.EStop)
+        pub = a.publisher(keys.ESTOP)
+        time.sleep(0.3)
+        old = m.Stamper("station@box:7", m.EStop.VERSION, session=111)
+        for _ in range(500):
+            old()
+        pub.put(m.EStop(header=old(), reason="before restart"))  # seq 501
+        wait_for(lambda: sub.received == 1, 3.0, "the old session's message")
+        new = m.Stamper("station@box:7", m.EStop.VERSION, session=222)
+        pub.put(m.EStop(header=new(), reason="after restart"))  # seq 1, same source name
+        wait_for(lambda: (r := sub.get()) is not None and r.msg.reason == "after restart", 3.0, "the new session")
+        assert sub.new_sessions == 1 and sub.dropped_old == 0
+        # A late message of the replaced session does not win back.
+        pub.put(m.EStop(header=old(), reason="late from the old process"))
+        wait_for(lambda: sub.dropped_old == 1, 3.0, "the old session's late message dropped")
+        assert sub.get().msg.reason == "after restart"
+    finally:
+        a.close()
+        b.close()
+
+
+def test_every_process_stamps_its_own_session():
+    assert m.Stamper("x")().session == m.PROCESS_SESSION != 0
+    code = "from tripilot.shared import messages as m; print(m.PROCESS_SESSION)"
+    import subprocess
+    import sys
+
+    other = int(subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout)
+    assert other != m.PROCESS_SESSION
+
+
+def test_sender_clock_excess_is_the_delay_beyond_the_quickest_delivery():
+    clock = SenderClock()
+    s = ("station@a:1", 5)
+    offset = 7_000_000_000_000  # the two clocks differ by hours: never compared directly
+    t = 0
+    for k in range(100):  # 100 Hz with 1-3 ms of network delay
+        t = k * 10_000_000
+        assert clock.excess_ns(s, t, t + offset + 1_000_000 + (k % 3) * 1_000_000) <= 2_000_000
+    # A 2 s stall: everything sent meanwhile arrives together when it ends.
+    arrive = t + 2_010_000_000 + offset
+    ages = [clock.excess_ns(s, t + j * 10_000_000, arrive) for j in range(1, 201)]
+    assert ages[0] > 1_900_000_000 and ages[-1] < 20_000_000, "the first buffered ones are old, the last fresh"
+    # The baseline survives a long silence (it ages by traffic, not by time).
+    assert clock.excess_ns(s, t + 60_000_000_000, t + 62_000_000_000 + offset) > 1_900_000_000
+
+
+def test_a_lasting_path_change_rebaselines_within_the_window():
+    clock = SenderClock(window=3)
+    s = ("station@a:1", 1)
+    t = 0
+    for k in range(100):
+        t = k * 10_000_000
+        clock.excess_ns(s, t, t + 1_000_000)
+    # The route changes: 300 ms more, for good. Late (safe) for at most ~window seconds of traffic.
+    excess = [clock.excess_ns(s, t + k * 10_000_000, t + k * 10_000_000 + 301_000_000) for k in range(1, 600)]
+    assert excess[0] > 250_000_000 and excess[-1] < 1_000_000
+
+
+# --------------------------------------------------------------------------- no traceback escapes a callback
+
+
+_FAILURES = [RecursionError, MemoryError, KeyError, ZeroDivisionError, AssertionError, RuntimeError, OSError]
+
+
+class _Sample:
+    """What Zenoh hands a subscriber callback: a key and a payload."""
+
+    def __init__(self, key: str, data: bytes) -> None:
+        self.key_expr = key
+        self.payload = zenoh.ZBytes(data)
+
+
+@pytest.fixture(scope="module")
+def fuzz_node():
+    port = free_port()
+    session = open_session(ZenohConfig(mode="peer", connect=(), listen=(f"tcp/127.0.0.1:{port}",)), mode="router")
+    node = Node("robot", "fz", zenoh_cfg(port))
+    yield node
+    node.close()
+    session.close()
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(payload=st.binary(max_size=512), nested=st.integers(0, 3000), failure=st.sampled_from(_FAILURES))
+def test_fuzz_subscriber_callbacks_never_raise(fuzz_node, payload, nested, failure):
+    """Random bytes, nesting bombs, and handlers that raise any exception: counted, never a traceback per message."""
+    node = fuzz_node
+
+    def handler(_rec):
+        raise failure("handler bug")
+
+    sub = Latest(node, keys.ESTOP, keys.ESTOP.key("fz"), m.EStop, on_message=handler)
+    bomb = b"\x94\xa2TP\xa5EStop\x01" + b"\x91" * nested + b"\xc0"
+    good = m.encode(m.EStop(header=m.Stamper("t", session=nested + 1)(), reason="x"))
+    for data in (payload, bomb, good):
+        sub._handle(_Sample(sub.key, data))  # must not raise
+    sub.undeclare()
+    assert node.handler_errors.get(sub.key, 0) >= 1
+
+
+def test_handler_failures_are_logged_once_per_kind_and_counted(router, caplog):
+    node = Node("robot", "lg", zenoh_cfg(router))
+    try:
+        calls = []
+
+        def handler(rec):
+            calls.append(rec)
+            raise ZeroDivisionError("bug")
+
+        sub = node.latest(keys.ESTOP, m.EStop, on_message=handler)
+        stamp = m.Stamper("t")
+        with caplog.at_level("DEBUG"):
+            for _ in range(200):
+                sub._handle(_Sample(sub.key, m.encode(m.EStop(header=stamp(), reason="x"))))
+                sub._handle(_Sample(sub.key, b"\x94\xa2TP\xa5EStop\x01" + b"\x91" * 2000 + b"\xc0"))
+        tracebacks = [r for r in caplog.records if r.exc_info]
+        warnings = [r for r in caplog.records if r.levelname in ("WARNING", "ERROR")]
+        assert len(calls) == 200 and node.handler_errors[sub.key] == 200
+        assert node.bad_counts == {"malformed": 200}
+        assert len(tracebacks) == 1 and len(warnings) == 2, [r.getMessage() for r in warnings]
+        assert node.stats().counters["handler_errors"] == 200
+    finally:
+        node.close()
+
+
+def test_a_queryable_answers_hostile_requests_with_an_error_not_a_traceback(router, caplog):
+    b = Node("robot", "qz", zenoh_cfg(router))
+    a = Node("rogue", "qz", zenoh_cfg(router))
+    try:
+        key = keys.MODE.key("qz")
+        stamp = b.header_stamper(m.ModeReply)
+        b.queryable(key, m.ModeRequest, lambda req: m.ModeReply(header=stamp(), ok=True, mode="HOLD", detail=""))
+        time.sleep(0.3)
+        with caplog.at_level("WARNING"):
+            for data in (b"\x94\xa2TP\xabModeRequest\x01" + b"\x91" * 3000 + b"\xc0", b"\xc1\xc1", b""):
+                replies = list(a.session.get(key, payload=data, timeout=2.0))
+                assert replies and all(r.err is not None for r in replies)
+        assert b.bad_total == 3
+        assert not [r for r in caplog.records if r.exc_info]
+    finally:
+        a.close()
+        b.close()
