@@ -167,3 +167,37 @@ def test_the_papers_leader_kp_is_below_the_wire_resolution() -> None:
     assert lost_gains(ReflectionConfig(leader_kp=(0.13,) * 6)) == []
     # A tiny positive kd lands on the code just below zero: the sign flips, which is reported too.
     assert lost_gains(ReflectionConfig(leader_kp=(0.0,) * 6, leader_kd=(0.001,) * 6))[0].startswith("kd[J1] 0.001")
+
+
+def test_an_effort_beyond_the_pipers_range_is_rejected_counted_and_rendered_as_stale() -> None:
+    refl = ForceReflection(_LinearGravity())
+    q = np.full(6, 0.2)
+    assert ReflectionConfig().effort_plausible_nm == (48.0, 48.0, 48.0, 12.0, 12.0, 12.0)
+    ok = refl.step(q, np.full(6, 1.0), q, 0.0)
+    assert not ok.stale
+    for tau in (np.full(6, 1e6), np.array([0.0, 0.0, 0.0, 0.0, 13.0, 0.0]), np.array([-49.0, 0, 0, 0, 0, 0])):
+        out = refl.step(q, tau, q, 0.01)
+        assert out.stale and out.tau_requested_nm == pytest.approx(_LinearGravity.G * q)
+    assert refl.implausible_samples == 3
+    # The rated maximum itself (32 N·m on J1) is a real effort and is reflected.
+    assert not refl.step(q, np.array([32.0, 0, 0, 0, 0, 0]), q, 0.02).stale
+
+
+def test_the_reflected_torque_changes_no_faster_than_its_rate_limit() -> None:
+    cfg = ReflectionConfig(tau_rate_max_nmps=100.0)
+    refl = ForceReflection(_LinearGravity(), cfg)
+    q = np.zeros(6)  # no gravity: what is requested is the reflected term alone
+    refl.step(q, np.zeros(6), q, 0.0)
+    contact = np.full(6, 10.0)  # a sudden 10 N·m contact on every joint (x s = 1.5 to 6 N·m reflected)
+    t, prev = 0.0, np.zeros(6)
+    for _ in range(40):  # 250 Hz leader ticks, one new sample each
+        t += 0.004
+        out = refl.step(q, contact, q, t)
+        assert np.all(np.abs(out.tau_requested_nm - prev) <= 100.0 * 0.004 + 1e-9)
+        prev = out.tau_requested_nm
+    filtered = refl.step(q, contact, q, t + 0.004).tau_filtered_nm
+    assert out.tau_requested_nm == pytest.approx(-(filtered - 0.0) * S, abs=1e-6), "then it reaches eq. (1)"
+    # Stale drops the cue at once (less force is the safe side), and the next contact ramps from zero.
+    assert refl.step(q, None, None, t + 0.008).tau_requested_nm == pytest.approx(np.zeros(6))
+    again = refl.step(q, contact, q, t + 0.012)
+    assert np.all(np.abs(again.tau_requested_nm) <= 100.0 * 0.004 + 1e-9)

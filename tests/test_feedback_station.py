@@ -14,10 +14,11 @@ import uuid
 from collections.abc import Callable, Iterator
 from typing import Any
 
+import msgspec
 import numpy as np
 import pytest
 
-from tests.conftest import free_port
+from tests.conftest import free_port, wait_for
 from tripilot.services.cli import COMMANDS, build_parser, load_service_config
 from tripilot.services.station.hardware_devices import SimStationOptions, StationDevices, build_station_devices
 from tripilot.services.station.operator import POSES
@@ -235,10 +236,10 @@ def test_the_station_asks_for_teleop_again_after_its_own_fault_hold(sim) -> None
     svc = sim.svc
     state = sim.state()
     svc._state = type("Fixed", (), {"get": lambda self: Received(state, time.monotonic_ns())})()  # robot in TELEOP
-    svc._engaged_source = state.header.source  # engaged before the fault
+    svc._engaged_source = (state.header.source, state.header.session)  # engaged before the fault
     faulty = dataclasses.replace(svc.dev.leaders.read(), faults=("left_leader: silent",))
     assert svc._update_leader_health(faulty)
-    assert svc._engaged_source == state.header.source  # no new request while the leader is faulted
+    assert svc._engaged_source == (state.header.source, state.header.session)  # no new request while faulted
     assert not svc._update_leader_health(dataclasses.replace(faulty, faults=()))
     assert svc._engaged_source is None  # _maybe_engage will ask for TELEOP again
 
@@ -491,3 +492,61 @@ def test_simulated_leaders_see_the_gains_the_wire_carries() -> None:
             assert (np.abs(tau) > 1.0).all(), tau  # >= 0.244 x mit_kp_scale (15-200 N·m/rad) x 0.5 rad
         else:
             assert np.allclose(tau, 0.0, atol=0.1), tau  # kp -> 0 (only kd 0 -> -0.0012 is left)
+
+
+# --------------------------------------------------------------------------- losing TELEOP, implausible efforts
+
+
+def test_the_station_notices_losing_teleop_and_asks_again_only_after_the_robots_own_hold(sim, caplog) -> None:
+    caplog.set_level(logging.INFO, logger="tripilot.services.station.service")
+    svc = sim.svc
+    asked: list[str] = []
+    stamp = sim.robot.header_stamper(m.ModeReply)
+
+    def on_mode(req: m.ModeRequest) -> m.ModeReply:
+        asked.append(req.mode)
+        return m.ModeReply(header=stamp(), ok=False, mode="HOLD", detail="test robot says no")
+
+    sim.robot.queryable(keys.MODE.key(sim.node.robot_id), m.ModeRequest, on_mode)
+    time.sleep(0.3)
+    svc._commands_sent = 100
+    state = {"now": sim.state()}
+    svc._state = type("Fixed", (), {"get": lambda self: Received(state["now"], time.monotonic_ns())})()
+
+    def robot(mode: str, reason: str) -> None:
+        state["now"] = msgspec.structs.replace(sim.state(), mode=mode, hold_reason=reason)
+        svc._last_engage_try = -1e9  # skip the 2 s back-off
+        svc._maybe_engage(time.monotonic())
+
+    robot("TELEOP", "")  # engaged (by us, earlier)
+    assert svc._engaged_source is not None and asked == []
+    robot("HOLD", "watchdog")  # the robot's own safety took it: the operator still asks to move
+    wait_for(lambda: asked == ["TELEOP"], 5.0, "a new TELEOP request after the watchdog hold")
+    assert _count(caplog, "robot left TELEOP (HOLD: watchdog)") == 1
+    wait_for(lambda: _count(caplog, "robot refused TELEOP: test robot says no") == 1, 5.0, "the refusal logged")
+    robot("HOLD", "watchdog")  # still refused: asks again, but says the same refusal only once
+    wait_for(lambda: len(asked) == 2, 5.0, "a second request")
+    time.sleep(0.3)
+    assert _count(caplog, "robot refused TELEOP") == 1 and _count(caplog, "robot left TELEOP") == 1
+    robot("HOLD", "dashboard")  # a person chose HOLD: noticed, logged, not overridden
+    time.sleep(0.5)
+    assert len(asked) == 2 and _count(caplog, "robot left TELEOP (HOLD: dashboard); not asking again") == 1
+
+
+def test_implausible_follower_efforts_never_reach_the_leaders(sim) -> None:
+    """A RobotState with 1e6 N·m efforts: rejected and counted; the leaders get gravity compensation only."""
+    svc = sim.svc
+    leader = svc.dev.leaders.read()
+    svc._leader = leader
+    good = sim.state()
+    bad = msgspec.structs.replace(sim.state(), arm_tau_nm=m.f64(np.full(12, 1e6)))
+    now = leader.t_mono_ns * 1e-9  # as the loop would, right after reading the leaders
+    svc._reflect(leader, Received(good, leader.t_mono_ns), now, periodic=True)
+    svc._reflect(leader, Received(bad, leader.t_mono_ns), now + 0.001, periodic=True)
+    for i, out in enumerate(svc._arm_outs):
+        assert out.stale, "an implausible effort renders like a stale one"
+        g = svc.reflection[i].model.gravity(leader.q_rad[6 * i : 6 * i + 6])
+        assert np.allclose(out.tau_requested_nm, g), "gravity compensation only"
+    assert sum(r.implausible_samples for r in svc.reflection) == 2
+    svc._publish_status(time.monotonic_ns(), svc.channels)
+    assert svc.node.counters["implausible_efforts"] == 2.0, "counted where `stats` and the dashboard see it"

@@ -375,7 +375,7 @@ _msgpack_values = st.recursive(
 )
 def test_fuzz_every_registered_type_with_arbitrary_field_values(name, field_index, value, depth):
     """Any value (deeply nested or not) in any field of any type: a valid message or a MessageError, nothing else."""
-    example = next(x for x in examples() if x.TYPE == name)
+    example = next(x for x in examples() if name == x.TYPE)
     body = msgspec.msgpack.decode(m.encode(example))[3]
     fields = sorted(body)
     body[fields[field_index % len(fields)]] = _nest(depth % 50 if depth < 1400 else depth, value)
@@ -384,7 +384,7 @@ def test_fuzz_every_registered_type_with_arbitrary_field_values(name, field_inde
     except MessageError as exc:
         assert exc.kind in MESSAGE_ERROR_KINDS
     else:
-        assert type(out).TYPE == name
+        assert name == type(out).TYPE
 
 
 _EXCEPTIONS = [
@@ -405,7 +405,9 @@ _EXCEPTIONS = [
 ]
 
 
-@pytest.mark.parametrize("exc", _EXCEPTIONS, ids=lambda e: type(e).__name__ if isinstance(e, BaseException) else e.__name__)
+@pytest.mark.parametrize(
+    "exc", _EXCEPTIONS, ids=lambda e: type(e).__name__ if isinstance(e, BaseException) else e.__name__
+)
 def test_any_exception_inside_the_decoder_becomes_a_message_error(monkeypatch, exc):
     def explode(_payload, _expect):
         raise exc

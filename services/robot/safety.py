@@ -98,7 +98,10 @@ class CommandFilter:
         self._names = np.array(self.spec.arm_joint_names)
         s = self.spec
         # (planar norm limit, yaw limit): the first applies to |(v_x, v_y)|, the second to |omega|.
-        self._v_max = (min(self.cfg.base_v_max_mps, s.base_v_max_mps), min(self.cfg.base_w_max_radps, s.base_w_max_radps))
+        self._v_max = (
+            min(self.cfg.base_v_max_mps, s.base_v_max_mps),
+            min(self.cfg.base_w_max_radps, s.base_w_max_radps),
+        )
         self._a_max = (
             min(self.cfg.base_a_max_mps2, s.base_a_max_mps2),
             min(self.cfg.base_alpha_max_radps2, s.base_alpha_max_radps2),
