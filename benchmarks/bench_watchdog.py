@@ -75,7 +75,8 @@ def trials(node: Node, robot_id: str, n: int, burst_s: float) -> tuple[list[floa
     for _ in range(30):
         send()
         time.sleep(0.01)
-    reply = node.request(keys.MODE.key(robot_id), m.ModeRequest(header=m.Stamper("bench")(), mode="TELEOP"), m.ModeReply)
+    req = m.ModeRequest(header=m.Stamper("bench")(), mode="TELEOP")
+    reply = node.request(keys.MODE.key(robot_id), req, m.ModeReply)
     if reply.mode != "TELEOP":
         raise SystemExit(f"benchmark: robot refused TELEOP: {reply.detail}")
     hold_ms: list[float] = []
@@ -141,7 +142,7 @@ def main() -> int:
     oversleep = [float(x) for x in out.split()]
     with open("/proc/loadavg") as f:
         load = f.read().split()[0]
-    print(f"Watchdog hold after the last command (deadline {deadline_ms:.0f} ms; load average {load}, +{args.load} busy)")
+    print(f"Watchdog hold after the last command (deadline {deadline_ms:.0f} ms; load {load}, +{args.load} busy)")
     print(row("hold latency: last command sent -> HOLD state here", hold))
     print(f"  {'':<44s} max {max(hold):8.3f} ms" if hold else "  no clean trial")
     print(row("robot's own trip age (newest command's age)", trip_age))

@@ -204,25 +204,34 @@ FLOOD = textwrap.dedent(
 
 
 def test_a_command_flood_drains_to_the_newest_and_leaves_nothing_stale_behind(router_port):
+    """An outside client floods for 1 s through a link that stalls for its last 0.4 s and 0.6 s beyond.
+
+    The stall queues the flood's tail, as a saturated path does; it all arrives after the client stopped.
+    """
     rid = f"f{uuid.uuid4().hex[:8]}"
     robot = start_robot(router_port, rid)
     station = Station(Node("station", rid, zenoh_cfg(router_port)), robot)
     monitor = Node("monitor", rid, zenoh_cfg(router_port))
     states: list[int] = []
     monitor.latest(keys.ROBOT_STATE, m.RobotState, on_message=lambda rec: states.append(rec.t_recv_ns))
+    link = ImpairedLink(router_port).start()
     try:
         station.engage()
         wait_for(lambda: len(robot.applied) > 20, 30.0, "station commands applied")
-        out = subprocess.run(
-            [sys.executable, "-c", FLOOD, str(router_port), rid, "1.0"],
-            capture_output=True,
-            text=True,
-            timeout=120,
-            check=True,
-        ).stdout.split()
-        t_start, t_end, sent = int(out[out.index("start") + 1]), int(out[out.index("end") + 1]), int(out[-1])
-        wait_for(lambda: time.monotonic_ns() - t_end > 1.5e9, 5.0, "1.5 s after the flood")
+        flooder = subprocess.Popen(
+            [sys.executable, "-c", FLOOD, str(link.port), rid, "1.0"], stdout=subprocess.PIPE, text=True
+        )
+        assert flooder.stdout is not None
+        t_start = int(flooder.stdout.readline().split()[1])
+        time.sleep(max(0.0, 0.6 - (time.monotonic_ns() - t_start) * 1e-9))
+        link.stall(1.0)
+        out, _ = flooder.communicate(timeout=120)
+        _, t_end_s, sent_s = out.split()
+        t_end, sent = int(t_end_s), int(sent_s)
+        wait_for(lambda: not link.stalled, 5.0, "the stall to end")
+        wait_for(lambda: time.monotonic_ns() - t_end > 2.0e9, 5.0, "2 s after the flood")
     finally:
+        link.close()
         station.close()
         monitor.close()
     stop_robot(robot)
