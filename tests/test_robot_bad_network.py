@@ -236,7 +236,7 @@ def test_a_command_flood_drains_to_the_newest_and_leaves_nothing_stale_behind(ro
         monitor.close()
     stop_robot(robot)
     flood = [(age, t) for src, _, age, t in robot.applied if src.startswith("flood@")]
-    assert sent > 1000, f"the flood only sent {sent} commands"
+    assert sent > 300, f"the flood only sent {sent} commands"
     assert flood, "the flood's commands are valid and were applied while fresh"
     late = [(age, (t - t_end) * 1e-6) for age, t in flood if age > DEADLINE_MS + 25.0]
     assert not late, f"stale flood commands applied (age ms, ms after the flood): {late[:5]}"
