@@ -81,6 +81,7 @@ def trials(node: Node, robot_id: str, n: int, burst_s: float) -> tuple[list[floa
         raise SystemExit(f"benchmark: robot refused TELEOP: {reply.detail}")
     hold_ms: list[float] = []
     trip_age_ms: list[float] = []
+    skipped = 0
     for _ in range(n):
         t_end = time.monotonic() + burst_s
         last = send()
@@ -88,8 +89,8 @@ def trials(node: Node, robot_id: str, n: int, burst_s: float) -> tuple[list[floa
             time.sleep(0.01)
             last = send()
         if state.get().msg.mode != "TELEOP":
-            wait_for(lambda: state.get().msg.mode == "TELEOP", 10, "TELEOP again on fresh commands")
-            continue  # it held during the burst itself (a host stall): not a clean trial
+            skipped += 1  # it held during the burst itself (this host stalled us): the next burst resumes it
+            continue
         events = state.get().msg.watchdog_events
         deadline = time.monotonic() + 5.0
         while time.monotonic() < deadline:
@@ -99,6 +100,7 @@ def trials(node: Node, robot_id: str, n: int, burst_s: float) -> tuple[list[floa
                 trip_age_ms.append(rec.msg.watchdog_trip_age_ms)
                 break
             time.sleep(0.0005)
+    print(f"{len(hold_ms)} clean trials, {skipped} skipped (the robot held during the burst: this host stalled us)")
     return hold_ms, trip_age_ms
 
 

@@ -47,7 +47,7 @@ from tripilot.shared.runtime import ServiceBase
 from tripilot.shared.transport import Node, Received
 
 from .backend import ArmTargets, CameraSource, LidarSource, RobotBackend
-from .modes import ModeMachine
+from .modes import TRANSITIONS, ModeMachine
 from .mujoco_backend import MujocoBackendConfig
 from .safety import CommandFilter, SafetyConfig
 
@@ -389,7 +389,7 @@ class RobotService:
                 mode, _ = self.modes.snapshot()
                 return m.ModeReply(header=self._mode_stamp(), ok=True, mode=mode, detail="e-stop latched")  # type: ignore[arg-type]
             before, _ = self.modes.snapshot()
-            if req.mode == "TELEOP" and before != "TELEOP":
+            if req.mode == "TELEOP" and "TELEOP" in TRANSITIONS[before] and before != "TELEOP":
                 # Only against a fresh command this robot accepted: without one there is nothing to check the
                 # start deviation against, and the watchdog would take the mode away again at once.
                 latest = self._accepted
