@@ -301,6 +301,7 @@ class Latest(Generic[M]):
         self.dropped_old = 0
         self.gaps = 0
         self.new_sessions = 0
+        self._session_logged_ns = -(1 << 62)
         self._sub = node.session.declare_subscriber(key, self._handle)
 
     def _handle(self, sample: zenoh.Sample) -> None:
@@ -324,7 +325,9 @@ class Latest(Generic[M]):
                 retired.append(known[0])
                 self.clock.forget((h.source, known[0]))
                 self.new_sessions += 1
-                log.info("%s: %s restarted (new session): its sequence starts again", self.key, h.source)
+                if t_recv - self._session_logged_ns >= 5_000_000_000:  # forged sessions cannot flood the log
+                    self._session_logged_ns = t_recv
+                    log.info("%s: %s restarted (new session): its sequence starts again", self.key, h.source)
                 known = None
             if known is not None and h.seq <= known[1]:
                 self.dropped_old += 1

@@ -300,6 +300,8 @@ class RobotService:
         """Act on one fresh command (under the lock): resume, hold on release, or apply. True if applied."""
         cmd = rec.msg
         now_s = rec.t_recv_ns * 1e-9
+        if len(self._sender_applied_ns) > 64 and sender not in self._sender_applied_ns:
+            self._sender_applied_ns.clear()  # bounded: forged senders cost memory only up to here
         self._sender_applied_ns[sender] = rec.t_recv_ns
         if cmd.teleop and self.modes.resume_pending() and not self._resume(cmd, now_s):
             return False
