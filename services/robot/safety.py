@@ -20,6 +20,7 @@ latest command are reported in the robot state.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -106,6 +107,8 @@ class CommandFilter:
             min(self.cfg.base_a_max_mps2, s.base_a_max_mps2),
             min(self.cfg.base_alpha_max_radps2, s.base_alpha_max_radps2),
         )
+        self._v_max_f = tuple(float(x) for x in self._v_max)
+        self._a_max_f = tuple(float(x) for x in self._a_max)
 
     # -- arms --------------------------------------------------------------------
 
@@ -135,7 +138,7 @@ class CommandFilter:
         """Clamp one arm command (12 joints) against limits, velocity and the start ramp."""
         q = np.asarray(q_cmd, dtype=np.float64)
         clamped = np.zeros(q.shape, dtype=bool)
-        q_lim = np.clip(q, self._q_lo, self._q_hi)
+        q_lim = _clip(q, self._q_lo, self._q_hi)
         pos_clamped = np.abs(q_lim - q) > self.cfg.clamp_report_tolerance_rad
         if pos_clamped.any():
             self.tally.joint_position += 1
@@ -145,12 +148,12 @@ class CommandFilter:
             self.clamped_now = tuple(str(n) for n in self._names[clamped])
             return q_lim
         # The robot's own elapsed time, no floor: commands arriving together share one time budget.
-        dt = float(np.clip(now_s - self.t_prev_s, 0.0, 0.05))
+        dt = min(max(now_s - self.t_prev_s, 0.0), 0.05)
         if self.ramping:
             step = np.full(q.shape, self.cfg.start_ramp_speed_radps * dt)
         else:
             step = self._dq_max * dt
-        delta = np.clip(q_lim - self.q_prev, -step, step)
+        delta = _clip(q_lim - self.q_prev, -step, step)
         out = self.q_prev + delta
         vel_clamped = np.abs(out - q_lim) > 1e-12
         if self.ramping:
@@ -181,23 +184,32 @@ class CommandFilter:
             self.base_prev = np.zeros(3)
             self.t_base_prev_s = now_s
             return Twist2D()
-        v = target.as_array()
-        v_lim = _limit_planar(v, *self._v_max)
-        if (v_lim != v).any():
+        # Three numbers: plain floats, not numpy (each np.clip costs microseconds on the command path).
+        v = (target.vx_mps, target.vy_mps, target.wz_radps)
+        v_lim = _limit_planar(v, *self._v_max_f)
+        if v_lim != v:
             self.tally.base_velocity += 1
-        dt = 0.0 if self.t_base_prev_s is None else float(np.clip(now_s - self.t_base_prev_s, 0.0, 0.05))
-        out = self.base_prev + _limit_planar(v_lim - self.base_prev, self._a_max[0] * dt, self._a_max[1] * dt)
-        if np.abs(out - v_lim).max() > 1e-9:
+        dt = 0.0 if self.t_base_prev_s is None else min(max(now_s - self.t_base_prev_s, 0.0), 0.05)
+        prev = (float(self.base_prev[0]), float(self.base_prev[1]), float(self.base_prev[2]))
+        change = (v_lim[0] - prev[0], v_lim[1] - prev[1], v_lim[2] - prev[2])
+        step = _limit_planar(change, self._a_max_f[0] * dt, self._a_max_f[1] * dt)
+        out = (prev[0] + step[0], prev[1] + step[1], prev[2] + step[2])
+        if max(abs(o - t) for o, t in zip(out, v_lim, strict=True)) > 1e-9:
             self.tally.base_acceleration += 1
-        self.base_prev, self.t_base_prev_s = out, now_s
-        return Twist2D.from_array(out)
+        self.base_prev, self.t_base_prev_s = np.array(out), now_s
+        return Twist2D(vx_mps=out[0], vy_mps=out[1], wz_radps=out[2])
 
 
-def _limit_planar(v: np.ndarray, planar_max: float, yaw_max: float) -> np.ndarray:
+def _limit_planar(v: tuple[float, float, float], planar_max: float, yaw_max: float) -> tuple[float, float, float]:
     """Scale (v_x, v_y) down to ``planar_max`` in norm (direction kept), clip the yaw part to ``yaw_max``."""
-    out = np.array(v, dtype=np.float64)
-    norm = float(np.hypot(out[0], out[1]))
+    vx, vy, wz = v
+    norm = math.hypot(vx, vy)
     if norm > planar_max:
-        out[:2] *= planar_max / norm
-    out[2] = float(np.clip(out[2], -yaw_max, yaw_max))
+        vx, vy = vx * planar_max / norm, vy * planar_max / norm
+    return (vx, vy, min(max(wz, -yaw_max), yaw_max))
+
+
+def _clip(x: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """np.clip for finite arrays, without its Python-level dispatch (a few microseconds a call)."""
+    out: np.ndarray = np.minimum(np.maximum(x, lo), hi)
     return out
