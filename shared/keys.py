@@ -39,6 +39,7 @@ class KeySpec:
     rate: str
     qos: QosClass
     doc: str
+    callers: tuple[str, ...] = ()  # queryables: the roles that may ask (empty: every known identity; shared/acl.py)
 
     def key(self, robot_id: str, **params: str) -> str:
         """The concrete key expression for one robot (``params`` fill ``{camera}`` etc.)."""
@@ -165,6 +166,7 @@ MODE = KeySpec(
     "on request",
     "query",
     "Mode change: HOLD, TELEOP, POLICY, ESTOP, RESET, QUERY. Answers the mode applied.",
+    ("station", "ui"),
 )
 CARRY = KeySpec(
     "carry",
@@ -174,6 +176,7 @@ CARRY = KeySpec(
     "on request",
     "query",
     "Set or clear the carried-object box used by the clearance profile.",
+    ("ui",),
 )
 CHANNELS = KeySpec(
     "channels",
@@ -183,6 +186,7 @@ CHANNELS = KeySpec(
     "on request",
     "query",
     "Switch feedback channels (pedal, force, guidance) for ablations.",
+    ("ui",),
 )
 STATS = KeySpec(
     "stats",
@@ -210,6 +214,34 @@ PING_ECHO = KeySpec(
     "on request",
     "raw",
     "Echo of a ping: 8-byte receive time (monotonic ns, little-endian) + the request.",
+)
+CLOCK = KeySpec(
+    "clock",
+    f"{_P}/clock/{{service}}",
+    "ClockReply",
+    "every service (queryable)",
+    "on request",
+    "query",
+    "The service's monotonic and wall clocks at the query, for the recorder's NTP-style offset estimate.",
+)
+RECORDER_CONTROL = KeySpec(
+    "recorder_control",
+    f"{_P}/recorder/control",
+    "RecorderRequest -> RecorderStatus",
+    "recorder (queryable)",
+    "on request",
+    "query",
+    "Episodes: start, stop, discard, rerecord, status; attach a NASA-TLX to a saved episode.",
+    callers=("ui", "recorder"),  # the dashboard, and `tripilot record` run with the recorder's identity
+)
+RECORDER_STATUS = KeySpec(
+    "recorder_status",
+    f"{_P}/recorder/status",
+    "RecorderStatus",
+    "recorder",
+    "2 Hz",
+    "cue",
+    "Recorder state, current episode, reset countdown and the last episode's summary.",
 )
 ALIVE = KeySpec(
     "alive",
@@ -239,6 +271,9 @@ ALL: tuple[KeySpec, ...] = (
     STATS,
     PING,
     PING_ECHO,
+    CLOCK,
+    RECORDER_CONTROL,
+    RECORDER_STATUS,
     ALIVE,
 )
 

@@ -9,7 +9,8 @@ services may start in any order.
 :class:`Node` wraps one session for one service: it declares the service's
 liveliness token, typed publishers that stamp headers, latest-value
 subscribers, queryables, a raw ping echo (the benchmarks' baseline) and the
-``stats`` queryable. Every payload is decoded and validated at the edge; a bad
+``stats`` queryable, and watches who else is up and whether the router is
+(:mod:`.presence`). Every payload is decoded and validated at the edge; a bad
 one is counted, logged once per kind, and dropped.
 """
 
@@ -18,6 +19,7 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
+import os
 import re
 import struct
 import threading
@@ -31,9 +33,11 @@ import zenoh
 
 from . import keys
 from . import messages as m
-from .config import setting
+from .clock import SYSTEM_CLOCK, Clock
+from .config import section, setting
 from .errors import ConfigError, MessageError, TransportError
 from .loop import RateLoop, Samples
+from .presence import Presence
 
 log = logging.getLogger(__name__)
 
@@ -41,6 +45,43 @@ M = TypeVar("M", bound=m.Message)
 R = TypeVar("R", bound=m.Message)
 
 DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
+
+
+@dataclass(frozen=True)
+class TlsConfig:
+    """This identity's certificate for `tls/` and `quic/` endpoints (mutual authentication; `tripilot certs`)."""
+
+    root_ca: str = setting("", "CA certificate (PEM) that every peer's certificate must chain to")
+    certificate: str = setting("", "This identity's certificate (PEM); its common name is the identity")
+    private_key: str = setting("", "This identity's private key (PEM; keep it mode 0600)")
+    verify_name_on_connect: bool = setting(
+        True, "Check that the router's certificate names the host in the endpoint (off only for tests)"
+    )
+
+    @property
+    def configured(self) -> bool:
+        return bool(self.root_ca or self.certificate or self.private_key)
+
+    def validate(self) -> None:
+        if not self.configured:
+            return
+        for name in ("root_ca", "certificate", "private_key"):
+            path = getattr(self, name)
+            if not path:
+                raise ConfigError("TLS needs root_ca, certificate and private_key (tripilot certs)", field=name)
+            if not os.path.isfile(path):
+                raise ConfigError(f"{path} does not exist (create it with `tripilot certs`)", field=name)
+        if os.stat(self.private_key).st_mode & 0o077:
+            raise ConfigError(f"{self.private_key} is readable by other users: chmod 600 it", field="private_key")
+
+
+def _secure(ep: str) -> bool:
+    return ep.split("/", 1)[0] in ("tls", "quic")
+
+
+def _loopback(ep: str) -> bool:
+    host = ep.partition("/")[2].split("#", 1)[0].rpartition(":")[0].strip("[]")
+    return ep.startswith("unixsock-stream/") or host in ("localhost", "::1") or host.startswith("127.")
 
 
 @dataclass(frozen=True)
@@ -58,6 +99,23 @@ class ZenohConfig:
     connect_timeout_s: float = setting(
         0.0, "Give up connecting after this long (0 = keep retrying until stopped)", min=0.0, unit="s"
     )
+    tls: TlsConfig = section(TlsConfig, "Certificates for tls/ and quic/ endpoints (mutual authentication)")
+
+    def security(self) -> str:
+        """One line naming the link security in use (every service logs it at start)."""
+        eps = (*self.connect, *self.listen)
+        secure = [ep for ep in eps if _secure(ep)]
+        if eps and len(secure) == len(eps):
+            return f"TLS with mutual authentication, identity {self.tls.certificate} (CA {self.tls.root_ca})"
+        plain = [ep for ep in eps if not _secure(ep)]
+        text = "plain TCP (unencrypted, unauthenticated: localhost or one trusted LAN only)"
+        if secure:
+            text = f"mixed: TLS on {', '.join(secure)}; {text} on {', '.join(plain)}"
+        return text
+
+    def exposed_plain(self) -> list[str]:
+        """Plain endpoints that leave this host (worth a warning)."""
+        return [ep for ep in (*self.connect, *self.listen) if not _secure(ep) and not _loopback(ep)]
 
     def validate(self) -> None:
         for name, eps in (("connect", self.connect), ("listen", self.listen)):
@@ -68,6 +126,11 @@ class ZenohConfig:
                     raise ConfigError(str(exc), field=name) from None
         if self.mode == "client" and not self.connect:
             raise ConfigError("mode 'client' needs at least one `connect` endpoint (the router)", field="connect")
+        if any(_secure(ep) for ep in (*self.connect, *self.listen)) and not self.tls.configured:
+            raise ConfigError(
+                "tls/ and quic/ endpoints need zenoh.tls.root_ca, certificate and private_key (tripilot certs)",
+                field="tls",
+            )
 
 
 def _zerror(exc: BaseException) -> str:
@@ -77,6 +140,9 @@ def _zerror(exc: BaseException) -> str:
 
 
 _PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws", "unixsock-stream")
+_LABEL = r"[A-Za-z0-9_](?:[A-Za-z0-9_-]*[A-Za-z0-9_])?"
+#: A DNS name, an IPv4 address, or an IPv6 address in brackets (no slashes, spaces or empty labels).
+_HOST_RE = re.compile(rf"\[[0-9A-Fa-f:.]+(?:%[\w.-]+)?\]|{_LABEL}(?:\.{_LABEL})*\.?")
 
 
 def check_endpoint(ep: str, *, listen: bool) -> None:
@@ -89,12 +155,20 @@ def check_endpoint(ep: str, *, listen: bool) -> None:
     host, colon, port = rest.split("#", 1)[0].rpartition(":")
     if not colon or not host:
         raise ValueError(f"endpoint {ep!r} needs a host and a port, e.g. {proto}/127.0.0.1:7447")
+    if not _HOST_RE.fullmatch(host):
+        # e.g. "tcp//127.0.0.1:7447": zenoh would take "/127.0.0.1" for a host name and retry it forever.
+        raise ValueError(
+            f"endpoint {ep!r}: {host!r} is not a host name or address; write {proto}/HOST:PORT, "
+            f"e.g. {proto}/127.0.0.1:7447 or {proto}/[::1]:7447"
+        )
     lowest = 0 if listen else 1
     if not port.isdigit() or not lowest <= int(port) <= 65535:
         raise ValueError(f"endpoint {ep!r}: port must be a number from {lowest} to 65535")
 
 
-def zenoh_config(cfg: ZenohConfig, mode: str | None = None) -> zenoh.Config:
+def zenoh_config(
+    cfg: ZenohConfig, mode: str | None = None, access_control: dict[str, Any] | None = None
+) -> zenoh.Config:
     """Translate our config into Zenoh's (json5 keys of zenoh 1.x)."""
     zc = zenoh.Config()
     zc.insert_json5("mode", json.dumps(mode or cfg.mode))
@@ -104,6 +178,19 @@ def zenoh_config(cfg: ZenohConfig, mode: str | None = None) -> zenoh.Config:
     zc.insert_json5("transport/shared_memory/enabled", json.dumps(cfg.shared_memory))
     zc.insert_json5("transport/link/tx/lease", json.dumps(cfg.lease_ms))
     zc.insert_json5("transport/link/tx/keep_alive", json.dumps(4))
+    if cfg.tls.configured:
+        tls = {
+            "root_ca_certificate": cfg.tls.root_ca,
+            "listen_certificate": cfg.tls.certificate,
+            "listen_private_key": cfg.tls.private_key,
+            "connect_certificate": cfg.tls.certificate,
+            "connect_private_key": cfg.tls.private_key,
+            "enable_mtls": True,
+            "verify_name_on_connect": cfg.tls.verify_name_on_connect,
+        }
+        zc.insert_json5("transport/link/tls", json.dumps(tls))
+    if access_control is not None:
+        zc.insert_json5("access_control", json.dumps(access_control))
     return zc
 
 
@@ -113,6 +200,7 @@ def open_session(
     mode: str | None = None,
     stop: threading.Event | None = None,
     what: str = "service",
+    access_control: dict[str, Any] | None = None,
 ) -> zenoh.Session:
     """Open a Zenoh session, retrying with backoff while the router is unreachable."""
     delay = 0.2
@@ -121,7 +209,7 @@ def open_session(
     while True:
         attempt += 1
         try:
-            session = zenoh.open(zenoh_config(cfg, mode))
+            session = zenoh.open(zenoh_config(cfg, mode, access_control))
         except zenoh.ZError as exc:
             if (mode or cfg.mode) == "router" or not cfg.connect:
                 # Nothing to wait for: a listener that cannot open (port in use, address not on this host) fails.
@@ -161,6 +249,14 @@ def open_session(
             list(cfg.connect),
             list(cfg.listen),
         )
+        log.info("%s: link security: %s", what, cfg.security())
+        exposed = cfg.exposed_plain()
+        if exposed:
+            log.warning(
+                "%s: plain TCP beyond this host (%s): anyone on that network can read and send; use tls/ endpoints",
+                what,
+                ", ".join(exposed),
+            )
         return session
 
 
@@ -252,7 +348,7 @@ class Publisher(Generic[M]):
         self.spec = spec
         self.key = key
         cls = spec.message_type()
-        self._stamp = m.Stamper(node.source, cls.VERSION if cls else 1)
+        self._stamp = m.Stamper(node.source, cls.VERSION if cls else 1, node.clock)
         self._pub = node.session.declare_publisher(key, **_QOS[spec.qos])
         self.sent = 0
 
@@ -371,13 +467,16 @@ class Node:
         *,
         stop: threading.Event | None = None,
         session: zenoh.Session | None = None,
+        clock: Clock = SYSTEM_CLOCK,
     ) -> None:
         self.service = service
+        self.clock = clock
         self.robot_id = keys.check_robot_id(robot_id)
         self.source = m.source_name(service)
         self.t_start = time.monotonic()
         self.session = session if session is not None else open_session(cfg, stop=stop, what=service)
         self._owns_session = session is None
+        watch_router = session is None and cfg.mode == "client"
         self._bad_lock = threading.Lock()
         self.bad_counts: dict[str, int] = {}
         self._bad_logged: set[tuple[str, str]] = set()
@@ -389,6 +488,8 @@ class Node:
         instance = self.source.split("@", 1)[1].replace(":", "-").replace(".", "-")
         alive_key = keys.ALIVE.key(self.robot_id, service=service, instance=instance)
         self._token = self.session.liveliness().declare_token(alive_key)
+        # Who else is up (every robot id) and whether the router is: missing peers and router loss are logged.
+        self.presence = Presence(self.session, service, self.robot_id, watch_router=watch_router)
         self._ping_echo = self.session.declare_publisher(
             keys.PING_ECHO.key(self.robot_id, service=service), **_QOS["raw"]
         )
@@ -396,6 +497,12 @@ class Node:
             self.session.declare_subscriber(keys.PING.key(self.robot_id, service=service), self._on_ping)
         )
         self.queryable(keys.STATS.key(self.robot_id, service=service), None, self._stats_reply)
+        self._clock_stamp = m.Stamper(self.source, m.ClockReply.VERSION, clock)
+        self._declared.append(
+            self.session.declare_queryable(keys.CLOCK.key(self.robot_id, service=service), self._on_clock)
+        )
+        if clock.offset_ns:
+            log.warning("%s: clock deliberately offset by %+.3f s (testing)", service, clock.offset_ns * 1e-9)
         log.info("%s: up as %s (robot id %s)", service, self.source, self.robot_id)
 
     # -- endpoints -----------------------------------------------------------------
@@ -453,7 +560,7 @@ class Node:
         raise TransportError(f"request to {key} failed: {detail}")
 
     def header_stamper(self, cls: type[m.Message]) -> m.Stamper:
-        return m.Stamper(self.source, cls.VERSION)
+        return m.Stamper(self.source, cls.VERSION, self.clock)
 
     # -- accounting ------------------------------------------------------------------
 
@@ -507,11 +614,25 @@ class Node:
         t = time.monotonic_ns()
         self._ping_echo.put(struct.pack("<q", t) + sample.payload.to_bytes())
 
+    def _on_clock(self, query: zenoh.Query) -> None:
+        """Answer a clock query at once (no decoding first): the receive stamp is what the asker measures."""
+        t2 = self.clock.mono_ns()
+        w2 = self.clock.wall_ns()
+        reply = m.ClockReply(
+            header=self._clock_stamp(),
+            service=self.service,
+            host=m.source_host(self.source),
+            recv_mono_ns=t2,
+            recv_wall_ns=w2,
+            reply_mono_ns=self.clock.mono_ns(),
+        )
+        query.reply(str(query.key_expr), m.encode(reply))
+
     def stats(self) -> m.ServiceStats:
         with self._bad_lock:
             bad = dict(self.bad_counts)
         return m.ServiceStats(
-            header=m.Stamper(self.source)(),
+            header=m.Stamper(self.source, clock=self.clock)(),
             service=self.service,
             uptime_s=time.monotonic() - self.t_start,
             loops=tuple(lp.stats() for lp in self.loops),
@@ -526,6 +647,7 @@ class Node:
     def close(self) -> None:
         for lp in self.loops:
             log.info("%s: %s", self.service, lp.summary_line())
+        self.presence.close()
         with contextlib.suppress(zenoh.ZError):
             self._token.undeclare()
         if self._owns_session:

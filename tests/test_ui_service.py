@@ -738,7 +738,64 @@ def test_mode_buttons_come_from_one_registry(ui: UiUnderTest) -> None:
 
     assert tuple(ui.dash.mode_buttons.options) == tuple(c.label for c in MODE_CHOICES.values())
     assert "POLICY" not in MODE_CHOICES
-    assert not RECORDING_ACTIONS  # no recorder yet: no recording buttons
+    assert not RECORDING_ACTIONS  # no extra recording hooks: the recorder's own buttons only
+    from tripilot.services.ui.controls import RECORDER_BUTTONS
+
+    assert list(ui.dash.recording_buttons) == [b.label for b in RECORDER_BUTTONS.values()]
+
+
+def test_recording_controls_drive_the_recorder_over_zenoh_and_take_a_nasa_tlx(ui: UiUnderTest, tmp_path) -> None:
+    from tripilot.services.recorder.episode import read_attrs
+    from tripilot.services.recorder.service import Recorder, RecorderServiceConfig, RecordingConfig
+    from tripilot.services.recorder.synthetic import SyntheticStation
+    from tripilot.services.ui.controls import RECORDER_BUTTONS
+    from tripilot.shared.loop import RateLoop
+
+    dash = ui.dash
+    # The recorder and a command source share the harness's session (the harness has no commands of its own).
+    session = ui.harness.robot.session
+    rec_node = Node("recorder", "robot", ZenohConfig(), session=session)
+    st_node = Node("commands", "robot", ZenohConfig(), session=session)
+    station = SyntheticStation(st_node)
+    cfg = RecorderServiceConfig(recording=RecordingConfig(dataset=str(tmp_path / "ds"), reset_s=30.0, cameras=()))
+    recorder = Recorder(cfg, rec_node)
+    stop = threading.Event()
+    loop = RateLoop("recorder.test", 25.0, warn_overruns=False)
+
+    def body(now: float) -> None:
+        station.command_tick(now)
+        recorder.tick(now)
+        recorder.publish_status()
+
+    th = threading.Thread(target=loop.run, args=(body, stop), daemon=True)
+    th.start()
+    browser = _Browser()
+    press = lambda key: dash._recording_callback(dash.recorder.bind(RECORDER_BUTTONS[key]))(  # noqa: E731
+        Ev(client_id=4, target=None, client=browser)
+    )
+    try:
+        wait_for(lambda: "Ready" in dash.recording_text.content, 10.0, "recorder status in the dashboard")
+        press("start")
+        wait_for(lambda: "REC" in dash.recording_text.content, 10.0, "recording shown")
+        time.sleep(1.0)
+        press("stop_success")
+        wait_for(lambda: "Reset" in dash.recording_text.content, 30.0, "reset countdown shown")
+        assert "next episode in" in dash.recording_text.content
+        press("start")  # refused during the reset phase: the browser is told why
+        assert browser.notes and "reset phase" in browser.notes[-1][1]
+        for k, slider in dash.tlx_sliders.items():
+            slider._impl.value = 30.0 if k == "mental" else 60.0
+        dash._on_tlx(Ev(client_id=4, target=None, client=browser))
+        saved = sorted((tmp_path / "ds").glob("*.hdf5"))
+        assert len(saved) == 1
+        a = read_attrs(saved[0])
+        assert a["success"] is True and a["nasa_tlx"]["mental"] == 30.0 and a["nasa_tlx"]["effort"] == 60.0
+    finally:
+        stop.set()
+        th.join(5)
+        recorder.close()
+        st_node.close()
+        rec_node.close()
 
 
 def test_virtual_operator_publishes_ik_targets_and_pedal(ui: UiUnderTest) -> None:
@@ -1214,11 +1271,11 @@ def test_config_defaults_bind_loopback_and_cli_flags() -> None:
 
 
 def test_every_fires_at_its_rate_inside_a_faster_loop() -> None:
-    from tripilot.services.ui.dashboard import Every
+    from tripilot.shared.loop import Every  # the one sub-rate helper, as the dashboard uses it
 
-    every = Every(0.1, 0.5 / 30.0)
+    every = Every(10.0, slack_s=0.5 / 30.0)
     ticks = [k / 30.0 for k in range(300)]  # 10 s of a 30 Hz loop
-    fired = sum(every(t) for t in ticks)
+    fired = sum(every.due(t) for t in ticks)
     assert fired == 100  # 10 Hz, not every fourth tick (7.5 Hz)
 
 
@@ -1240,6 +1297,55 @@ def test_page_is_up_while_the_router_is_not() -> None:
         stop.set()
         t.join(timeout=10)
     assert result == [0]
+
+
+def test_a_busy_port_is_refused_with_a_clear_message_not_moved() -> None:
+    """The README says open 8080: a dashboard that quietly took 8081 instead would be one nobody finds."""
+    import socket
+
+    from tripilot.services.ui.service import UiServiceConfig, run
+    from tripilot.shared.config import load
+    from tripilot.shared.errors import ConfigError
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        hport = taken.getsockname()[1]
+        net = {"zenoh.connect": [f"tcp/127.0.0.1:{free_port()}"], "zenoh.connect_timeout_s": 2.0}
+        cfg = load(UiServiceConfig, None, {**net, "ui.port": hport})
+        with pytest.raises(ConfigError, match=rf"port {hport} on 127.0.0.1 is already in use.*--port {hport + 1}"):
+            run(cfg, threading.Event())
+        assert not page_served(hport + 1)  # nothing was started on the next port either
+
+
+def test_the_router_shows_whatever_robot_id_it_announced_under() -> None:
+    """`tripilot router` as the README starts it announces itself as robot id `robot`; it serves every robot, so
+    a dashboard on `lab1` shows it up, with its stats, and a robot on another id is still not shown."""
+    from tripilot.services.ui.feeds import Presence, StatsPoller
+    from tripilot.shared.transport import open_session
+
+    port = free_port()
+    rcfg = ZenohConfig(mode="peer", connect=(), listen=(f"tcp/127.0.0.1:{port}",))
+    session = open_session(rcfg, mode="router")
+    router = Node("router", "robot", rcfg, session=session)  # what services/router.py runs
+    client = ZenohConfig(connect=(f"tcp/127.0.0.1:{port}",), connect_timeout_s=10.0)
+    ui = Node("ui", "lab1", client)
+    other = Node("robot", "lab7", client)
+    presence = Presence(ui, ("robot", "station"))
+    poller = StatsPoller(ui, presence, 0.2, 1.0)
+    try:
+        poller.start()
+        wait_for(lambda: "router" in presence.live_services(), 5.0, "the router shown up")
+        rows = {e.service: e for e in presence.snapshot()}
+        assert rows["router"].up and rows["router"].robot_id == "robot"
+        assert not rows["robot"].up and not rows["station"].up  # lab7's robot is not ours
+        wait_for(lambda: "router" in poller.snapshot(), 5.0, "the router's stats, asked under its own id")
+        assert poller.snapshot()["router"][1].service == "router"
+    finally:
+        poller.close()
+        for n in (other, ui, router):
+            n.close()
+        session.close()
 
 
 def test_geometry_turns_geoms_into_posed_primitive_instances() -> None:

@@ -48,6 +48,7 @@ from tripilot.shared.loop import Every, RateLoop, raise_process_priority
 from tripilot.shared.runtime import ServiceBase
 from tripilot.shared.transport import Node, Received
 
+from ..options import Option, wire
 from .backend import ArmTargets, CameraSource, LidarSource, RobotBackend
 from .imaging import decode_pixels, encode_pixels
 from .modes import TRANSITIONS, ModeMachine
@@ -162,22 +163,16 @@ class RobotServiceConfig(ServiceBase):
     )
 
 
-def add_arguments(p: Any) -> None:
-    p.add_argument(
+OPTIONS = (
+    Option(
         "--hardware",
+        "backend: mujoco (default), sim-can (real drivers, simulated firmware), hardware (the rig)",
+        "backend",
         choices=("mujoco", "sim-can", "hardware"),
-        help="backend: mujoco (default), sim-can (real drivers, simulated firmware), hardware (the rig)",
-    )
-    p.add_argument("--scene", help="MuJoCo scene (room, corridor, empty)")
-
-
-def overrides_from_args(args: Any) -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    if getattr(args, "hardware", None):
-        out["backend"] = args.hardware
-    if getattr(args, "scene", None):
-        out["mujoco.scene"] = args.scene
-    return out
+    ),
+    Option("--scene", "MuJoCo scene (room, corridor, empty)", "mujoco.scene"),
+)
+add_arguments, overrides_from_args = wire(OPTIONS)
 
 
 # --------------------------------------------------------------------------- backends
@@ -559,6 +554,8 @@ class RobotService:
                 clamped_now=self.filter.clamped_now,
                 faults=sample.faults,
                 bad_messages=self.node.bad_total,
+                contacts=int(sample.contacts),
+                collision_events=int(getattr(self.backend, "collision_events", 0)),
             )
         self._state_pub.put(state)
         c = self.node.counters
@@ -671,6 +668,7 @@ def encode_image(header: m.Header, img: Any, jpeg_quality: int) -> m.CameraFrame
         cy_px=img.cy_px,
         T_base_camera=np.asarray(img.T_base_camera, dtype=np.float64),
         data=data,
+        capture_t_mono_ns=max(0, int(img.t_mono_ns)),
     )
 
 

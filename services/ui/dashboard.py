@@ -39,20 +39,24 @@ from tripilot.shared.dynamics import ArmModel
 from tripilot.shared.errors import ConfigError
 from tripilot.shared.feedback.field import ManipulabilityField
 from tripilot.shared.feedback.pedal import pedal_to_twist
-from tripilot.shared.loop import RateLoop
+from tripilot.shared.loop import Every, RateLoop
 from tripilot.shared.transport import Node
 
 from .config import UiConfig
 from .controls import (
     CHANNELS,
     MODE_CHOICES,
+    RECORDER_BUTTONS,
     RECORDING_ACTIONS,
     Commander,
     ControlResult,
     NotAuthorizedError,
+    RecorderCommander,
+    RecorderRefusedError,
     RecordingAction,
     VirtualOperator,
     authorize,
+    recorder_markdown,
     require,
 )
 from .feeds import Feeds, Pinger, Presence, StatsPoller
@@ -63,6 +67,24 @@ from .plots import Plots, default_plots
 from .scene import DashboardScene, HandState
 
 log = logging.getLogger(__name__)
+
+#: NASA-TLX subscales as the questionnaire names them (the paper's tab:nasa_tlx), with the question asked.
+TLX_LABELS = {
+    "mental": "Mental demand",
+    "physical": "Physical demand",
+    "temporal": "Temporal demand",
+    "performance": "Performance",
+    "effort": "Effort",
+    "frustration": "Frustration",
+}
+TLX_HINTS = {
+    "mental": "How mentally demanding was the task? (0 very low, 100 very high)",
+    "physical": "How physically demanding was the task?",
+    "temporal": "How hurried or rushed was the pace of the task?",
+    "performance": "How successful were you? (0 perfect, 100 failure)",
+    "effort": "How hard did you have to work to reach your level of performance?",
+    "frustration": "How insecure, discouraged, irritated, stressed and annoyed were you?",
+}
 
 FIELD_VIEWS = ("off", "slice", "volume")
 
@@ -83,24 +105,6 @@ def finger_joint_names() -> list[tuple[str, ...]]:
 def load_kinematics(scene: str) -> RobotKinematics:
     model = mujoco.MjModel.from_xml_string(desc.robot_mjcf(scene))
     return RobotKinematics(model, desc.ARM_JOINT_NAMES, finger_joint_names(), desc.BASE_JOINT_NAMES)
-
-
-class Every:
-    """A slower job inside a faster loop: due once per ``period_s``, a tick up to ``slack_s`` early counting.
-
-    Without the slack a 10 Hz job in a 30 Hz loop would fire every fourth tick (7.5 Hz).
-    """
-
-    def __init__(self, period_s: float, slack_s: float) -> None:
-        self.period_s = period_s
-        self.slack_s = min(slack_s, 0.5 * period_s)
-        self._last = -float("inf")
-
-    def __call__(self, now_s: float) -> bool:
-        if now_s - self._last >= self.period_s - self.slack_s:
-            self._last = now_s
-            return True
-        return False
 
 
 class CameraFollow:
@@ -181,6 +185,7 @@ class Dashboard:
         self.presence = Presence(node, cfg.expected_services)
         self.stats = StatsPoller(node, self.presence, cfg.rates.stats_period_s, cfg.request_timeout_s)
         self.commander = Commander(node, cfg.request_timeout_s)
+        self.recorder = RecorderCommander(node, cfg.request_timeout_s)
         self.pinger = Pinger(node, cfg.expected_services, cfg.rates.ping_hz)
         self.pedal_cfg = cfg.pedal
         op = cfg.operator
@@ -192,7 +197,7 @@ class Dashboard:
             reach_tol_rad=math.radians(op.reach_tol_deg),
         )
         self.follow = CameraFollow()
-        self._follow_due = Every(1.0 / cfg.rates.camera_follow_hz, 0.5 / cfg.rates.scene_hz)
+        self._follow_due = Every(cfg.rates.camera_follow_hz, 0.5 / cfg.rates.scene_hz)
         self._base_xy = (0.0, 0.0)
         self._operator_pub = node.publisher(keys.OPERATOR_INPUT)
         self._arm_model = ArmModel()  # scene thread only (not thread-safe)
@@ -218,10 +223,10 @@ class Dashboard:
         self._busy_lock = threading.Lock()
         self._client_count = 0
         slack = 0.5 / cfg.rates.scene_hz
-        self._lidar_due = Every(1.0 / cfg.rates.lidar_max_hz, slack)
-        self._clearance_due = Every(1.0 / cfg.rates.lidar_max_hz, slack)
-        self._plot_due = Every(1.0 / cfg.rates.plot_hz, slack)
-        self._status_due = Every(1.0 / cfg.rates.status_hz, slack)
+        self._lidar_due = Every(cfg.rates.lidar_max_hz, slack)
+        self._clearance_due = Every(cfg.rates.lidar_max_hz, slack)
+        self._plot_due = Every(cfg.rates.plot_hz, slack)
+        self._status_due = Every(cfg.rates.status_hz, slack)
         self._field_layer: tuple[int, ...] = ()
         self._channels_hold_until = 0.0
         self._hands: dict[str, HandState] = {}
@@ -263,10 +268,21 @@ class Dashboard:
                 for name, box in self.channel_boxes.items():
                     box.on_update(self._channel_callback(name))
                 self.channels_text = gui.add_markdown("*station not heard yet*")
-            if RECORDING_ACTIONS:
-                with gui.add_folder("Recording"):
-                    for action in RECORDING_ACTIONS.values():
-                        gui.add_button(action.label, hint=action.hint).on_click(self._recording_callback(action))
+            with gui.add_folder("Recording"):
+                self.recording_text = gui.add_markdown(recorder_markdown(None, 0.0))
+                actions = [self.recorder.bind(b) for b in RECORDER_BUTTONS.values()] + list(RECORDING_ACTIONS.values())
+                self.recording_buttons = {}
+                for action in actions:
+                    button = gui.add_button(action.label, hint=action.hint)
+                    button.on_click(self._recording_callback(action))
+                    self.recording_buttons[action.label] = button
+                with gui.add_folder("NASA-TLX (after an episode)", expand_by_default=False):
+                    self.tlx_sliders = {
+                        k: gui.add_slider(TLX_LABELS[k], 0.0, 100.0, 5.0, 50.0, hint=TLX_HINTS[k])
+                        for k in m.TLX_SUBSCALES
+                    }
+                    self.tlx_button = gui.add_button("Submit NASA-TLX", hint="Store the ratings with the last episode")
+                    self.tlx_button.on_click(self._on_tlx)
             with gui.add_folder("View"):
                 self.show_lidar = gui.add_checkbox("Lidar points", True)
                 self.show_clearance = gui.add_checkbox("Clearance ring", True)
@@ -412,12 +428,19 @@ class Dashboard:
     def _recording_callback(self, action: RecordingAction) -> Callable[[Any], None]:
         def run(cid: int | None) -> ControlResult:
             require(cid, f"recording: {action.label}")
-            return ControlResult(True, action.run(cid))
+            try:
+                return ControlResult(True, action.run(cid))
+            except RecorderRefusedError as exc:
+                return ControlResult(False, str(exc))
 
         def cb(event: Any) -> None:
             self._run_control(event, run)
 
         return cb
+
+    def _on_tlx(self, event: Any) -> None:
+        ratings = {k: float(s.value) for k, s in self.tlx_sliders.items()}
+        self._run_control(event, lambda cid: self.recorder.submit_tlx(cid, ratings))
 
     def _channel_callback(self, name: str) -> Callable[[Any], None]:
         def cb(event: Any) -> None:
@@ -603,7 +626,7 @@ class Dashboard:
             if rs is not None:
                 self.scene.update_robot(rs.msg, now_s)
                 self._base_xy = (rs.msg.base_pose.x_m, rs.msg.base_pose.y_m)
-                if self.follow_box.value and self._follow_due(now_s):
+                if self.follow_box.value and self._follow_due.due(now_s):
                     self._in_viser_loop(self._follow_now)
                 self._hands = self._hand_states(rs.msg)
                 self.scene.update_hands(self._hands)
@@ -625,16 +648,16 @@ class Dashboard:
             # A new scan is drawn at the first tick after it came (at most lidar_max_hz); an old one is hidden.
             if self.show_lidar.value:
                 scan = f.lidar.fresh(self.cfg.stale.lidar_ms * 1e-3 * 10)
-                if scan is None or (self.scene.new_scan(scan.msg) and self._lidar_due(now_s)):
+                if scan is None or (self.scene.new_scan(scan.msg) and self._lidar_due.due(now_s)):
                     self.scene.update_lidar(scan.msg if scan else None)
             if self.show_clearance.value:
                 prof = f.clearance.fresh(self.cfg.stale.clearance_ms * 1e-3 * 10)
-                if prof is None or (self.scene.new_clearance(prof.msg) and self._clearance_due(now_s)):
+                if prof is None or (self.scene.new_clearance(prof.msg) and self._clearance_due.due(now_s)):
                     self.scene.update_clearance(prof.msg if prof else None)
             self.plots.sample(f, now_ns)
-            if self._plot_due(now_s):
+            if self._plot_due.due(now_s):
                 self.plots.redraw(now_ns)
-        if self._status_due(now_s):
+        if self._status_due.due(now_s):
             self._update_status(time.monotonic_ns())
 
     def _hand_states(self, st: m.RobotState) -> dict[str, HandState]:
@@ -683,6 +706,8 @@ class Dashboard:
             ping_one_way_ms={s: self.pinger.one_way_ms(s) for s in self.pinger.services},
         )
         self.status_html.content = status_html(snap)
+        rec = self.recorder.status.get()
+        self.recording_text.content = recorder_markdown(rec.msg if rec else None, rec.age_s(now_ns) if rec else 0.0)
         if rs is not None:
             mode = rs.msg.mode
             self.mode_text.content = f"Mode: **{mode}**" + (f" ({rs.msg.hold_reason})" if rs.msg.hold_reason else "")
