@@ -11,6 +11,7 @@ import pytest
 
 from tripilot.services.robot.backend import ArmTargets, CameraSource, LidarSource, RobotBackend
 from tripilot.services.robot.mujoco_backend import PIPER_MNM_PER_MA, MujocoBackend, MujocoBackendConfig
+from tripilot.services.robot.service import FollowerGains, follower_dq
 from tripilot.shared import description as desc
 from tripilot.shared.config import load
 from tripilot.shared.dynamics import ArmModel
@@ -72,7 +73,14 @@ def test_config_is_validated() -> None:
 
 
 def test_free_space_tracking_error_is_small_under_gravity(arm_model: ArmModel) -> None:
-    """With the paper's wire gains the follower tracks within 0.02 rad, at rest and moving, anywhere."""
+    """With the robot service's default gains the follower tracks within 0.02 rad, at rest and moving (2 rad/s).
+
+    The targets are built as the robot service builds them from a leader's command (``follower_dq`` and the
+    ``gains`` section's defaults), so this is the tracking a user gets out of the box.
+    """
+    gains = FollowerGains()
+    assert (gains.kp, gains.kd) == (WIRE_KP, WIRE_KD)  # the paper's wire values
+    dq_max = np.tile(desc.PIPER.dq_max_radps, 2)
     b = backend("empty")
     rng = np.random.default_rng(21)
     # Poses: random ones plus the one with the largest gravity load on joint 2 among many samples.
@@ -85,16 +93,19 @@ def test_free_space_tracking_error_is_small_under_gravity(arm_model: ArmModel) -
     worst = 0.0
     worst_static = 0.0
     for pose in poses:
-        # A smooth 1 s move (peak ~2 rad/s on the largest joint) with the velocity feed-forward, then a hold.
+        # A smooth move as a leader makes it, at least 1 s long and peaking at 2 rad/s on the largest joint
+        # (within every joint's speed limit, 3.1-3.9 rad/s), then a hold.
         start = q_now.copy()
-        steps = round(1.0 / dt)
+        duration = max(1.0, 0.5 * math.pi * float(np.abs(pose - start).max()) / 2.0)
+        steps = round(duration / dt)
         for k in range(steps + 300):
             s = min(1.0, (k + 1) / steps)
             blend = 0.5 - 0.5 * math.cos(math.pi * s)
-            rate = 0.5 * math.pi * math.sin(math.pi * s) / 1.0 if k < steps else 0.0
+            rate = 0.5 * math.pi * math.sin(math.pi * s) / duration if k < steps else 0.0
             q_des = start + (pose - start) * blend
             dq_des = (pose - start) * rate
-            b.write_arms(targets(np.concatenate([q_des, q_des]), np.concatenate([dq_des, dq_des])))
+            dq_cmd = follower_dq(np.concatenate([dq_des, dq_des]), gains, dq_max, ramping=False)
+            b.write_arms(targets(np.concatenate([q_des, q_des]), dq_cmd))
             b.step_n(1)
             if k % 10 == 0 and k > 50:
                 err = float(np.abs(b.read().arm_q_rad - np.concatenate([q_des, q_des])).max())
@@ -126,6 +137,30 @@ def test_effort_includes_gravity_and_is_quantised_like_the_piper(arm_model: ArmM
     steps = s.arm_q_rad / math.radians(0.001)
     np.testing.assert_allclose(steps, np.rint(steps), atol=1e-6)
     b.close()
+
+
+def test_an_emulated_effort_report_scale_still_reads_joint_torque(arm_model: ArmModel) -> None:
+    """Firmware <= S-V1.8-2 reports a quarter of J1-J3's torque; the backend converts it back, as the driver does.
+
+    Eq. (1) subtracts Pinocchio gravity in joint N·m from the efforts, so efforts in any other unit would turn
+    gravity itself into a reflected "contact" torque.
+    """
+    scale = (0.25, 0.25, 0.25, 1.0, 1.0, 1.0)
+    b = backend("empty", effort_report_scale=scale)
+    q = np.concatenate([desc.PIPER.q_ready_rad, desc.PIPER.q_ready_rad])
+    b.write_arms(targets(q))
+    run_s(b, 1.0)
+    s = b.read()
+    for side in range(2):
+        qs = s.arm_q_rad[6 * side : 6 * side + 6]
+        np.testing.assert_allclose(s.arm_tau_nm[6 * side : 6 * side + 6], arm_model.gravity(qs), atol=0.02)
+    # What the emulated firmware quantised: 4x coarser steps on J1-J3, in joint units.
+    k = np.tile(PIPER_MNM_PER_MA, 2) / 1000.0 / np.tile(scale, 2)
+    np.testing.assert_allclose(s.arm_tau_nm / k, np.rint(s.arm_tau_nm / k), atol=1e-6)
+    b.close()
+    with pytest.raises(ConfigError, match="> 0") as exc:
+        MujocoBackend(MujocoBackendConfig(effort_report_scale=(0.0, 1.0, 1.0, 1.0, 1.0, 1.0)))
+    assert exc.value.field == "effort_report_scale"
 
 
 def test_contact_shows_up_in_the_torque_residual(arm_model: ArmModel) -> None:
@@ -440,6 +475,27 @@ def test_camera_frames_and_depth_to_a_wall() -> None:
         assert head_c.t_mono_ns == head_d.t_mono_ns  # type: ignore[attr-defined]
     finally:
         b.close()
+
+
+@pytest.mark.parametrize("scene", ["room", "corridor", "empty"])
+def test_the_wrist_cameras_see_a_backdrop_not_black_above_the_walls(scene: str) -> None:
+    """Above the 1 m walls there was nothing to draw, so the top of a wrist image rendered solid black."""
+    import mujoco
+
+    model = mujoco.MjModel.from_xml_string(desc.robot_mjcf(scene))
+    data = mujoco.MjData(model)
+    for side in desc.SIDES:
+        for j, name in enumerate(desc.ARM_JOINTS):
+            data.qpos[model.joint(f"{side}_{name}").qposadr[0]] = desc.PIPER.q_ready_rad[j]
+    mujoco.mj_forward(model, data)
+    with mujoco.Renderer(model, 120, 160) as r:
+        for cam in desc.CAMERA_NAMES:
+            r.update_scene(data, camera=cam)
+            top = r.render()[:30].astype(np.int64)
+            black = float((top.sum(axis=2) < 15).mean())
+            assert black < 0.01, f"{scene} {cam}: {black:.0%} of the top quarter is black"
+    assert model.ntex >= 1 and model.tex_type[0] == mujoco.mjtTexture.mjTEXTURE_SKYBOX
+    assert model.vis.quality.shadowsize == 0  # and the backdrop casts no shadows: rendering stays cheap
 
 
 def test_cameras_off_means_no_render_thread() -> None:

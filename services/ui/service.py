@@ -49,6 +49,13 @@ OPTIONS = (
         "ui.host",
         metavar="ADDR",
     ),
+    Option(
+        "--scene",
+        "draw this simulation scene's walls, tables and obstacles in the 3D view: the robot's --scene "
+        "(default: ui.scene.environment, none; the real robot's world shows only as lidar points)",
+        "ui.scene.environment",
+        metavar="NAME",
+    ),
 )
 add_arguments, overrides_from_args = wire(OPTIONS, group="dashboard")
 

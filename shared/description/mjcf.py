@@ -205,6 +205,29 @@ def _header(name: str, width: int, height: int) -> tuple[ET.Element, ET.Element]
     return root, world
 
 
+def _backdrop(root: ET.Element) -> None:
+    """A sky behind every scene: without one, everything above the 1 m walls renders black.
+
+    A wrist camera looking over the table lost its top quarter to black. A small gradient skybox (pale blue-grey
+    above to a light horizon) is the cheapest cover MuJoCo has: about +10 % per frame with llvmpipe (paired
+    measurement of three 320x240 frames on a loaded 2-core host: +20 to +38 ms on 225 to 300 ms); flat-shaded
+    backdrop planes cost twice that and left gaps. No shadows, no haze settings needed.
+    """
+    asset = root.find("asset")
+    assert asset is not None
+    sub(
+        asset,
+        "texture",
+        name="backdrop",
+        type="skybox",
+        builtin="gradient",
+        rgb1=(0.72, 0.78, 0.86),
+        rgb2=(0.93, 0.93, 0.92),
+        width=8,
+        height=48,
+    )
+
+
 def _to_text(root: ET.Element) -> str:
     ET.indent(root, space="  ")
     return ET.tostring(root, encoding="unicode") + "\n"
@@ -328,6 +351,7 @@ def robot_mjcf(scene: str = "empty", *, camera_width: int = 320, camera_height: 
         raise ConfigError(f"camera size must be positive, got {camera_width}x{camera_height}")
     desc = ROBOT
     root, world = _header(f"tripilot_ff_{sc.name}", camera_width, camera_height)
+    _backdrop(root)
     sub(world, "geom", name="floor", type="plane", size=(0.0, 0.0, 0.05), material="floor_mat", class_="env")
     base = _base(world, desc)
     mast = _mast(base, desc)
