@@ -1,6 +1,6 @@
 """The AgileX PiPER arm with its parallel gripper: kinematics, inertia, limits, primitive geometry.
 
-Sources (see /work/shared/reference/hardware-protocols.md):
+Sources (the section numbers are those of the hardware-protocol notes this model was built from):
 
 * Joint origins, masses and COMs: the newer URDF (A), ``agilexrobotics/piper_sdk@6d07cb8:
   piper_sdk/eiji/piper_description/urdf/piper_description.urdf`` (the model AgileX's own
