@@ -217,6 +217,14 @@ def examples() -> list[m.Message]:
             latencies_ms={"x": (1.0, 2.0, 3.0, 4)},
         ),
         m.ClockReply(header=h(), service="robot", host="h", recv_mono_ns=5, recv_wall_ns=6, reply_mono_ns=7),
+        m.ActionChunk(
+            header=h(),
+            obs_t_mono_ns=1,
+            obs_state_seq=1,
+            dt_ms=20.0,
+            action_names=("vx", "vy", "wz"),
+            actions=m.f64(np.zeros((2, 3))),
+        ),
         m.RecorderRequest(header=h(), action="tlx", tlx=dict.fromkeys(m.TLX_SUBSCALES, 50.0)),
         m.RecorderStatus(
             header=h(),
