@@ -29,9 +29,8 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import Service, free_port, pct, row, verdict, wait_for
+from common import Service, free_port, hold_command, pct, row, verdict, wait_for
 
-from tripilot.shared import description as desc
 from tripilot.shared import keys
 from tripilot.shared import messages as m
 from tripilot.shared.transport import Node, ZenohConfig
@@ -60,18 +59,7 @@ def measure(
     ping_pub = node.session.declare_publisher(ping_key, express=True)
 
     def command() -> m.WholeBodyCommand:
-        return m.WholeBodyCommand(
-            header=pub.header(),
-            base_twist=m.Twist2D(),
-            base_twist_pedal=m.Twist2D(),
-            base_twist_intent=m.Twist2D(),
-            arm_joint_names=desc.ARM_JOINT_NAMES,
-            arm_q_rad=m.f64(q_hold),
-            arm_dq_radps=m.f64(np.zeros(12)),
-            gripper_names=desc.GRIPPER_NAMES,
-            gripper_m=m.f64([0.05, 0.05]),
-            teleop=True,
-        )
+        return hold_command(pub.header(), q_hold)
 
     for _ in range(20):
         pub.put(command())

@@ -28,9 +28,8 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import Service, free_port, row, wait_for
+from common import Service, free_port, hold_command, row, wait_for
 
-from tripilot.shared import description as desc
 from tripilot.shared import keys
 from tripilot.shared import messages as m
 from tripilot.shared.transport import Node, ZenohConfig
@@ -56,20 +55,7 @@ def trials(node: Node, robot_id: str, n: int, burst_s: float) -> tuple[list[floa
 
     def send() -> m.Header:
         h = pub.header()
-        pub.put(
-            m.WholeBodyCommand(
-                header=h,
-                base_twist=m.Twist2D(),
-                base_twist_pedal=m.Twist2D(),
-                base_twist_intent=m.Twist2D(),
-                arm_joint_names=desc.ARM_JOINT_NAMES,
-                arm_q_rad=m.f64(q_hold),
-                arm_dq_radps=m.f64(np.zeros(12)),
-                gripper_names=desc.GRIPPER_NAMES,
-                gripper_m=m.f64([0.05, 0.05]),
-                teleop=True,
-            )
-        )
+        pub.put(hold_command(h, q_hold))
         return h
 
     for _ in range(30):

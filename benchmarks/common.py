@@ -11,6 +11,7 @@ import tempfile
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -99,3 +100,22 @@ class BareLoop:
 
         out, _ = self.proc.communicate(timeout=120)
         return dict(json.loads(out.strip().splitlines()[-1]))
+
+
+def hold_command(header: Any, q_hold: np.ndarray) -> Any:
+    """A TELEOP command that holds the arms at ``q_hold`` and the base still: what every command-path bench sends."""
+    from tripilot.shared import description as desc
+    from tripilot.shared import messages as m
+
+    return m.WholeBodyCommand(
+        header=header,
+        base_twist=m.Twist2D(),
+        base_twist_pedal=m.Twist2D(),
+        base_twist_intent=m.Twist2D(),
+        arm_joint_names=desc.ARM_JOINT_NAMES,
+        arm_q_rad=m.f64(q_hold),
+        arm_dq_radps=m.f64(np.zeros(12)),
+        gripper_names=desc.GRIPPER_NAMES,
+        gripper_m=m.f64([0.05, 0.05]),
+        teleop=True,
+    )
