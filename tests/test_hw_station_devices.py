@@ -216,13 +216,14 @@ def test_leaders_resting_at_home_on_their_stops_report_no_faults() -> None:
         home = np.zeros(12)
         seen: dict[str, str] = {}
 
-        def run(duration_s: float, hand: np.ndarray | None, phase: str) -> None:
+        def run(duration_s: float, hand: np.ndarray | None, phase: str | None) -> None:
             t_end = time.monotonic() + duration_s
             dev.operator.set_operator_target(np.zeros(3), hand, None)  # type: ignore[union-attr]
             while time.monotonic() < t_end:
                 s = dev.leaders.read()
                 for f in s.faults:
-                    if "limit" in f:  # what this test is about; a loaded host may add a transient "silent"
+                    # What this test is about; a loaded host may add a transient "silent".
+                    if phase is not None and "limit" in f:
                         seen.setdefault(f, phase)
                 now = time.monotonic()
                 outs = [r.step(s.q_rad[6 * i : 6 * i + 6], None, None, now) for i, r in enumerate(reflection)]
@@ -238,7 +239,10 @@ def test_leaders_resting_at_home_on_their_stops_report_no_faults() -> None:
                 )
                 time.sleep(0.005)
 
-        run(1.5, home, "pulled to home")
+        # Limp from their start pose until the hand takes them, the leaders sag (J5 may pass its soft limit
+        # on the way, a true report); what this test is about starts once they are home.
+        run(1.5, home, None)
+        run(0.5, home, "held at home")
         # The hand really put both leaders on their home stops (J2 at its lower, J3 at its upper limit).
         for sim in sims:
             q = sim.snapshot().q_rad
