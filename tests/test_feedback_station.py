@@ -156,17 +156,21 @@ def _cfg(**overrides: Any) -> StationServiceConfig:
     return load(StationServiceConfig, overrides={**base, **overrides})
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture
 def sim_can() -> Iterator[tuple[Harness, StationDevices]]:
+    """The station on the CAN drivers and their simulated firmware. Per test, never per module: their threads
+    (a 500 Hz pedal loop, three firmwares) would otherwise load the host, and log, under every later test."""
     dev = build_station_devices(StationRigConfig(), simulated=True)
     dev.pedal.connect()
     dev.leaders.connect()
     assert dev.operator is not None
     dev.operator.set_operator_target(None, HOME, None)  # hands on the leaders, or they sag into a joint limit
     h = Harness(_cfg(devices="sim-can"), StationDeviceSet(dev.pedal, dev.leaders, dev.operator, [dev]))
-    yield h, dev
-    h.close()
-    dev.close()
+    try:
+        yield h, dev
+    finally:
+        h.close()
+        dev.close()
 
 
 @pytest.fixture
@@ -303,18 +307,28 @@ def test_the_base_intent_never_drives_the_base_into_an_obstacle_ahead() -> None:
         # Open space: guidance is active and its intent reaches the command (forwards, bounded).
         assert run_with(3.0, 30.0, lambda: guided() and h.last("command").base_twist_intent.vx_mps > 0.03)
         assert h.last("guidance").base_twist_intent.vx_mps > 0.03
-        # A table 0.3 m ahead: guidance still asks, the command carries no intent towards the table.
-        t_wall = time.monotonic_ns() + 200_000_000  # the first table profile has reached the station by then
-        assert run_with(0.3, 30.0, lambda: guided() and h.last("command").header.t_mono_ns > t_wall + 300_000_000)
-        ahead = [c for c in h.out["command"] if c.header.t_mono_ns > t_wall]
-        assert ahead and all(c.base_twist_intent.vx_mps == 0.0 and c.base_twist.vx_mps == 0.0 for c in ahead)
+        # A table 0.3 m ahead: guidance still asks, and from the first command that shows the station has the
+        # table's profile (no intent) on, no command carries intent towards the table. Marked by the commands
+        # themselves, not by a guess at delivery time, so a loaded host only makes it slower.
+        i_table = len(h.out["command"])
+
+        def after(i0: int) -> list[m.WholeBodyCommand]:
+            cmds = h.out["command"][i0:]
+            first = next((k for k, c in enumerate(cmds) if c.base_twist_intent.vx_mps == 0.0), None)
+            return [] if first is None else cmds[first:]
+
+        assert run_with(0.3, 30.0, lambda: guided() and len(after(i_table)) > 30)
+        ahead = after(i_table)
+        assert all(c.base_twist_intent.vx_mps == 0.0 and c.base_twist.vx_mps == 0.0 for c in ahead)
         assert h.last("guidance").base_twist_intent.vx_mps > 0.03  # eq. (2) itself is unchanged
-        # The clearance goes stale (300 ms budget): no obstacle data, no creep either, even in open space.
-        run_with(3.0, 0.5, lambda: False)
-        t_stale = time.monotonic_ns() + 400_000_000
-        assert h.run(30.0, lambda: h.last("command").header.t_mono_ns > t_stale + 300_000_000)
-        late = [c for c in h.out["command"] if c.header.t_mono_ns > t_stale]
-        assert late and all(c.base_twist_intent == m.Twist2D() for c in late)
+        # Open space again, and then the clearance goes stale (300 ms budget): no obstacle data, no creep either.
+        i_open = len(h.out["command"])
+        assert run_with(3.0, 30.0, lambda: h.out["command"][-1].base_twist_intent.vx_mps > 0.03)
+        i_stale = len(h.out["command"])
+        assert h.run(30.0, lambda: len(after(i_stale)) > 30)
+        assert any(c.base_twist_intent.vx_mps > 0.03 for c in h.out["command"][i_open:i_stale])
+        late = after(i_stale)
+        assert all(c.base_twist_intent == m.Twist2D() for c in late)
     finally:
         h.close()
 
@@ -339,14 +353,21 @@ def test_a_faulted_follower_arm_counts_as_stale_effort_for_that_arm(sim, caplog)
     assert sim.run(WAIT_S, lambda: sim.last("arm").stale_arms.tolist() == [True, False]), (
         f"the left arm's effort never counted as stale after its follower faulted: {sim.freshness()}"
     )
-    sim.run(0.3)
-    cue = sim.last("arm")
-    assert cue.stale and cue.stale_arms.tolist() == [True, False]
-    np.testing.assert_allclose(cue.tau_ff_nm[:6], cue.gravity_leader_nm[:6], atol=0.1)  # left: gravity only
-    assert np.allclose(cue.tau_filtered_nm[:6], 0.0) and np.allclose(cue.tau_residual_nm[:6], 0.0)
-    assert not np.allclose(cue.tau_ff_nm[6:], cue.gravity_leader_nm[6:], atol=0.1)  # right: still reflecting
-    g = sim.last("guidance")
-    assert g.stale_arms.tolist() == [True, False] and not g.active[0]
+
+    def left_gravity_only_right_reflecting() -> bool:
+        cue, g = sim.last("arm"), sim.last("guidance")
+        return bool(
+            cue.stale
+            and cue.stale_arms.tolist() == [True, False]
+            and np.allclose(cue.tau_ff_nm[:6], cue.gravity_leader_nm[:6], atol=0.1)  # left: gravity only
+            and np.allclose(cue.tau_filtered_nm[:6], 0.0)
+            and np.allclose(cue.tau_residual_nm[:6], 0.0)
+            and not np.allclose(cue.tau_ff_nm[6:], cue.gravity_leader_nm[6:], atol=0.1)  # right: still reflecting
+            and g.stale_arms.tolist() == [True, False]
+            and not g.active[0]
+        )
+
+    assert sim.run(WAIT_S, left_gravity_only_right_reflecting), f"last cue {sim.last('arm')}"
     sim.robot_faults = ()
     assert sim.run(WAIT_S, lambda: not sim.last("arm").stale), f"the left arm never reflected again: {sim.freshness()}"
     assert _count(caplog, "station: left follower fault:") == 1
@@ -589,14 +610,13 @@ def test_the_station_pauses_the_script_while_no_robot_state_arrives(caplog) -> N
     op = h.svc.script_operator
     assert op is not None
     try:
-        h.run(0.5)
+        assert h.run(30.0, lambda: _count(caplog, "script paused (before its first step)") == 1)
         assert not h.svc._robot_reachable() and op.elapsed_s(time.monotonic()) == 0.0
-        assert _count(caplog, "script paused (before its first step)") == 1
         h.publish_state = True
         assert h.run(90.0, lambda: op.elapsed_s(time.monotonic()) > 0.2), "the script starts once the robot is there"
         h.publish_state = False
         assert h.run(30.0, lambda: not h.svc._robot_reachable())
-        h.run(0.1)
+        assert h.run(30.0, lambda: op._paused_at is not None), "the script pauses once the robot is unreachable"
         frozen = op.elapsed_s(time.monotonic())
         h.run(1.0)
         assert op.elapsed_s(time.monotonic()) == frozen
