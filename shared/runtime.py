@@ -15,7 +15,7 @@ import sys
 import threading
 from dataclasses import dataclass
 from types import FrameType
-from typing import Literal
+from typing import Any, Literal
 
 from .config import section, setting
 from .errors import ConfigError
@@ -41,11 +41,27 @@ class ServiceBase:
             raise ConfigError(str(exc), field="robot_id") from None
 
 
+class _StderrHandler(logging.StreamHandler):  # type: ignore[type-arg]
+    """Writes to whatever ``sys.stderr`` is at each record, not the one it was made with: a service run
+    in-process under a test runner that swaps stderr per test must not keep a closed stream."""
+
+    def __init__(self) -> None:
+        super().__init__(sys.stderr)
+
+    @property
+    def stream(self) -> Any:
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, _value: Any) -> None:
+        pass
+
+
 def setup_logging(level: str = "INFO") -> None:
     """One line per event: time, level, logger, message."""
     root = logging.getLogger()
     if not any(getattr(h, "_tripilot", False) for h in root.handlers):
-        handler = logging.StreamHandler(sys.stderr)
+        handler = _StderrHandler()
         handler.setFormatter(
             logging.Formatter("%(asctime)s.%(msecs)03d %(levelname)-7s %(name)s: %(message)s", "%H:%M:%S")
         )

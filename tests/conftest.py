@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import os
 import signal
 import socket
@@ -17,6 +18,10 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 ARTIFACTS = REPO / "artifacts"
 os.environ.setdefault("MUJOCO_GL", "egl")
+# A logging error in a background thread prints a traceback, and Python 3.11's traceback module parses source
+# (ast) to underline it; ast's recursion bookkeeping is per interpreter, so that races with pytest parsing a
+# failing test's source in the main thread, and pytest dies of "AST constructor recursion depth mismatch".
+logging.raiseExceptions = False
 
 
 def page_served(port: int) -> bool:
