@@ -108,7 +108,9 @@ def test_teleop_engages_when_the_leaders_are_far_from_the_followers_at_start(sys
     person would, brings the leaders to the followers' pose before engaging, then carries on with its script.
     """
     system.start_router()
-    system.start_station()
+    # The script runs on without a robot (no pause while it is unreachable), as it did before the robot's
+    # state came, or as it would on a host too slow to notice: the leaders end up far from the followers.
+    system.start_station("--set", "operator.pause_after_s=0")
     node = system.monitor()
     try:
         cmd = node.latest(keys.COMMAND, m.WholeBodyCommand)
