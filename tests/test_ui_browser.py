@@ -100,12 +100,12 @@ def launch(p: Any) -> Any:
 
 @contextlib.contextmanager
 def dashboard_page(
-    browser: Any, port: int, wire: WireLog | None = None, size: tuple[int, int] = (800, 500)
+    browser: Any, port: int, wire: WireLog | None = None, size: tuple[int, int] = (1000, 625)
 ) -> Iterator[Any]:
     """A page with the dashboard loaded (its E-STOP button showing) and answering; closed on exit, pass or fail.
 
     Every open page renders the WebGL scene in software, so pages never outlive their test, and they are small:
-    software rasterising costs per pixel (1280x800 frames take ~0.5 s on a 2-core host, 800x500 ones 17 ms).
+    software rasterising costs per pixel (1280x800 frames took ~0.5 s on a 2-core host, 800x500 ones 17 ms).
     """
     page = browser.new_page(viewport={"width": size[0], "height": size[1]})
     try:
@@ -114,6 +114,10 @@ def dashboard_page(
         page.set_default_timeout(60_000)
         page.goto(f"http://127.0.0.1:{port}/")
         page.get_by_role("button", name="E-STOP").wait_for()
+        # Notifications stay readable but let clicks through: on a small page viser's "WebGL is running in
+        # software mode" toast (always shown without a GPU) lies over the panel's tabs and buttons.
+        toasts = ".mantine-Notifications-root"
+        page.add_style_tag(content=f"{toasts}, {toasts} * {{ pointer-events: none !important; }}")
         settle(page)
         yield page
     finally:
@@ -175,7 +179,7 @@ def dash_env() -> Iterator[tuple[Any, Harness, int]]:
 def dash_page(playwright_browser: Any, dash_env: tuple[Any, Harness, int]) -> Iterator[tuple[Any, WireLog]]:
     """One page on the in-process dashboard, shared by the fast tests (loading a page costs seconds)."""
     wire = WireLog()
-    with dashboard_page(playwright_browser, dash_env[2], wire, size=(1000, 625)) as page:
+    with dashboard_page(playwright_browser, dash_env[2], wire) as page:
         yield page, wire
 
 

@@ -63,7 +63,7 @@ def stack() -> Iterator[dict[str, Any]]:
 
 @pytest.fixture(scope="module")
 def stack_page(playwright_browser: Any, stack: dict[str, Any]) -> Iterator[Any]:
-    with dashboard_page(playwright_browser, stack["http_port"], size=(1000, 625)) as page:
+    with dashboard_page(playwright_browser, stack["http_port"]) as page:
         yield page
 
 
