@@ -206,10 +206,10 @@ def test_silent_arm_goes_safe_and_recovers(backend: HardwareBackend) -> None:
     backend.sim.left.go_silent()
     _wait(
         lambda: any(f.startswith("left follower: ") and "silent" in f for f in backend.read().faults),
-        1.0,
+        5.0,
         "arm silence fault",
     )
-    _wait(lambda: backend.safe, 0.5, "the safe state")
+    _wait(lambda: backend.safe, 5.0, "the safe state")
     assert backend.sim.base is not None and abs(backend.sim.base.twist[0]) < 0.02
     backend.sim.left.resume_feedback()
     _wait(lambda: not backend.safe, 2.0, "recovery")

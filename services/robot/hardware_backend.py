@@ -78,8 +78,9 @@ _GRIPPER_PERIOD_S = 0.02
 #: The simulated base starts in the middle of the simulated room.
 SIM_START_POSE = (2.5, 2.0, 0.0)
 #: Feedback deadlines on simulated buses are at least this: the simulated firmware shares this process (and its
-#: GIL) with the robot service, so on a loaded 2-core host its frames can stall for 100 ms without any real fault.
-SIM_FEEDBACK_TIMEOUT_S = 0.3
+#: GIL) with the robot service, so on a loaded 2-core host its frames can stall for 300 ms without any real fault
+#: (seen in CI: "no right_follower driver feedback for 302 ms"). Real buses keep the rig's own deadlines.
+SIM_FEEDBACK_TIMEOUT_S = 0.6
 
 
 @dataclass
