@@ -464,7 +464,8 @@ def test_bus_off_limps_the_motors_by_their_own_timeout_then_resumes_limp_first(
     inj = fault_injector(sims[0].channel)
     inj.bus_off()
     wait_for(lambda: pedal.is_limp)  # at once in practice; how fast is the feedback-loss test's business
-    wait_for(lambda: any("bus_off" in f for f in pedal.faults))
+    # Reported as bus-off, or, once the endpoint has tried to reopen it meanwhile (a loaded host), as down.
+    wait_for(lambda: any("bus_off" in f or "bus_down" in f for f in pedal.faults))
     # The host cannot reach the motors; their own 50 ms timeout (written at connect) makes them limp.
     wait_for(lambda: all(not s.enabled and s.fault_code == dp.ERR_COMM_LOST for s in sims), 10.0)
     assert all(s.timeouts == 1 for s in sims)

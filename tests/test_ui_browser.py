@@ -134,7 +134,7 @@ def page_wait(page: Any, cond: Callable[[], bool], what: str, timeout_s: float =
         page.wait_for_timeout(200)
 
 
-def settle(page: Any, deadline_s: float = 120.0) -> None:
+def settle(page: Any, deadline_s: float = 180.0) -> None:
     """Wait until the page answers promptly: software WebGL (no GPU) spends its first seconds, 20 s and more on
     a loaded 2-core host, building the scene, with the page's main thread busy and clicks queued behind it."""
     t_end = time.monotonic() + deadline_s
