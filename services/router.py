@@ -24,8 +24,9 @@ import threading
 from dataclasses import dataclass
 
 from tripilot.shared.acl import AccessControlConfig, acl_json, summary
-from tripilot.shared.config import section
+from tripilot.shared.config import section, setting
 from tripilot.shared.errors import ConfigError
+from tripilot.shared.loop import raise_process_priority
 from tripilot.shared.runtime import ServiceBase
 from tripilot.shared.transport import DEFAULT_ROUTER, Node, ZenohConfig, open_session
 
@@ -42,6 +43,13 @@ class RouterServiceConfig(ServiceBase):
     zenoh: ZenohConfig = section(ZenohConfig, "Zenoh session; the router listens on `listen`", _router_zenoh)
     access_control: AccessControlConfig = section(
         AccessControlConfig, "Who may do what, by certificate common name (shared/acl.py)"
+    )
+    process_nice: int = setting(
+        -5,
+        "Nice value of the router's threads: every command and cue passes through them, so they must not "
+        "queue behind the services they relay for, which run at this nice too (needs CAP_SYS_NICE)",
+        min=-20,
+        max=19,
     )
 
     def validate(self) -> None:
@@ -60,6 +68,7 @@ class RouterServiceConfig(ServiceBase):
 
 def run(cfg: RouterServiceConfig, stop: threading.Event) -> int:
     acl = acl_json(cfg.access_control, cfg.robot_id) if cfg.access_control.enabled else None
+    raise_process_priority(cfg.process_nice, "router")  # before Zenoh starts its threads: they inherit it
     session = open_session(cfg.zenoh, mode="router", stop=stop, what="router", access_control=acl)
     if acl is not None:
         roles = "; ".join(f"{r}={','.join(c)}" for r, c in summary(cfg.access_control).items())

@@ -315,8 +315,9 @@ def test_two_hosts_talk_only_through_the_router(procs, two_hosts):
 
 @pytest.mark.skipif(
     (os.cpu_count() or 1) <= 2,
-    reason="needs more than 2 cores: on 2, the robot's and station's simulated firmwares starve their own drivers "
-    "(feedback gaps of 0.3-1.1 s, every one a safe hold; a regression since the last landing, not yet found)",
+    reason="needs more than 2 cores: with their simulated firmware in-process the robot takes about 95 % of a core "
+    "and the station 110 %, so with the router and this test's monitor 2 cores are oversubscribed; commands then "
+    "arrive over 100 ms old, every one a safe watchdog hold, and each hold pauses the scripted operator",
 )
 def test_both_services_run_end_to_end_on_the_simulated_buses(system):
     """`--hardware sim-can`: the real drivers on python-can's virtual bus and a pty, against simulated firmware."""
