@@ -207,6 +207,121 @@ def test_episode_aligns_streams_from_offset_clocks_onto_one_timeline(rig, tmp_pa
     assert set(s.dropped) >= {"command", "state"}
 
 
+class _At:
+    """A clock that reads whatever the test set."""
+
+    t = 0
+
+    def mono_ns(self) -> int:
+        return self.t
+
+    def wall_ns(self) -> int:
+        return self.t
+
+
+def test_prewritten_images_equal_a_close_from_scratch_even_for_a_late_frame(tmp_path, caplog):
+    """Image rows written while recording are the rows a close from the raw log writes, late frames included."""
+    import logging
+    import shutil
+
+    from tripilot.services.recorder.align import AlignConfig, Collector, camera_stream, frame_key
+    from tripilot.services.recorder.rawlog import LogWriter
+
+    cfg = AlignConfig()
+    log_path = tmp_path / "live" / "episode_000000.tplog"
+    log_path.parent.mkdir()
+    writer = LogWriter(log_path, flush_s=0.01)
+    col = Collector(log_path)
+    t0 = 10**12
+    meta = {"t_start_ns": t0, "episode": 0}
+    writer.append_json("#meta", t0, meta)
+    col.note("#meta", t0, meta)
+    clocks = {svc: {"offset_ns": 0, "rtt_ns": 100_000, "samples": 1} for svc in ("robot", "station")}
+    writer.append_json("#clock", t0, clocks)  # frames then sit at their capture time, not their arrival
+    col.note("#clock", t0, clocks)
+    pre = ep_mod.ImagePrewriter(
+        log_path.with_suffix(".hdf5"), log_path, col, cfg, ("head",), writer.durable_end, period_s=3600.0
+    )
+    clock = _At()
+    cmd_stamp = m.Stamper(m.source_name("station"), m.WholeBodyCommand.VERSION, clock)
+    cam_stamp = m.Stamper(m.source_name("robot"), m.CameraFrame.VERSION, clock)
+    names = tuple(f"{s}_j{i}" for s in ("left", "right") for i in range(1, 7))
+
+    def command(t: int) -> None:
+        clock.t = t
+        msg = m.WholeBodyCommand(
+            header=cmd_stamp(),
+            base_twist=m.Twist2D(),
+            base_twist_pedal=m.Twist2D(),
+            base_twist_intent=m.Twist2D(),
+            arm_joint_names=names,
+            arm_q_rad=m.f64(np.zeros(12)),
+            arm_dq_radps=m.f64(np.zeros(12)),
+            gripper_names=("left_gripper", "right_gripper"),
+            gripper_m=m.f64([0.0, 0.0]),
+        )
+        writer.append("command", t, m.encode(msg))
+        col.message("command", t, msg)
+
+    def frame(i: int, t_capture: int, t_recv: int) -> None:
+        clock.t = t_capture
+        msg = m.CameraFrame(
+            header=cam_stamp(),
+            camera="head",
+            stream="color",
+            encoding="jpeg",
+            width=4,
+            height=4,
+            fx_px=1.0,
+            fy_px=1.0,
+            cx_px=2.0,
+            cy_px=2.0,
+            T_base_camera=np.eye(4),
+            data=bytes([i % 256]) * (100 + i),  # each frame its own bytes and length
+            capture_t_mono_ns=t_capture,
+        )
+        key = camera_stream("head", "color")
+        payload = m.encode(msg)
+        off = writer.append(frame_key(key, t_capture, msg.header.seq, msg.header.source), t_recv, payload)
+        col.frame(key, t_recv, t_capture, msg.header.seq, msg.header.source, off, len(payload))
+
+    ms = 1_000_000
+    late = 20  # captured at 667 ms, arrives after the prewriter settled its tuples
+    commands = [t0 + k * 10 * ms for k in range(300)]
+    frames = [(i, t0 + i * 33 * ms + 3 * ms) for i in range(90)]
+    for t in commands[:200]:
+        command(t)
+    for i, tc in frames[:60]:
+        if i != late:
+            frame(i, tc, tc + 2 * ms)
+    wait_for(lambda: writer.durable_end() >= writer._end, 10.0, "the log on disk")
+    pre._pass(t0 + 1500 * ms)
+    assert pre.rows > 50 and -1 in pre.written["head"]  # rows around the missing frame settled without it
+    frame(late, frames[late][1], t0 + 2000 * ms)
+    for t in commands[200:]:
+        command(t)
+    for i, tc in frames[60:]:
+        frame(i, tc, tc + 2 * ms)
+    writer.close()
+    pre.stop()
+    caplog.set_level(logging.INFO, logger="tripilot.services.recorder.episode")
+    res = ep_mod.close_log(log_path, cfg, ("head",), keep_raw=True, loaded=col.finish(), prewritten=pre)
+    assert "late rows rewritten" in caplog.text and "; 0 late rows" not in caplog.text
+    # The same raw log closed from scratch (recovery's path).
+    scratch = tmp_path / "scratch" / "episode_000000.tplog"
+    scratch.parent.mkdir()
+    shutil.copy(log_path.with_suffix(".raw"), scratch)
+    res2 = ep_mod.close_log(scratch, cfg, ("head",))
+    with h5py.File(res.path, "r") as a, h5py.File(res2.path, "r") as b:
+        for name in ("observations/images/head", "compress_len", "observations/images_valid", "timestamp_s"):
+            assert np.array_equal(a[name][:], b[name][:], equal_nan=name != "observations/images/head"), name
+        assert np.array_equal(a["observations/images_t_s"][:], b["observations/images_t_s"][:], equal_nan=True)
+        # The late frame is in the episode, in the rows that wanted it.
+        rows = np.nonzero(a["compress_len"][0] == 100 + late)[0]
+        assert rows.size >= 1 and bytes(a["observations/images/head"][rows[0], :5]) == bytes([late]) * 5
+    assert not ep_mod.tmp_path(res.path).exists()
+
+
 def test_restarted_robot_leaves_a_gap_not_stale_values(rig):
     st = rig.client.request("start")
     assert st.ok

@@ -163,6 +163,21 @@ def _service_of(source: str) -> str:
     return m.source_service(source)
 
 
+def _to_local(clocks: dict[str, ClockEstimate], source: str, stamp_ns: int, t_recv_ns: int) -> int:
+    """A sender's stamp on the recorder's timeline (its arrival time when that sender's clock is unknown)."""
+    est = clocks.get(_service_of(source))
+    return est.to_local_ns(stamp_ns) if est is not None else t_recv_ns
+
+
+@dataclass
+class FramesSoFar:
+    """One camera's colour frames recorded so far, sorted by time on the recorder's timeline."""
+
+    t_ns: np.ndarray
+    offset: np.ndarray
+    length: np.ndarray
+
+
 class Collector:
     """Builds a :class:`LoadedEpisode` record by record: from a raw log (:func:`load`), or live.
 
@@ -182,6 +197,11 @@ class Collector:
         self.bad = 0
         self.t_first = self.t_last = 0
         self._lock = threading.Lock()
+        # preview(): what was already put on the recorder's timeline, valid while the clocks are unchanged.
+        self._clock_version = 0
+        self._pv_version = -1
+        self._pv_cmd: list[float] = []
+        self._pv_frames: dict[str, list[tuple[int, int, int]]] = {}
 
     def _time(self, t_recv_ns: int) -> None:
         self.t_last = max(self.t_last, t_recv_ns)
@@ -206,6 +226,8 @@ class Collector:
                     )
                     prev = self.clocks.get(svc)
                     if prev is None or e.rtt_ns <= prev.rtt_ns:
+                        if prev != e:
+                            self._clock_version += 1
                         self.clocks[svc] = e
                         self.clock_info[svc] = {"host": est.get("host", ""), **e.as_dict()}
 
@@ -224,14 +246,40 @@ class Collector:
             self.stats.setdefault(stream_key, StreamStats()).see(source, seq)
             self.frames_raw.setdefault((cam, stream), []).append((capture_ns, t_recv_ns, seq, source, offset, length))
 
+    def preview(self, cameras: tuple[str, ...]) -> tuple[int, np.ndarray, dict[str, FramesSoFar]]:
+        """So far: the episode's start, its sorted command times and each camera's colour frames.
+
+        For the image prewriter, while the episode records; the same timeline as :meth:`finish`. Each call
+        converts only what arrived since the last one (all again when a clock estimate changed).
+        """
+        with self._lock:
+            if self._pv_version != self._clock_version:
+                self._pv_version = self._clock_version
+                self._pv_cmd, self._pv_frames = [], {}
+            clocks = self.clocks
+            stamp = STREAMS["command"].stamp
+            cmds = self.raw["command"]
+            self._pv_cmd.extend(_to_local(clocks, x.header.source, stamp(x), t) for t, x in cmds[len(self._pv_cmd) :])
+            tc = np.sort(np.asarray(self._pv_cmd, dtype=np.float64))
+            frames: dict[str, FramesSoFar] = {}
+            for cam in cameras:
+                raw = self.frames_raw.get((cam, "color"), [])
+                done = self._pv_frames.setdefault(cam, [])
+                done.extend((_to_local(clocks, src, cap, t), off, n) for cap, t, _seq, src, off, n in raw[len(done) :])
+                arr = np.asarray(done, dtype=np.int64).reshape(-1, 3)
+                order = np.argsort(arr[:, 0], kind="stable")
+                arr = arr[order]
+                frames[cam] = FramesSoFar(arr[:, 0].astype(np.float64), arr[:, 1], arr[:, 2])
+            t_start = int(self.meta.get("t_start_ns", self.t_first))
+        return t_start, tc[tc >= t_start], frames
+
     def finish(self, recorder_dropped: dict[str, int] | None = None) -> LoadedEpisode:
         with self._lock:
             clocks = dict(self.clocks)
             clock_info = dict(self.clock_info)
 
             def to_local(source: str, stamp_ns: int, t_recv_ns: int) -> int:
-                est = clocks.get(_service_of(source))
-                return est.to_local_ns(stamp_ns) if est is not None else t_recv_ns
+                return _to_local(clocks, source, stamp_ns, t_recv_ns)
 
             streams: dict[str, list[Timed]] = {}
             for name, items in self.raw.items():
@@ -358,6 +406,24 @@ def _stack(values: list[np.ndarray], idx: np.ndarray) -> np.ndarray:
     return out
 
 
+def _used(idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The distinct indices a tuple picks (at least one, for the shape) and each tuple's place among them."""
+    used = np.unique(idx[idx >= 0])
+    if used.size == 0:
+        used = np.zeros(1, dtype=np.int64)
+    return used, np.where(idx >= 0, np.searchsorted(used, idx), -1)
+
+
+def _pick(items: list[Any], idx: np.ndarray, get: Callable[[Any], Any]) -> np.ndarray:
+    """``get(items[i])`` per tuple, as :func:`_stack`; evaluated only for the items some tuple uses.
+
+    Why: a close spends its time in per-message Python, and a 200 Hz state stream aligned at 50 Hz
+    uses one message in four.
+    """
+    used, sub = _used(idx)
+    return _stack([get(items[int(i)]) for i in used], sub)
+
+
 def _gaps(valid: np.ndarray, t_rel_s: np.ndarray, stream: str) -> list[dict[str, Any]]:
     out = []
     k = 0
@@ -376,6 +442,34 @@ def _gaps(valid: np.ndarray, t_rel_s: np.ndarray, stream: str) -> list[dict[str,
     return out
 
 
+def tuple_times(
+    tc: np.ndarray, t_start_ns: float, t_end_ns: float, cfg: AlignConfig
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The policy tuples of an episode from its sorted command times: (grid, command index, tuple time).
+
+    A grid at ``cfg.rate_hz`` from the first command; each grid point takes the newest command up to
+    half a period ahead and within ``gap_ms`` (index -1: none). The tuple sits on its command's stamp;
+    one that repeats the previous tuple's command (none came in between) sits on its grid time, so tuple
+    times always increase. Only commands up to a grid point's half period ahead decide it, which is why
+    the image prewriter can settle early tuples while the episode still records.
+    """
+    period_ns = 1e9 / cfg.rate_hz
+    t0 = max(float(t_start_ns), float(tc[0]))
+    n = int((min(float(t_end_ns), float(tc[-1])) - t0) // period_ns) + 1
+    grid = t0 + np.arange(max(n, 1)) * period_ns
+    cidx = _newest_index(tc, grid, cfg.gap_ms * 1e6, max_ahead_ns=0.5 * period_ns)
+    valid = cidx >= 0
+    repeated = np.zeros_like(valid)
+    repeated[1:] = (cidx[1:] == cidx[:-1]) & valid[1:]
+    t_q = np.where(valid & ~repeated, tc[np.clip(cidx, 0, None)], grid)
+    return grid, cidx, t_q
+
+
+def colour_choice(t_frames: np.ndarray, t_q: np.ndarray, cfg: AlignConfig) -> np.ndarray:
+    """Per tuple, the index of the nearest earlier colour frame within the camera window (-1: missing)."""
+    return _newest_index(t_frames, t_q, cfg.camera_window_ms * 1e6)
+
+
 def align(ep: LoadedEpisode, cfg: AlignConfig, cameras: tuple[str, ...]) -> Aligned:
     period_ns = 1e9 / cfg.rate_hz
     gap_ns = cfg.gap_ms * 1e6
@@ -383,16 +477,10 @@ def align(ep: LoadedEpisode, cfg: AlignConfig, cameras: tuple[str, ...]) -> Alig
     if not cmds:
         raise ValueError(f"{ep.path.name}: no station commands during the episode: nothing to align on")
     tc = np.asarray([c.t_ns for c in cmds], dtype=np.float64)
-    t0 = max(float(ep.t_start_ns), tc[0])
-    n = int((min(float(ep.t_end_ns), tc[-1]) - t0) // period_ns) + 1
-    grid = t0 + np.arange(max(n, 1)) * period_ns
-    cidx = _newest_index(tc, grid, gap_ns, max_ahead_ns=0.5 * period_ns)
+    grid, cidx, t_q = tuple_times(tc, ep.t_start_ns, ep.t_end_ns, cfg)
     cmd_valid = cidx >= 0
     repeated = np.zeros_like(cmd_valid)
     repeated[1:] = (cidx[1:] == cidx[:-1]) & cmd_valid[1:]
-    # The tuple sits on its command's stamp; one that repeats the previous tuple's command (none came in
-    # between) sits on its grid time, so tuple times always increase.
-    t_q = np.where(cmd_valid & ~repeated, tc[np.clip(cidx, 0, None)], grid)
     # A tuple is late when its command is older than one tuple period or repeats the previous one.
     age_ns = grid - tc[np.clip(cidx, 0, None)]
     late = cmd_valid & ((age_ns > period_ns) | repeated)
@@ -402,12 +490,13 @@ def align(ep: LoadedEpisode, cfg: AlignConfig, cameras: tuple[str, ...]) -> Alig
 
     # -- commands: action (14) and base action (3), the parts of the fused twist, the teleop flag.
     cm = [c.msg for c in cmds]
-    act = [np.concatenate([x.arm_q_rad[:6], x.gripper_m[:1], x.arm_q_rad[6:12], x.gripper_m[1:2]]) for x in cm]
-    arrays["action"] = _stack(act, cidx)
-    arrays["base_action"] = _stack([x.base_twist.as_array() for x in cm], cidx)
-    arrays["command/base_twist_pedal"] = _stack([x.base_twist_pedal.as_array() for x in cm], cidx)
-    arrays["command/base_twist_intent"] = _stack([x.base_twist_intent.as_array() for x in cm], cidx)
-    arrays["command/teleop"] = _stack([np.asarray(bool(x.teleop)) for x in cm], cidx)
+    arrays["action"] = _pick(
+        cm, cidx, lambda x: np.concatenate([x.arm_q_rad[:6], x.gripper_m[:1], x.arm_q_rad[6:12], x.gripper_m[1:2]])
+    )
+    arrays["base_action"] = _pick(cm, cidx, lambda x: x.base_twist.as_array())
+    arrays["command/base_twist_pedal"] = _pick(cm, cidx, lambda x: x.base_twist_pedal.as_array())
+    arrays["command/base_twist_intent"] = _pick(cm, cidx, lambda x: x.base_twist_intent.as_array())
+    arrays["command/teleop"] = _pick(cm, cidx, lambda x: np.asarray(bool(x.teleop)))
     arrays["command/valid"] = cmd_valid
     arrays["command/age_ms"] = np.where(cmd_valid, age_ns * 1e-6, np.nan).astype(np.float32)
     # When the station sent the tuple's command (a tuple that repeats one sits on its grid time instead).
@@ -433,9 +522,12 @@ def align(ep: LoadedEpisode, cfg: AlignConfig, cameras: tuple[str, ...]) -> Alig
         w = np.clip(np.where(inside, w, np.where(j == 0, 1.0, 0.0)), 0.0, 1.0)[:, None]
         sm = [s.msg for s in states]
 
+        rows = np.unique(np.concatenate([lo, hi]))  # the states an interpolation touches
+        lo_r, hi_r = np.searchsorted(rows, lo), np.searchsorted(rows, hi)
+
         def interp(get: Callable[[Any], np.ndarray]) -> np.ndarray:
-            a = np.stack([np.asarray(get(x), dtype=np.float64) for x in sm])
-            v = a[lo] * (1 - w) + a[hi] * w
+            a = np.stack([np.asarray(get(sm[int(i)]), dtype=np.float64) for i in rows])
+            v = a[lo_r] * (1 - w) + a[hi_r] * w
             v[~st_valid] = np.nan
             out: np.ndarray = v.astype(np.float32)
             return out
@@ -454,11 +546,11 @@ def align(ep: LoadedEpisode, cfg: AlignConfig, cameras: tuple[str, ...]) -> Alig
         arrays["state/base_twist_applied"] = interp(lambda x: x.base_twist_applied.as_array())
         newest = np.where(st_valid, _newest_index(ts, t_q, st_gap + period_ns, period_ns), -1)
         arrays["state/mode"] = np.asarray([m.MODES.index(sm[i].mode) if i >= 0 else -1 for i in newest], dtype=np.int8)
-        arrays["state/watchdog_tripped"] = _stack([np.asarray(x.watchdog_tripped) for x in sm], newest)
-        arrays["state/command_age_ms"] = _stack([np.asarray(x.command_age_ms) for x in sm], newest)
-        arrays["state/fault_active"] = _stack([np.asarray(bool(x.faults)) for x in sm], newest)
-        arrays["sim/contacts"] = _stack([np.asarray(int(x.contacts)) for x in sm], newest)
-        arrays["sim/collision_events"] = _stack([np.asarray(int(x.collision_events)) for x in sm], newest)
+        arrays["state/watchdog_tripped"] = _pick(sm, newest, lambda x: np.asarray(x.watchdog_tripped))
+        arrays["state/command_age_ms"] = _pick(sm, newest, lambda x: np.asarray(x.command_age_ms))
+        arrays["state/fault_active"] = _pick(sm, newest, lambda x: np.asarray(bool(x.faults)))
+        arrays["sim/contacts"] = _pick(sm, newest, lambda x: np.asarray(int(x.contacts)))
+        arrays["sim/collision_events"] = _pick(sm, newest, lambda x: np.asarray(int(x.collision_events)))
         arrays["state/valid"] = st_valid
         faults = sorted({f for x in sm for f in x.faults})
     else:
@@ -490,13 +582,15 @@ def align(ep: LoadedEpisode, cfg: AlignConfig, cameras: tuple[str, ...]) -> Alig
         valid = idx >= 0
         arrays[f"{spec.group}/valid"] = valid
         if items:
-            fields = [numeric_fields(x.msg) for x in items]
+            used, sub = _used(idx)
+            fields = [numeric_fields(items[int(i)].msg) for i in used]
             for fname in fields[0]:
                 if all(fname in f and f[fname].shape == fields[0][fname].shape for f in fields):
-                    arrays[f"{spec.group}/{fname}"] = _stack([f[fname] for f in fields], idx)
+                    arrays[f"{spec.group}/{fname}"] = _stack([f[fname] for f in fields], sub)
         if name == "cue_status" and items:
-            chans = [np.asarray([c in x.msg.channels_enabled for c in ("pedal", "force", "guidance")]) for x in items]
-            arrays["cues/channels"] = _stack(chans, idx)
+            arrays["cues/channels"] = _pick(
+                items, idx, lambda x: np.asarray([c in x.msg.channels_enabled for c in ("pedal", "force", "guidance")])
+            )
         gaps += _gaps(valid | ~cmd_valid, t_rel, name)
     if "clearance/clearance_m" in arrays:
         prof = arrays["clearance/clearance_m"].astype(np.float64)
@@ -511,13 +605,12 @@ def align(ep: LoadedEpisode, cfg: AlignConfig, cameras: tuple[str, ...]) -> Alig
     arrays["lidar/valid"] = lidar_idx >= 0
 
     # -- cameras: nearest earlier colour frame within the window; depth of the same capture.
-    win = cfg.camera_window_ms * 1e6
     choice: dict[tuple[str, str], np.ndarray] = {}
     missing: dict[str, int] = {}
     for cam in cameras:
         col = ep.frames.get((cam, "color"), [])
         tcol = np.asarray([f.t_ns for f in col], dtype=np.float64)
-        ci = _newest_index(tcol, t_q, win)
+        ci = colour_choice(tcol, t_q, cfg)
         choice[(cam, "color")] = ci
         missing[cam] = int(np.count_nonzero((ci < 0) & cmd_valid))
         dep = ep.frames.get((cam, "depth"), [])

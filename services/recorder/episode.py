@@ -29,13 +29,17 @@ Layout (``/tmp/helpers/INTERFACES.md`` pins the first part; readers written agai
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import json
 import logging
 import os
 import re
 import subprocess
+import threading
 import time
+import weakref
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -45,7 +49,7 @@ import numpy as np
 from tripilot.shared import messages as m
 from tripilot.shared.errors import MessageError
 
-from .align import AlignConfig, Aligned, LoadedEpisode, align, load
+from .align import AlignConfig, Aligned, Collector, LoadedEpisode, align, colour_choice, load, tuple_times
 
 log = logging.getLogger(__name__)
 
@@ -155,6 +159,188 @@ def read_depth_mm(episode: Path, camera: str, row: int) -> np.ndarray:
     return np.frombuffer(zlib.decompress(data), dtype="<u2").reshape(hh, ww)
 
 
+def tmp_path(out: Path) -> Path:
+    """Where an episode file is built before it is renamed into place."""
+    return out.with_name(out.name + ".tmp")
+
+
+class ImagePrewriter:
+    """Writes ``/observations/images/<cam>`` into the episode's ``.hdf5.tmp`` while the episode records.
+
+    Why: the per-tuple JPEG rows are almost all of an episode's bytes (140 MB for 15 s of three 640x480
+    cameras at 50 Hz), and copying them at the stop made closing an episode take seconds. Every
+    ``period_s`` a thread settles the tuples older than ``settle_s`` (the same :func:`tuple_times` and
+    :func:`colour_choice` as the close), appends their rows and fsyncs. At the close, :func:`write_hdf5`
+    checks each written row against the final alignment, rewrites the few that differ (a frame that
+    arrived later than ``settle_s``), appends the rest and writes everything else. The rows are the ones
+    a close from scratch writes. A failure here (a full disk) drops the prewritten file and leaves the
+    close to do it all; a SIGKILL leaves only a ``.tmp`` that nothing reads (recovery starts afresh).
+    """
+
+    def __init__(
+        self,
+        out: Path,
+        log_path: Path,
+        collector: Collector,
+        cfg: AlignConfig,
+        cameras: tuple[str, ...],
+        durable_end: Callable[[], int],
+        *,
+        settle_s: float = 1.0,
+        period_s: float = 0.5,
+    ) -> None:
+        import h5py
+
+        self.path = tmp_path(out)
+        self.cameras = cameras
+        self._collector = collector
+        self._cfg = cfg
+        self._durable_end = durable_end
+        self._settle_ns = settle_s * 1e9
+        self._period_s = period_s
+        self.error: Exception | None = None
+        self.rows = 0  # tuples written for every camera
+        #: per camera, the log offset of the frame each written row holds (-1: none), and its JPEG's length
+        self.written: dict[str, list[int]] = {cam: [] for cam in cameras}
+        self.jpeg_len: dict[str, list[int]] = {cam: [] for cam in cameras}
+        self.h: Any = h5py.File(self.path, "w")
+        self._logf = open(log_path, "rb")  # noqa: SIM115 - closed in stop()
+        self._fd = os.open(self.path, os.O_RDONLY)
+        obs = self.h.require_group("observations")
+        self.images = {
+            cam: obs.create_dataset(
+                f"images/{cam}", shape=(0, 1), maxshape=(None, None), dtype=np.uint8, chunks=(1, 1 << 16)
+            )
+            for cam in cameras
+        }
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._main, name=f"prewrite-{out.name}", daemon=True)
+        self._thread.start()
+        _LIVE.add(self)
+
+    def _main(self) -> None:
+        while not self._stop.wait(self._period_s):
+            try:
+                self._pass(self._collector.t_last - self._settle_ns)
+                self.h.flush()
+                os.fsync(self._fd)
+            except Exception as exc:  # a full disk, an I/O error: the close writes everything instead
+                self.error = exc
+                log.warning("recorder: prewriting %s stopped (%s); the close writes the images", self.path.name, exc)
+                return
+
+    def _pass(self, settled_ns: float) -> None:
+        t_start, tc, frames = self._collector.preview(self.cameras)
+        if tc.size == 0:
+            return
+        _grid, _cidx, t_q = tuple_times(tc, t_start, tc[-1], self._cfg)
+        upto = int(np.searchsorted(t_q, settled_ns, side="left"))
+        if upto <= self.rows:
+            return
+        offsets = {cam: np.full(upto - self.rows, -1, dtype=np.int64) for cam in self.cameras}
+        durable = self._durable_end()
+        for cam in self.cameras:
+            fs = frames[cam]
+            ci = colour_choice(fs.t_ns, t_q[self.rows : upto], self._cfg)
+            ok = ci >= 0
+            offsets[cam][ok] = fs.offset[ci[ok]]
+            late = np.nonzero(ok & (fs.offset[np.clip(ci, 0, None)] + fs.length[np.clip(ci, 0, None)] > durable))[0]
+            if late.size:  # the frame is not on disk yet: settle only the rows before it
+                upto = min(upto, self.rows + int(late[0]))
+        n_new = upto - self.rows
+        if n_new <= 0:
+            return
+        lengths = {
+            cam: dict(zip(frames[cam].offset.tolist(), frames[cam].length.tolist(), strict=True))
+            for cam in self.cameras
+        }
+        for cam in self.cameras:
+            offs = offsets[cam][:n_new].tolist()
+            blobs = [_frame_data(self._logf, off, lengths[cam][off]) if off >= 0 else b"" for off in offs]
+            self.jpeg_len[cam].extend(self.put_rows(cam, self.rows, blobs))
+            self.written[cam].extend(offs)
+        self.rows = upto
+
+    def put_rows(self, cam: str, first: int, blobs: list[bytes]) -> list[int]:
+        """Rows ``first``.. of a camera's image dataset (grown, rows and width, as needed); their lengths."""
+        ds = self.images[cam]
+        pad, lens = _padded(blobs)
+        rows = max(ds.shape[0], first + len(blobs))
+        width = max(ds.shape[1], pad.shape[1])
+        if (rows, width) != ds.shape:
+            ds.resize((rows, width))
+        ds[first : first + len(blobs), : pad.shape[1]] = pad
+        if pad.shape[1] < width:
+            ds[first : first + len(blobs), pad.shape[1] :] = 0
+        return [int(v) for v in lens]
+
+    def stop(self) -> None:
+        """Stop prewriting (the thread ends after its current pass); the file stays open for the close."""
+        self._stop.set()
+        self._thread.join()
+        _LIVE.discard(self)
+        with contextlib.suppress(OSError):
+            self._logf.close()
+        with contextlib.suppress(OSError):
+            os.close(self._fd)
+
+    def abort(self) -> None:
+        """Stop and remove the prewritten file (a discarded or failed episode)."""
+        self.stop()
+        with contextlib.suppress(Exception):
+            self.h.close()
+        self.path.unlink(missing_ok=True)
+
+
+#: Prewriters still running; stopped at exit so that no thread is inside HDF5 while the interpreter ends.
+_LIVE: weakref.WeakSet[ImagePrewriter] = weakref.WeakSet()
+
+
+@atexit.register
+def _stop_prewriters() -> None:
+    for pre in list(_LIVE):
+        with contextlib.suppress(Exception):
+            pre.stop()
+
+
+def _images_from_scratch(obs: Any, cam: str, logf: Any, offsets: list[int], lengths: dict[int, int]) -> np.ndarray:
+    """A camera's per-tuple JPEG rows, all read from the raw log; their lengths."""
+    cache: dict[int, bytes] = {}
+    blobs: list[bytes] = []
+    for off in offsets:
+        if off < 0:
+            blobs.append(b"")
+            continue
+        if off not in cache:
+            cache[off] = _frame_data(logf, off, lengths[off])
+        blobs.append(cache[off])
+    pad, lens = _padded(blobs)
+    obs.create_dataset(f"images/{cam}", data=pad, chunks=(1, pad.shape[1]))
+    return lens
+
+
+def _images_from_prewritten(
+    pre: ImagePrewriter, cam: str, logf: Any, offsets: list[int], lengths: dict[int, int]
+) -> tuple[np.ndarray, int]:
+    """Complete a prewritten image dataset to the final rows: their lengths, and how many were rewritten."""
+    done = pre.written[cam][: len(offsets)]
+    lens = pre.jpeg_len[cam][: len(done)]
+    fixed = 0
+    for k, (was, want) in enumerate(zip(done, offsets, strict=False)):
+        if was != want:
+            lens[k] = pre.put_rows(cam, k, [_frame_data(logf, want, lengths[want]) if want >= 0 else b""])[0]
+            fixed += 1
+    rest = offsets[len(done) :]
+    if rest:
+        lens += pre.put_rows(
+            cam, len(done), [_frame_data(logf, off, lengths[off]) if off >= 0 else b"" for off in rest]
+        )
+    ds = pre.images[cam]
+    if ds.shape[0] != len(offsets):
+        ds.resize((len(offsets), ds.shape[1]))
+    return np.asarray(lens, dtype=np.int32), fixed
+
+
 def write_hdf5(
     out: Path,
     ep: LoadedEpisode,
@@ -164,14 +350,19 @@ def write_hdf5(
     status: str,
     extra_attrs: dict[str, Any] | None = None,
     depth: str = "raw_log",
-) -> None:
-    """Write the aligned episode to ``out`` (callers write to a temporary name and rename)."""
+    prewritten: ImagePrewriter | None = None,
+) -> int:
+    """Write the aligned episode to ``out`` (callers write to a temporary name and rename).
+
+    With ``prewritten`` the file is the prewriter's, whose image rows are completed rather than written.
+    """
     import h5py
 
     meta = ep.meta
     stop = ep.stop or {}
     n = al.t_ns.size
-    with h5py.File(out, "w") as h, open(ep.path, "rb") as logf:
+    opened = prewritten.h if prewritten is not None else h5py.File(out, "w")
+    with opened as h, open(ep.path, "rb") as logf:
         a = h.attrs
         a["format"] = FORMAT
         a["format_version"] = FORMAT_VERSION
@@ -217,23 +408,22 @@ def write_hdf5(
         images_valid = np.zeros((n, len(cameras)), dtype=bool)
         images_t = np.full((n, len(cameras)), np.nan, dtype=np.float64)
         depth_index = np.full((n, len(cameras)), -1, dtype=np.int32)
+        rewritten = 0
         for ci, cam in enumerate(cameras):
             refs = ep.frames.get((cam, "color"), [])
-            choice = al.frame_choice.get((cam, "color"), np.full(n, -1))
-            cache: dict[int, bytes] = {}
-            blobs: list[bytes] = []
-            for k in range(n):
-                i = int(choice[k])
-                if i < 0:
-                    blobs.append(b"")
-                    continue
-                if i not in cache:
-                    cache[i] = _frame_data(logf, refs[i].offset, refs[i].length)
-                blobs.append(cache[i])
-                images_valid[k, ci] = True
-                images_t[k, ci] = (refs[i].t_ns - ep.t_start_ns) * 1e-9
-            pad, lens = _padded(blobs)
-            obs.create_dataset(f"images/{cam}", data=pad, chunks=(1, pad.shape[1]))
+            choice = np.asarray(al.frame_choice.get((cam, "color"), np.full(n, -1)), dtype=np.int64)
+            ok = choice >= 0
+            offsets = [refs[int(i)].offset if i >= 0 else -1 for i in choice]
+            lengths = {r.offset: r.length for r in refs}
+            if prewritten is not None and cam in prewritten.images:
+                lens, fixed = _images_from_prewritten(prewritten, cam, logf, offsets, lengths)
+                rewritten += fixed
+            else:
+                lens = _images_from_scratch(obs, cam, logf, offsets, lengths)
+            images_valid[:, ci] = ok
+            t_frame = np.asarray([r.t_ns for r in refs], dtype=np.float64)
+            if t_frame.size:
+                images_t[ok, ci] = (t_frame[choice[ok]] - ep.t_start_ns) * 1e-9
             compress_len[ci] = lens
             drefs = ep.frames.get((cam, "depth"), [])
             dchoice = al.frame_choice.get((cam, "depth"))
@@ -282,6 +472,7 @@ def write_hdf5(
         lid.create_dataset("index", data=np.asarray([row[int(i)] if i >= 0 else -1 for i in al.lidar_choice]))
         for name, value in (extra_attrs or {}).items():
             a[name] = value
+    return rewritten
 
 
 def close_log(
@@ -293,11 +484,13 @@ def close_log(
     keep_raw: bool = False,
     depth: str = "raw_log",
     loaded: LoadedEpisode | None = None,
+    prewritten: ImagePrewriter | None = None,
 ) -> CloseResult:
     """Align a raw log into its episode file (atomically), then keep it as .raw or remove it.
 
     ``loaded`` is what the recorder collected live (the log is then only read for the images);
-    without it the log is read in full (recovery). Raises ValueError if there is nothing to align.
+    without it the log is read in full (recovery). ``prewritten`` holds the image rows written while
+    recording (stopped; unusable ones are dropped here). Raises ValueError if there is nothing to align.
     """
     t0 = time.perf_counter()
     ep = loaded if loaded is not None else load(log_path)
@@ -305,9 +498,12 @@ def close_log(
     if status is None:
         status = str((ep.stop or {}).get("status", "partial")) if ep.stop else "partial"
     out = log_path.with_suffix(".hdf5")
-    tmp = out.with_name(out.name + ".tmp")
+    tmp = tmp_path(out)
+    if prewritten is not None and (prewritten.error is not None or prewritten.path != tmp):
+        prewritten.abort()
+        prewritten = None
     try:
-        write_hdf5(tmp, ep, al, cameras, status=status, depth=depth)
+        rewritten = write_hdf5(tmp, ep, al, cameras, status=status, depth=depth, prewritten=prewritten)
         with open(tmp, "rb") as f:
             os.fsync(f.fileno())
         os.replace(tmp, out)
@@ -321,7 +517,7 @@ def close_log(
         log_path.unlink()
     ms = (time.perf_counter() - t0) * 1e3
     log.info(
-        "recorder: %s: %d tuples (%.1f s, %.1f Hz%s), status %s, closed in %.0f ms",
+        "recorder: %s: %d tuples (%.1f s, %.1f Hz%s), status %s, closed in %.0f ms%s",
         out.name,
         al.summary["tuples"],
         al.summary["duration_s"],
@@ -329,6 +525,7 @@ def close_log(
         ", BELOW RATE" if al.summary["below_rate"] else "",
         status,
         ms,
+        "" if prewritten is None else f" (images prewritten; {rewritten} late rows rewritten)",
     )
     return CloseResult(out, al.summary, ms)
 

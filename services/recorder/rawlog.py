@@ -165,6 +165,10 @@ class LogWriter:
             self._q.put((key, t_recv_ns, payload))
         return offset
 
+    def durable_end(self) -> int:
+        """Where the file's written part ends: a record whose payload ends before it can be read back."""
+        return len(MAGIC) + self.bytes_written
+
     def append_json(self, key: str, t_recv_ns: int, obj: Any) -> int:
         return self.append(key, t_recv_ns, json.dumps(obj, sort_keys=True).encode())
 

@@ -41,7 +41,7 @@ from tripilot.shared.runtime import ServiceBase
 from tripilot.shared.transport import Node
 
 from .align import CAMERA_PREFIX, STREAMS, AlignConfig, Collector, camera_stream, frame_key
-from .episode import close_log, episode_path, next_index, set_tlx, software_version
+from .episode import ImagePrewriter, close_log, episode_path, next_index, set_tlx, software_version
 from .rawlog import LogWriter, Opener
 
 log = logging.getLogger(__name__)
@@ -76,6 +76,11 @@ class RecordingConfig:
     fsync_s: float = setting(1.0, "Raw log reaches the disk (fsync) at least this often", min=0.05, max=1.0, unit="s")
     max_queue_mb: float = setting(512.0, "Camera frames are dropped (and counted) beyond this much unwritten", min=8)
     keep_raw: bool = setting(False, "Keep each episode's raw log beside its HDF5 file (as episode_NNNNNN.raw)")
+    prewrite_images: bool = setting(
+        True,
+        "Write the episode's camera rows into its HDF5 file while recording, so that closing it only adds the "
+        "last second and the small arrays (off: the close writes them all, seconds for a long episode)",
+    )
     depth: Literal["raw_log", "hdf5", "off"] = setting(
         "raw_log",
         "Depth frames: stay in the episode's raw log, kept as episode_NNNNNN.raw and referenced from the HDF5 "
@@ -152,6 +157,7 @@ class _Episode:
     condition: str
     channels: dict[str, bool] | None
     received: dict[str, int]
+    prewriter: ImagePrewriter | None = None
 
 
 class Recorder:
@@ -390,6 +396,18 @@ class Recorder:
         ep = _Episode(idx, path, writer, Collector(path), t0, task, condition, channels, {})
         writer.append_json("#meta", t0, meta)
         ep.collector.note("#meta", t0, meta)
+        if self.rc.prewrite_images and self.rc.cameras:
+            try:
+                ep.prewriter = ImagePrewriter(
+                    path.with_suffix(".hdf5"),
+                    path,
+                    ep.collector,
+                    self.rc.align_config(),
+                    tuple(self.rc.cameras),
+                    writer.durable_end,
+                )
+            except OSError as exc:
+                log.warning("recorder: not prewriting episode %d's images (%s); its close writes them", idx, exc)
         if self.clocks:
             record = self._clock_record(self.clocks)
             writer.append_json("#clock", t0, record)
@@ -437,7 +455,11 @@ class Recorder:
 
     def _close(self, ep: _Episode) -> None:
         ep.writer.close()
+        if ep.prewriter is not None:
+            ep.prewriter.stop()
         if ep.writer.error is not None:
+            if ep.prewriter is not None:
+                ep.prewriter.abort()
             self._fail_episode(ep, ep.writer.error)
             return
         try:
@@ -448,6 +470,7 @@ class Recorder:
                 keep_raw=self.rc.keep_raw,
                 depth=self.rc.depth,
                 loaded=ep.collector.finish(dict(ep.writer.dropped)),
+                prewritten=ep.prewriter,
             )
         except (OSError, ValueError) as exc:
             with self._lock:
@@ -501,6 +524,8 @@ class Recorder:
             if ep is not None and self.state == "recording":
                 self.episode = None
                 ep.writer.close()
+                if ep.prewriter is not None:
+                    ep.prewriter.abort()
                 ep.log_path.unlink(missing_ok=True)
                 self.state = "resetting"
                 self._reset_until = time.monotonic() + self.rc.reset_s
