@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import os
 import shutil
+import signal
 import sys
 import tempfile
 import threading
@@ -74,6 +75,8 @@ def main() -> int:
     ap.add_argument("--dir", type=Path, help="dataset folder (default: a temporary one, removed afterwards)")
     args = ap.parse_args()
 
+    # A SIGTERM (a timeout, a kill) runs the cleanup below too: the recorder is its own process group.
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     work = args.dir or Path(tempfile.mkdtemp(prefix="bench-recorder-"))
     ds = work / "ds"
     port = free_port()
