@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import re
 import shutil
 import signal
 import sys
@@ -103,7 +104,7 @@ def main() -> int:
             "--set",
             "recording.keep_raw=true",
             "--log-level",
-            "WARNING",
+            "INFO",
         ],
     )
     client = Client(client_node, timeout_s=10.0)
@@ -203,6 +204,11 @@ def main() -> int:
             f"  baseline, copying its raw log once (+fsync): median {pct(copies, 50):.0f} ms, "
             f"p99 {pct(copies, 99):.0f} ms; LeRobot's recorder: reported 30000-40000 ms"
         )
+        # Where the close's time went, from the recorder's own log line per episode.
+        phases = re.findall(r"closed in \d+ ms \(align (\d+) ms, write (\d+) ms", rec.log_path.read_text())
+        if phases:
+            al_ms, wr_ms = (float(np.median([float(p[i]) for p in phases[-args.close_episodes :]])) for i in (0, 1))
+            print(f"  inside the recorder (median): align {al_ms:.0f} ms, write and complete the HDF5 {wr_ms:.0f} ms")
 
         # -- export
         from tripilot.services.recorder.lerobot import _decode_jpeg, export

@@ -306,7 +306,7 @@ def test_prewritten_images_equal_a_close_from_scratch_even_for_a_late_frame(tmp_
     pre.stop()
     caplog.set_level(logging.INFO, logger="tripilot.services.recorder.episode")
     res = ep_mod.close_log(log_path, cfg, ("head",), keep_raw=True, loaded=col.finish(), prewritten=pre)
-    assert "late rows rewritten" in caplog.text and "; 0 late rows" not in caplog.text
+    assert "late rows rewritten" in caplog.text and ", 0 late rows" not in caplog.text
     # The same raw log closed from scratch (recovery's path).
     scratch = tmp_path / "scratch" / "episode_000000.tplog"
     scratch.parent.mkdir()

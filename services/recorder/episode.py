@@ -495,6 +495,7 @@ def close_log(
     t0 = time.perf_counter()
     ep = loaded if loaded is not None else load(log_path)
     al = align(ep, cfg, cameras)
+    t_align = time.perf_counter()
     if status is None:
         status = str((ep.stop or {}).get("status", "partial")) if ep.stop else "partial"
     out = log_path.with_suffix(".hdf5")
@@ -504,6 +505,7 @@ def close_log(
         prewritten = None
     try:
         rewritten = write_hdf5(tmp, ep, al, cameras, status=status, depth=depth, prewritten=prewritten)
+        t_write = time.perf_counter()
         with open(tmp, "rb") as f:
             os.fsync(f.fileno())
         os.replace(tmp, out)
@@ -516,8 +518,10 @@ def close_log(
     else:
         log_path.unlink()
     ms = (time.perf_counter() - t0) * 1e3
+    what = "load and align" if loaded is None else "align"
+    phases = f"{what} {(t_align - t0) * 1e3:.0f} ms, write {(t_write - t_align) * 1e3:.0f} ms"
     log.info(
-        "recorder: %s: %d tuples (%.1f s, %.1f Hz%s), status %s, closed in %.0f ms%s",
+        "recorder: %s: %d tuples (%.1f s, %.1f Hz%s), status %s, closed in %.0f ms (%s%s)",
         out.name,
         al.summary["tuples"],
         al.summary["duration_s"],
@@ -525,7 +529,8 @@ def close_log(
         ", BELOW RATE" if al.summary["below_rate"] else "",
         status,
         ms,
-        "" if prewritten is None else f" (images prewritten; {rewritten} late rows rewritten)",
+        phases,
+        "" if prewritten is None else f"; images prewritten, {rewritten} late rows rewritten",
     )
     return CloseResult(out, al.summary, ms)
 

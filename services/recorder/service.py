@@ -454,6 +454,7 @@ class Recorder:
         return True, f"episode {ep.index} stopped; saving {ep.log_path.with_suffix('.hdf5').name}"
 
     def _close(self, ep: _Episode) -> None:
+        t0 = time.perf_counter()
         ep.writer.close()
         if ep.prewriter is not None:
             ep.prewriter.stop()
@@ -463,13 +464,16 @@ class Recorder:
             self._fail_episode(ep, ep.writer.error)
             return
         try:
+            loaded = ep.collector.finish(dict(ep.writer.dropped))
+            drain_ms = (time.perf_counter() - t0) * 1e3
+            log.debug("recorder: episode %d: log closed and collected in %.0f ms", ep.index, drain_ms)
             res = close_log(
                 ep.log_path,
                 self.rc.align_config(),
                 tuple(self.rc.cameras),
                 keep_raw=self.rc.keep_raw,
                 depth=self.rc.depth,
-                loaded=ep.collector.finish(dict(ep.writer.dropped)),
+                loaded=loaded,
                 prewritten=ep.prewriter,
             )
         except (OSError, ValueError) as exc:
@@ -492,7 +496,7 @@ class Recorder:
             dropped={k: int(v) for k, v in s["dropped"].items()},
             late_tuples=int(s["late_tuples"]),
             gaps=int(s["gaps"]),
-            close_ms=res.close_ms,
+            close_ms=res.close_ms + drain_ms,  # the whole close: log, collect, align, write
         )
         from .episode import read_attrs
 
