@@ -264,7 +264,8 @@ def test_two_browsers_both_follow_the_robot(
 ) -> None:
     first, wire0 = dash_page
     wire1 = WireLog()
-    with dashboard_page(playwright_browser, dash_env[2], wire1):
+    # The second page only has to receive the robot: a small one, so two software-rendered scenes fit 2 cores.
+    with dashboard_page(playwright_browser, dash_env[2], wire1, size=(480, 300)):
         t0 = time.monotonic()
 
         def updates(w: WireLog) -> int:
