@@ -38,7 +38,8 @@ def test_cues_flow_go_stale_with_the_robot_and_come_back(procs):
         wait_for(lambda: all(s.get() for s in (status, arm, pedal, guide)), 60, "all four cue streams")
         wait_for(lambda: not status.get().msg.stale.any(), 30, "every cue input fresh")
         assert set(status.get().msg.channels_enabled) == {"pedal", "force", "guidance"}
-        assert not arm.get().msg.stale
+        # The arm cue published next says so too (the one held may predate the status that saw all fresh).
+        wait_for(lambda: not arm.get().msg.stale, 30, "the arm cue fresh")
         wait_for(lambda: np.abs(pedal.get().msg.spring_centre_rad).max() > 0.05, 60, "pedal cue on at the wall")
         assert not pedal.get().msg.stale
         # Kill the robot: every input goes stale on the station's clock and the cues render zero.
