@@ -237,26 +237,26 @@ class ImagePrewriter:
         upto = int(np.searchsorted(t_q, settled_ns, side="left"))
         if upto <= self.rows:
             return
-        offsets = {cam: np.full(upto - self.rows, -1, dtype=np.int64) for cam in self.cameras}
+        offsets: dict[str, np.ndarray] = {}
+        lengths: dict[str, np.ndarray] = {}
         durable = self._durable_end()
         for cam in self.cameras:
             fs = frames[cam]
             ci = colour_choice(fs.t_ns, t_q[self.rows : upto], self._cfg)
             ok = ci >= 0
-            offsets[cam][ok] = fs.offset[ci[ok]]
-            late = np.nonzero(ok & (fs.offset[np.clip(ci, 0, None)] + fs.length[np.clip(ci, 0, None)] > durable))[0]
+            pick = np.clip(ci, 0, None)
+            offsets[cam] = np.where(ok, fs.offset[pick] if fs.offset.size else -1, -1)
+            lengths[cam] = np.where(ok, fs.length[pick] if fs.length.size else 0, 0)
+            late = np.nonzero(ok & (offsets[cam] + lengths[cam] > durable))[0]
             if late.size:  # the frame is not on disk yet: settle only the rows before it
                 upto = min(upto, self.rows + int(late[0]))
         n_new = upto - self.rows
         if n_new <= 0:
             return
-        lengths = {
-            cam: dict(zip(frames[cam].offset.tolist(), frames[cam].length.tolist(), strict=True))
-            for cam in self.cameras
-        }
         for cam in self.cameras:
             offs = offsets[cam][:n_new].tolist()
-            blobs = [_frame_data(self._logf, off, lengths[cam][off]) if off >= 0 else b"" for off in offs]
+            lens = lengths[cam][:n_new].tolist()
+            blobs = [_frame_data(self._logf, off, n) if off >= 0 else b"" for off, n in zip(offs, lens, strict=True)]
             self.jpeg_len[cam].extend(self.put_rows(cam, self.rows, blobs))
             self.written[cam].extend(offs)
         self.rows = upto
