@@ -136,6 +136,55 @@ def bench_executor(ticks: int) -> None:
     print(f"  goal < 1000 us at p99: {verdict(pct(times, 99)[0] < 1000)}")
 
 
+def bench_lerobot(calls: int) -> None:
+    """LeRobot's ACT at the paper's size beside ours, same inputs, same run (opt-in: ``--lerobot``)."""
+    print("\n[4] LeRobot ACT vs ours, paper configuration, 3 cameras 224x224, CPU, inference mode")
+    try:
+        from lerobot.configs.types import FeatureType, PolicyFeature
+        from lerobot.policies.act.configuration_act import ACTConfig
+        from lerobot.policies.act.modeling_act import ACTPolicy
+    except Exception as exc:  # not installed, or its torchvision import fails beside this CPU torch
+        print(f"  LeRobot ACT unavailable here: {type(exc).__name__}: {str(exc)[:160]}")
+        print("  (install lerobot where a torchvision build matches the installed torch, then rerun)")
+        return
+    cams = ("head", "left_wrist", "right_wrist")
+    feats = {f"observation.images.{c}": PolicyFeature(type=FeatureType.VISUAL, shape=(3, 224, 224)) for c in cams}
+    feats["observation.state"] = PolicyFeature(type=FeatureType.STATE, shape=(17,))
+    lcfg = ACTConfig(
+        input_features=feats,
+        output_features={"action": PolicyFeature(type=FeatureType.ACTION, shape=(17,))},
+        chunk_size=50,
+        n_action_steps=50,
+        dim_model=512,
+        n_heads=8,
+        dim_feedforward=3200,
+        n_encoder_layers=4,
+        n_decoder_layers=7,
+        latent_dim=32,
+        pretrained_backbone_weights=None,
+    )
+    theirs = ACTPolicy(lcfg).eval()
+    batch = {k: torch.rand(1, *f.shape) for k, f in feats.items()}
+    ours = ACT(PRESETS["paper"]).eval()
+    images, proprio, torque = torch.rand(1, 3, 3, 224, 224), torch.rand(1, 17), torch.rand(1, 14)
+
+    def timed(fn: object) -> list[float]:
+        out = []
+        with torch.inference_mode():
+            for i in range(calls + 2):
+                t0 = time.perf_counter()
+                fn()  # type: ignore[operator]
+                if i >= 2:
+                    out.append((time.perf_counter() - t0) * 1e3)
+        return out
+
+    t_theirs = timed(lambda: theirs.predict_action_chunk(batch))
+    t_ours = timed(lambda: ours(images, proprio, torque))
+    print(row("LeRobot ACTPolicy.predict_action_chunk", t_theirs))
+    print(row("ours: ACT forward at inference (torque tokens on)", t_ours))
+    print(f"  ratio of medians, LeRobot / ours: {pct(t_theirs, 50)[0] / pct(t_ours, 50)[0]:.2f}")
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--configs", nargs="+", default=["paper", "reduced"], choices=list(PRESETS))
@@ -145,6 +194,7 @@ def main() -> int:
     ap.add_argument("--threads", type=int, default=0)
     ap.add_argument("--train-steps", type=int, default=5)
     ap.add_argument("--skip", nargs="*", default=[], choices=["inference", "training", "executor"])
+    ap.add_argument("--lerobot", action="store_true", help="also time LeRobot's ACT at the same size (heavy)")
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -154,6 +204,8 @@ def main() -> int:
         bench_training(args.train_steps)
     if "executor" not in args.skip:
         bench_executor(2000)
+    if args.lerobot:
+        bench_lerobot(args.calls)
     return 0
 
 

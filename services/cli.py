@@ -121,7 +121,22 @@ COMMANDS: dict[str, Command] = {
         Command("doctor", "check a rig config against this machine and name what is wrong", "tripilot.services.doctor"),
         Command("field", "train or inspect the manipulability field artifact", "tripilot.services.field_cli"),
         Command(
+            "collect",
+            "record scripted demonstrations of a simulated task through station, robot and recorder",
+            "tripilot.services.collect",
+        ),
+        Command(
             "train", "train (torque-augmented) ACT on recorded demonstrations", "tripilot.services.policy.train_cli"
+        ),
+        Command(
+            "eval",
+            "closed-loop rollouts of a trained policy on a simulated task: success rate and reward",
+            "tripilot.services.evaluate",
+        ),
+        Command(
+            "protocol",
+            "the paper's policy protocol: collect, train ACT and ACT + torque, evaluate, table beside the paper's",
+            "tripilot.services.protocol",
         ),
         Command(
             "policy",

@@ -57,7 +57,7 @@ def test_robot_state_maps_to_qpos_order() -> None:
     spec = robot_spec()
     q, tau = np.arange(12.0), 100 + np.arange(12.0)
     state = m.RobotState(
-        header=m.Stamper("t")(),
+        header=m.Stamper("t", m.RobotState.VERSION)(),
         backend="x",
         mode="HOLD",
         hold_reason="",

@@ -58,14 +58,40 @@ def test_native_episode_layout(demos: Path) -> None:
     assert np.allclose(e.proprio, np.concatenate([a["qpos"], a["base_velocity"]], axis=1))
     assert np.allclose(e.action, np.concatenate([a["base_action"], a["action"]], axis=1)), "action = [base; arms]"
     assert np.allclose(e.torque, a["effort"])
-    assert e.frames["left_wrist"][3] == b"" and e.frames["head"][3] != b"", "missing frame kept as missing"
+    assert e.frames["left_wrist"][3] == e.frames["left_wrist"][2] != b"", "a missing frame holds the camera's last one"
+    assert e.frames["head"][3] != e.frames["head"][2], "other cameras keep their own frames"
+    assert all(f.endswith(b"\xff\xd9") for f in e.frames["head"]), "each JPEG cut at its compress_len, no padding"
     stats = compute_stats(eps)
     s = ChunkSampler([eps], [1.0], stats, 8, CAMS, (32, 32), MODEL.latent_dim)
     images, proprio, torque, actions, is_pad = s.sample(e, 25)
     assert images.shape == (3, 3, 32, 32) and proprio.shape == (17,) and torque.shape == (14,)
     assert actions.shape == (8, 17) and is_pad.tolist() == [False] * 5 + [True] * 3
     assert np.allclose(stats.action.denorm(actions[4:]), e.action[29]), "padding repeats the last action"
-    assert s.sample(e, 3)[0][1].max() == 0.0, "a missing frame is a black image"
+    assert np.array_equal(s.sample(e, 3)[0][1], s.sample(e, 2)[0][1]), "the policy sees the newest earlier frame"
+
+
+def test_missing_frames_hold_the_newest_earlier_one_and_a_dark_camera_stays_dark() -> None:
+    from tripilot.services.policy.data import _hold_last
+
+    assert _hold_last([b"", b"a", b"", b"", b"b", b""]) == [b"a", b"a", b"a", b"a", b"b", b"b"]
+    assert _hold_last([b"", b""]) == [b"", b""]
+
+
+def test_state_gaps_hold_the_last_good_row_and_a_gappy_episode_is_skipped(tmp_path: Path, caplog) -> None:
+    import h5py
+
+    from tests.episode_fixture import write_dataset
+
+    root = write_dataset(tmp_path / "gaps", episodes=2, n=40)
+    with h5py.File(root / "episode_000000.hdf5", "r+") as f:  # 1 tuple in 40 without state: patched
+        f["observations/qpos"][10] = np.nan
+        want = f["observations/qpos"][9]
+    with h5py.File(root / "episode_000001.hdf5", "r+") as f:  # 4 in 40 (10 %): refused
+        f["observations/effort"][20:24] = np.nan
+    eps = load_dataset(root, CAMS)
+    assert [e.name for e in eps] == ["episode_000000"], "the gappy episode is skipped"
+    assert np.allclose(eps[0].proprio[10, :14], want) and not np.isnan(eps[0].proprio).any()
+    assert "episode_000001.hdf5: 10% of the tuples are gaps" in caplog.text
 
 
 def test_lerobot_v3_folder_reads_like_native_episodes(tmp_path: Path) -> None:

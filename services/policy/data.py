@@ -25,12 +25,18 @@ from .stats import Stat, Stats
 
 log = logging.getLogger(__name__)
 
+#: An episode with more of its tuples in gaps (no state or no command) than this is refused, not patched.
+MAX_GAP_FRACTION = 0.05
 NATIVE_FORMAT = "tripilot-episode"
 NATIVE_VERSION = 1
 
 
 class DatasetError(ValueError):
     """A dataset that cannot be read as demonstrations; the message names the file and what is wrong."""
+
+
+class GappyEpisodeError(DatasetError):
+    """An episode with too many tuples lacking state or command (a long network or host stall)."""
 
 
 @dataclass
@@ -47,6 +53,18 @@ class Episode:
 
 
 # --------------------------------------------------------------------------- native HDF5
+
+
+def _hold_last(frames: list[bytes]) -> list[bytes]:
+    """A tuple the recorder marked as missing a camera (b"") gets that camera's newest earlier frame, as the
+    policy service, which uses the newest frame within its skew budget, would see; leading gaps get the first
+    frame. Only a camera with no frame at all stays black."""
+    first = next((f for f in frames if f), b"")
+    out, last = [], first
+    for f in frames:
+        last = f or last
+        out.append(last)
+    return out
 
 
 def read_native(path: Path, cameras: Sequence[str]) -> Episode:
@@ -81,7 +99,10 @@ def read_native(path: Path, cameras: Sequence[str]) -> Episode:
         ):
             if arr.shape != (n, width):
                 raise DatasetError(f"{path}: {label} has shape {arr.shape}, expected ({n}, {width})")
-        names = [c.decode() if isinstance(c, bytes) else str(c) for c in f.attrs.get("camera_names", [])]
+        raw_names = f.attrs.get("camera_names", "[]")
+        if isinstance(raw_names, (bytes, str)):  # the recorder writes a JSON list (INTERFACES.md)
+            raw_names = json.loads(raw_names)
+        names = [c.decode() if isinstance(c, bytes) else str(c) for c in raw_names]
         images = obs.get("images")
         frames: dict[str, list[bytes]] = {}
         compress_len = np.asarray(f["compress_len"]) if "compress_len" in f else None
@@ -95,11 +116,31 @@ def read_native(path: Path, cameras: Sequence[str]) -> Episode:
                 lengths = compress_len[names.index(cam)].astype(int)
             else:
                 lengths = np.full(n, raw.shape[1])
-            frames[cam] = [raw[i, : lengths[i]].tobytes() for i in range(n)]
+            frames[cam] = _hold_last([raw[i, : lengths[i]].tobytes() for i in range(n)])
         success = f.attrs.get("success")
     proprio = np.concatenate([qpos, base_vel], axis=1)
     action = np.concatenate([base_action, arm_action], axis=1)
+    gaps = np.isnan(proprio).any(axis=1) | np.isnan(effort).any(axis=1) | np.isnan(action).any(axis=1)
+    if gaps.all():
+        raise DatasetError(f"{path}: no tuple has both state and command (every row is a gap)")
+    if gaps.mean() > MAX_GAP_FRACTION:
+        raise GappyEpisodeError(
+            f"{path}: {gaps.mean():.0%} of the tuples are gaps (no state or no command; more than "
+            f"{MAX_GAP_FRACTION:.0%}): re-record it, or move it out of the dataset"
+        )
+    proprio, effort, action = (_hold_last_row(x, gaps) for x in (proprio, effort, action))
     return Episode(path.stem, proprio, effort, action, frames, None if success is None else bool(success))
+
+
+def _hold_last_row(x: np.ndarray, gaps: np.ndarray) -> np.ndarray:
+    """Rows in a gap (the recorder writes NaN there) take the newest earlier good row; leading ones the first."""
+    if not gaps.any():
+        return x
+    good = np.flatnonzero(~gaps)
+    idx = np.maximum.accumulate(np.where(gaps, 0, np.arange(len(x))))
+    idx[: good[0]] = good[0]
+    out: np.ndarray = x[idx]
+    return out
 
 
 def read_native_dir(root: Path, cameras: Sequence[str]) -> list[Episode]:
@@ -116,7 +157,12 @@ def read_native_dir(root: Path, cameras: Sequence[str]) -> list[Episode]:
         if status != "complete":
             log.info("skipping %s (status %s)", p.name, status)
             continue
-        out.append(read_native(p, cameras))
+        try:
+            out.append(read_native(p, cameras))
+        except GappyEpisodeError as exc:
+            log.warning("skipping %s", exc)
+    if not out:
+        raise DatasetError(f"{root}: no usable episode (see the warnings above)")
     return out
 
 
