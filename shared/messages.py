@@ -170,6 +170,8 @@ class Message(Struct, frozen=True):
 
     TYPE: ClassVar[str] = ""
     VERSION: ClassVar[int] = 1
+    #: Older versions this build still reads: ones that lacked only fields with defaults (which they take).
+    READS: ClassVar[tuple[int, ...]] = ()
     MAX_BYTES: ClassVar[int] = 64 * 1024
 
     header: Header
@@ -241,8 +243,9 @@ def _decode(payload: bytes | bytearray | memoryview, expect: type[M] | None) -> 
         raise MessageError("unknown_type", f"unknown message type {type_name[:40]!r}")
     if expect is not None and cls is not expect:
         raise MessageError("unexpected_type", f"got {type_name}, expected {expect.TYPE}")
-    if version != cls.VERSION:
-        raise MessageError("wrong_version", f"{type_name} v{version}, this build speaks v{cls.VERSION}")
+    if version != cls.VERSION and version not in cls.READS:
+        speaks = ", ".join(f"v{v}" for v in (*cls.READS, cls.VERSION))
+        raise MessageError("wrong_version", f"{type_name} v{version}, this build speaks {speaks}")
     if len(payload) > cls.MAX_BYTES:
         raise MessageError("oversized", f"{type_name} of {len(payload)} bytes > {cls.MAX_BYTES}")
     try:
@@ -372,6 +375,16 @@ def _check_joint_vector(names: tuple[str, ...], **arrays: np.ndarray) -> None:
             raise ValueError(f"{label} has shape {arr.shape}, expected ({len(names)},) to match its joint names")
 
 
+def _check_energy(names: tuple[str, ...], e_in: np.ndarray | None, e_out: np.ndarray | None) -> None:
+    """A port's energy ledger: both or neither, one per joint, cumulative (so never negative)."""
+    if (e_in is None) != (e_out is None):
+        raise ValueError("arm_energy_in_j and arm_energy_out_j come together")
+    if e_in is not None and e_out is not None:
+        _check_joint_vector(names, arm_energy_in_j=e_in, arm_energy_out_j=e_out)
+        if (e_in < 0).any() or (e_out < 0).any():
+            raise ValueError("a cumulative port energy is negative")
+
+
 Mode = Literal["DISABLED", "HOLD", "TELEOP", "POLICY", "ESTOP"]
 MODES: tuple[str, ...] = ("DISABLED", "HOLD", "TELEOP", "POLICY", "ESTOP")
 
@@ -389,6 +402,8 @@ class WholeBodyCommand(Message, frozen=True):
     """
 
     TYPE: ClassVar[str] = "WholeBodyCommand"
+    VERSION: ClassVar[int] = 2  # v2: the leader port's energy
+    READS: ClassVar[tuple[int, ...]] = (1,)
     MAX_BYTES: ClassVar[int] = 4096
 
     base_twist: Twist2D
@@ -400,11 +415,16 @@ class WholeBodyCommand(Message, frozen=True):
     gripper_names: tuple[str, ...]
     gripper_m: np.ndarray
     teleop: bool = True
+    #: Time-domain passivity (docs/feedback.md): the leader port's cumulative energy per arm joint flowing into
+    #: the network and out of it (into the leader), J. None from a sender that does not track it.
+    arm_energy_in_j: np.ndarray | None = None
+    arm_energy_out_j: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         super().__post_init__()
         _check_joint_vector(self.arm_joint_names, arm_q_rad=self.arm_q_rad, arm_dq_radps=self.arm_dq_radps)
         _check_joint_vector(self.gripper_names, gripper_m=self.gripper_m)
+        _check_energy(self.arm_joint_names, self.arm_energy_in_j, self.arm_energy_out_j)
 
 
 # --------------------------------------------------------------------------- robot -> everyone
@@ -432,6 +452,8 @@ class RobotState(Message, frozen=True):
     """
 
     TYPE: ClassVar[str] = "RobotState"
+    VERSION: ClassVar[int] = 2  # v2: the follower port's energy
+    READS: ClassVar[tuple[int, ...]] = (1,)
     MAX_BYTES: ClassVar[int] = 8192
 
     backend: str
@@ -460,6 +482,12 @@ class RobotState(Message, frozen=True):
     #: Simulation only: robot-environment contacts now, and the cumulative collision count (0 on hardware).
     contacts: int = 0
     collision_events: int = 0
+    #: Simulation with a task scene only: the task's staged reward r_t now (docs/tasks.md); -1 without a task.
+    task_reward: Annotated[int, Meta(ge=-1, le=4)] = -1
+    #: Time-domain passivity (docs/feedback.md): the follower port's cumulative energy per arm joint flowing into
+    #: the network (the environment pushing the joint targets back) and out of it, J. None if not tracked.
+    arm_energy_in_j: np.ndarray | None = None
+    arm_energy_out_j: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -471,6 +499,7 @@ class RobotState(Message, frozen=True):
             arm_q_target_rad=self.arm_q_target_rad,
         )
         _check_joint_vector(self.gripper_names, gripper_m=self.gripper_m, gripper_effort_nm=self.gripper_effort_nm)
+        _check_energy(self.arm_joint_names, self.arm_energy_in_j, self.arm_energy_out_j)
 
 
 @register
@@ -620,6 +649,8 @@ class ArmCue(Message, frozen=True):
     """
 
     TYPE: ClassVar[str] = "ArmCue"
+    VERSION: ClassVar[int] = 2  # v2: the passivity observer and controller
+    READS: ClassVar[tuple[int, ...]] = (1,)
 
     enabled: bool
     stale: bool
@@ -633,6 +664,12 @@ class ArmCue(Message, frozen=True):
     stale_arms: np.ndarray | None = None
     leader_faults: tuple[str, ...] = ()
     hold: bool = False
+    #: Passivity (docs/feedback.md), per joint: the observed energy balance W (J; negative: the delayed network
+    #: generated energy), the damping the controller adds now (N m s/rad), and the round trip it schedules on (ms,
+    #: -1 until measured).
+    passivity_w_j: np.ndarray | None = None
+    passivity_damping_nms: np.ndarray | None = None
+    rtt_ms: float = -1.0
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -643,7 +680,12 @@ class ArmCue(Message, frozen=True):
             gravity_leader_nm=self.gravity_leader_nm,
             clamped=self.clamped,
         )
-        optional = {"tau_requested_nm": self.tau_requested_nm, "tau_filtered_nm": self.tau_filtered_nm}
+        optional = {
+            "tau_requested_nm": self.tau_requested_nm,
+            "tau_filtered_nm": self.tau_filtered_nm,
+            "passivity_w_j": self.passivity_w_j,
+            "passivity_damping_nms": self.passivity_damping_nms,
+        }
         _check_joint_vector(self.arm_joint_names, **{k: v for k, v in optional.items() if v is not None})
         if self.stale_arms is not None and self.stale_arms.shape != (len(self.arm_joint_names) // 6,):
             raise ValueError(f"stale_arms has shape {self.stale_arms.shape}, expected one flag per arm")
@@ -740,6 +782,35 @@ class CarryRequest(Message, frozen=True):
     MAX_BYTES: ClassVar[int] = 2048
 
     box: Box2D | None = None
+
+
+TaskAction = Literal["reset", "query"]
+
+
+@register
+class TaskRequest(Message, frozen=True):
+    """Simulated task only: ``reset`` re-randomises the task's objects from ``seed``; ``query`` reads the state."""
+
+    TYPE: ClassVar[str] = "TaskRequest"
+    MAX_BYTES: ClassVar[int] = 2048
+
+    action: TaskAction
+    seed: Annotated[int, Meta(ge=0, le=2**32 - 1)] = 0
+
+
+@register
+class TaskReply(Message, frozen=True):
+    """The simulated task's state: its name, the staged reward now, and where the cube is (world frame)."""
+
+    TYPE: ClassVar[str] = "TaskReply"
+    MAX_BYTES: ClassVar[int] = 2048
+
+    ok: bool
+    detail: str = ""
+    task: str = ""
+    reward: int = -1
+    cube_pose: Pose2D = msgspec.field(default_factory=Pose2D)
+    cube_z_m: float = 0.0
 
 
 @register

@@ -20,7 +20,7 @@ GRIPPERS = ("left_gripper", "right_gripper")
 def command(q=None, **kw) -> m.WholeBodyCommand:
     q = np.zeros(12) if q is None else q
     fields = dict(
-        header=m.Stamper("test")(),
+        header=m.Stamper("test", m.WholeBodyCommand.VERSION)(),
         base_twist=m.Twist2D(vx_mps=0.3),
         base_twist_pedal=m.Twist2D(vx_mps=0.25),
         base_twist_intent=m.Twist2D(vx_mps=0.05),
@@ -97,8 +97,9 @@ def examples() -> list[m.Message]:
     box = m.Box2D(x_min_m=-0.4, x_max_m=0.4, y_min_m=-0.25, y_max_m=0.25)
     return [
         command(),
+        command(arm_energy_in_j=m.f64(np.full(12, 0.5)), arm_energy_out_j=m.f64(np.full(12, 0.25))),
         m.RobotState(
-            header=h(),
+            header=m.Stamper("t", m.RobotState.VERSION)(),
             backend="mujoco",
             mode="HOLD",
             hold_reason="startup",
@@ -167,7 +168,7 @@ def examples() -> list[m.Message]:
             pedal_q_rad=z3,
         ),
         m.ArmCue(
-            header=h(),
+            header=m.Stamper("t", m.ArmCue.VERSION)(),
             enabled=True,
             stale=False,
             arm_joint_names=NAMES,
@@ -202,6 +203,10 @@ def examples() -> list[m.Message]:
         m.ModeReply(header=h(), ok=True, mode="TELEOP"),
         m.EStop(header=h(), reason="test"),
         m.CarryRequest(header=h(), box=box),
+        m.TaskRequest(header=h(), action="reset", seed=7),
+        m.TaskReply(
+            header=h(), ok=True, task="cube_transfer", reward=2, cube_pose=m.Pose2D(x_m=0.6, y_m=-0.2), cube_z_m=0.77
+        ),
         m.ChannelsRequest(header=h(), pedal=False),
         m.ChannelsReply(header=h(), pedal=False, force=True, guidance=True),
         m.OperatorInput(
@@ -274,7 +279,7 @@ def test_truncated_payload_is_malformed():
 def test_unknown_type_and_wrong_version_and_bad_magic():
     body = msgspec.msgpack.decode(m.encode(command()))[3]
     assert kind_of(msgspec.msgpack.encode(["TP", "Teleport", 1, body])) == "unknown_type"
-    assert kind_of(msgspec.msgpack.encode(["TP", "WholeBodyCommand", 2, body])) == "wrong_version"
+    assert kind_of(msgspec.msgpack.encode(["TP", "WholeBodyCommand", 99, body])) == "wrong_version"
     assert kind_of(msgspec.msgpack.encode(["XX", "WholeBodyCommand", 1, body])) == "malformed"
 
 
@@ -463,3 +468,28 @@ def test_a_nasa_tlx_needs_all_six_ratings_in_range():
         m.RecorderRequest(header=h(), action="tlx", tlx={"mental": 10.0})
     with pytest.raises(ValueError, match="between 0 and 100"):
         m.RecorderRequest(header=h(), action="tlx", tlx=dict.fromkeys(m.TLX_SUBSCALES, 101.0))
+
+
+def test_a_build_reads_the_older_versions_it_lists_and_refuses_newer_ones():
+    """WholeBodyCommand v2 added only fields with defaults: a v1 payload (a station not yet updated) still decodes."""
+    body = msgspec.msgpack.decode(m.encode(command()))[3]
+    body["header"]["schema"] = 1
+    for k in ("arm_energy_in_j", "arm_energy_out_j"):
+        body.pop(k, None)
+    old = msgspec.msgpack.encode(["TP", "WholeBodyCommand", 1, body])
+    got = m.decode(old, expect=m.WholeBodyCommand)
+    assert got.header.schema == 1 and got.arm_energy_in_j is None
+    body["header"]["schema"] = 3
+    with pytest.raises(MessageError, match="speaks v1, v2") as exc:
+        m.decode(msgspec.msgpack.encode(["TP", "WholeBodyCommand", 3, body]))
+    assert exc.value.kind == "wrong_version"
+
+
+def test_a_port_energy_is_per_joint_cumulative_and_comes_in_pairs():
+    e = m.f64(np.zeros(12))
+    with pytest.raises(ValueError, match="come together"):
+        command(arm_energy_in_j=e)
+    with pytest.raises(ValueError, match="negative"):
+        command(arm_energy_in_j=m.f64(np.full(12, -1.0)), arm_energy_out_j=e)
+    with pytest.raises(ValueError, match="shape"):
+        command(arm_energy_in_j=m.f64(np.zeros(6)), arm_energy_out_j=m.f64(np.zeros(6)))

@@ -70,6 +70,7 @@ class RobotSample:
     base_twist: Twist2D
     faults: tuple[str, ...] = ()
     contacts: int = 0
+    task_reward: int = -1  # simulated task scenes: the staged reward now (services/robot/sim_tasks.py)
 
 
 @runtime_checkable

@@ -92,6 +92,7 @@ from .backend import (
     RobotSpec,
 )
 from .render_process import RenderProcess, RenderSettings
+from .sim_tasks import TASKS, Task, randomise_cube
 
 log = logging.getLogger(__name__)
 
@@ -111,7 +112,8 @@ class MujocoBackendConfig:
 
     scene: str = setting(
         "empty",
-        "Scene to build: empty, room, corridor, cube_transfer or cube_pick_place (tripilot.shared.description.SCENES)",
+        "Scene to build: empty, room, corridor, cube_transfer, cube_pick_place or reflection_wall "
+        "(tripilot.shared.description.SCENES)",
     )
     physics_dt_s: float = setting(0.001, "Physics time step (at least 500 Hz)", min=0.0001, max=0.002, unit="s")
     cameras_enabled: bool = setting(True, "Render the head and wrist cameras (in a child render process)")
@@ -237,6 +239,8 @@ class MujocoBackend:
             mount=li.mount, range_min_m=li.range_min_m, range_max_m=li.range_max_m, rate_hz=li.rate_hz
         )
         self.camera_names: tuple[str, ...] = self.cfg.camera_names if self.cfg.cameras_enabled else ()
+        #: The policy task this scene is (its staged reward goes out with every state), or None.
+        self.task: Task | None = TASKS.get(self.cfg.scene)
         self.sim_lag_events = 0
         self.scans_completed = 0
         self.scans_superseded = 0
@@ -691,7 +695,31 @@ class MujocoBackend:
                 base_twist=Twist2D(vx_mps=c * vx_w + s * vy_w, vy_mps=-s * vx_w + c * vy_w, wz_radps=wz),
                 faults=self._faults.snapshot(),
                 contacts=self._contacts_now,
+                task_reward=self.task.reward(self._model, d)
+                if self.task is not None and self._model is not None
+                else -1,
             )
+
+    # -- simulated policy task (scenes cube_transfer, cube_pick_place) ----------------
+
+    def task_reset(self, seed: int) -> None:
+        """Put the task's cube at a fresh random pose drawn from ``seed``, at rest (arms are left as they are)."""
+        if self.task is None:
+            raise ConfigError(f"scene {self.cfg.scene!r} is not a policy task scene; tasks: {', '.join(TASKS)}")
+        with self._physics_lock:
+            d = self._require()
+            assert self._model is not None
+            randomise_cube(self._model, d, np.random.default_rng(seed))
+        log.info("mujoco backend: task %s reset (seed %d)", self.task.name, seed)
+
+    def cube_pose(self) -> tuple[float, float, float, float]:
+        """The task cube's (x, y, z, yaw) in the world frame."""
+        with self._physics_lock:
+            d = self._require()
+            assert self._model is not None
+            adr = int(self._model.jnt_qposadr[self._model.joint("cube").id])
+            x, y, z, qw, _, _, qz = (float(v) for v in d.qpos[adr : adr + 7])
+        return x, y, z, 2.0 * math.atan2(qz, qw)
 
     def stats(self) -> dict[str, float]:
         """Counters for the service's stats and for benchmarks."""

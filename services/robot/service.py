@@ -45,6 +45,7 @@ from tripilot.shared.calibration.file import load as load_calibration
 from tripilot.shared.config import section, setting
 from tripilot.shared.errors import CalibrationError, ConfigError, DeviceError, SafetyError
 from tripilot.shared.feedback.clearance import ClearanceConfig, clearance_profile
+from tripilot.shared.feedback.passivity import FollowerPort
 from tripilot.shared.loop import Every, RateLoop, raise_process_priority
 from tripilot.shared.runtime import ServiceBase
 from tripilot.shared.transport import Node, Received
@@ -248,6 +249,13 @@ class RobotService:
         self._zeros = np.zeros(n)
         self._q_target = np.zeros(n)
         self._g_target = np.full(len(self.spec.gripper_names), self.spec.gripper_max_m)
+        # The follower port of the reflection channel's passivity (shared/feedback/passivity.py): the contact
+        # torque needs each PiPER's gravity, so only a two-PiPER robot reports it.
+        self._port: FollowerPort | None = None
+        if n == 12:
+            from tripilot.shared.dynamics import ArmModel
+
+            self._port = FollowerPort([ArmModel(), ArmModel()])
         self._base_target: m.Twist2D | None = None
         self._base_applied = m.Twist2D()
         self._last_cmd_t_ns: int | None = None  # newest fresh command's send time, on our clock
@@ -285,6 +293,8 @@ class RobotService:
         node.latest(keys.ESTOP, m.EStop, on_message=self._on_estop)
         node.queryable(keys.MODE.key(node.robot_id), m.ModeRequest, self._on_mode_request)
         node.queryable(keys.CARRY.key(node.robot_id), m.CarryRequest, self._on_carry_request)
+        node.queryable(keys.TASK.key(node.robot_id), m.TaskRequest, self._on_task_request)
+        self._task_stamp = node.header_stamper(m.TaskReply)
         self._mode_stamp = node.header_stamper(m.ModeReply)
         self._carry_stamp = node.header_stamper(m.CarryRequest)
         self.executor = ChunkExecutor(cfg.policy, len(m.POLICY_ACTION_NAMES))
@@ -476,6 +486,28 @@ class RobotService:
                 detail=decision.detail,
             )
 
+    def _on_task_request(self, req: m.TaskRequest) -> m.TaskReply:
+        """Simulated task scenes: re-randomise the cube (a new episode) or report the task's state."""
+        task = getattr(self.backend, "task", None)
+        if task is None:
+            return m.TaskReply(
+                header=self._task_stamp(),
+                ok=False,
+                detail=f"the {self.backend.name} backend runs no simulated task (start the robot with a task scene, "
+                "e.g. --scene cube_transfer)",
+            )
+        if req.action == "reset":
+            self.backend.task_reset(req.seed)  # type: ignore[attr-defined]
+        x, y, z, yaw = self.backend.cube_pose()  # type: ignore[attr-defined]
+        return m.TaskReply(
+            header=self._task_stamp(),
+            ok=True,
+            task=task.name,
+            reward=self.backend.read().task_reward,
+            cube_pose=m.Pose2D(x_m=x, y_m=y, yaw_rad=yaw),
+            cube_z_m=z,
+        )
+
     def _on_carry_request(self, req: m.CarryRequest) -> m.CarryRequest:
         with self._lock:
             self._carry = req.box
@@ -560,6 +592,7 @@ class RobotService:
             mode, reason = self.modes.snapshot()
             age_ms = -1.0 if self._last_cmd_t_ns is None else (time.monotonic_ns() - self._last_cmd_t_ns) * 1e-6
             t = self.filter.tally
+            energy = self._book_port(mode, sample.arm_q_rad, sample.arm_tau_nm)
             state = m.RobotState(
                 header=self._state_pub.header(),
                 backend=self.backend.name,
@@ -594,6 +627,9 @@ class RobotService:
                 bad_messages=self.node.bad_total,
                 contacts=int(sample.contacts),
                 collision_events=int(getattr(self.backend, "collision_events", 0)),
+                task_reward=int(sample.task_reward),
+                arm_energy_in_j=energy[0] if energy else None,
+                arm_energy_out_j=energy[1] if energy else None,
             )
         self._state_pub.put(state)
         c = self.node.counters
@@ -608,6 +644,16 @@ class RobotService:
         c["collision_events"] = float(getattr(self.backend, "collision_events", 0))
         with self._lock:
             c.update(self.executor.counters())
+
+    def _book_port(self, mode: str, q: np.ndarray, tau: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        """Book the follower port's work since the last state (-tau_c . d(q_target)); its cumulative energies."""
+        if self._port is None:
+            return None
+        if mode in ("TELEOP", "POLICY"):
+            self._port.step(self._q_target, q, tau)
+        else:
+            self._port.step_idle(self._q_target)  # holding: the target does not move, and a resume starts here
+        return m.f64(self._port.ledger.e_in_j), m.f64(self._port.ledger.e_out_j)
 
     # -- policy (POLICY mode) ------------------------------------------------------
 

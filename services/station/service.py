@@ -50,6 +50,7 @@ from tripilot.shared.errors import TransportError
 from tripilot.shared.feedback import freshness as fresh_mod
 from tripilot.shared.feedback.freshness import Freshness, FreshnessConfig
 from tripilot.shared.feedback.guidance import Guidance, GuidanceConfig, fuse_base_intent, gate_intent_by_clearance
+from tripilot.shared.feedback.passivity import PassivityConfig, RoundTrip
 from tripilot.shared.feedback.pedal import PedalCue, PedalCueConfig
 from tripilot.shared.feedback.reflection import ForceReflection, ReflectionConfig, lost_gains
 from tripilot.shared.hardware.damiao import DmMitSent
@@ -131,6 +132,9 @@ class StationServiceConfig(ServiceBase):
     rates: StationRatesConfig = section(StationRatesConfig, "Loop and publish rates")
     pedal: PedalCueConfig = section(PedalCueConfig, "Pedal mapping and obstacle cue (tab:app_control)")
     reflection: ReflectionConfig = section(ReflectionConfig, "Arm force reflection (tab:app_control)")
+    passivity: PassivityConfig = section(
+        PassivityConfig, "Force reflection over a delayed link: passivity, delay scheduling"
+    )
     guidance: GuidanceConfig = section(GuidanceConfig, "Reachability guidance (tab:app_control)")
     freshness: FreshnessConfig = section(FreshnessConfig, "Stale-input budgets (tab:app_timing)")
     auto_engage: bool = setting(True, "Ask the robot for TELEOP once commands flow (and again after a robot restart)")
@@ -345,9 +349,10 @@ class StationService:
         self.leader_firmware = leader_firmware(devices.leaders)
         self._check_leader_firmware(cfg.reflection)
         self.reflection = [
-            ForceReflection(ArmModel(), cfg.reflection, firmware=self.leader_firmware[i])
+            ForceReflection(ArmModel(), cfg.reflection, firmware=self.leader_firmware[i], passivity=cfg.passivity)
             for i in range(len(desc.SIDES))
         ]
+        self.round_trip = RoundTrip()
         lost = lost_gains(cfg.reflection)
         if lost:
             # The paper's own leader gains always lose kp (docs/feedback.md §2): nothing to act on, so debug; a
@@ -444,6 +449,7 @@ class StationService:
         # Fresh by the robot's clock (arrival less the excess delay), so states buffered through a stall are old.
         self.freshness.update(fresh_mod.FOLLOWER_EFFORT, rec.t_sent_ns)
         self.freshness.update(fresh_mod.JOINT_STATE, rec.t_sent_ns)
+        self.round_trip.echo(rec.msg.last_command_seq, rec.t_recv_ns)
         self._on_state_reflect(rec)
 
     def _on_clearance(self, rec: Received[m.ClearanceProfile]) -> None:
@@ -510,13 +516,25 @@ class StationService:
             cmds = []
             for i, side in enumerate(desc.SIDES):
                 sl = slice(6 * i, 6 * i + 6)
-                tau_fol = q_fol = None
+                tau_fol = q_fol = e_in = None
                 seq = None
                 if rec is not None:
                     self._follower_health[i].update(follower_faults(rec.msg.faults, side))
                     if leader_ok and not self._follower_health[i].faults:
                         tau_fol, q_fol, seq = rec.msg.arm_tau_nm[sl], rec.msg.arm_q_rad[sl], rec.msg.header.seq
-                out = self.reflection[i].step(sample.q_rad[sl], tau_fol, q_fol, now_s, sample_id=seq, enabled=force_on)
+                        if rec.msg.arm_energy_in_j is not None:
+                            e_in = rec.msg.arm_energy_in_j[sl]
+                out = self.reflection[i].step(
+                    sample.q_rad[sl],
+                    tau_fol,
+                    q_fol,
+                    now_s,
+                    sample_id=seq,
+                    enabled=force_on,
+                    dq_lead=sample.dq_radps[sl],
+                    follower_energy_in_j=e_in,
+                    rtt_s=self.round_trip.rtt_s,
+                )
                 self._arm_outs[i] = out
                 cmds.append(out)
             self.dev.leaders.write(
@@ -552,6 +570,9 @@ class StationService:
                 stale_arms=stale_arms,
                 leader_faults=tuple(sample.faults),
                 hold=bool(sample.faults),
+                passivity_w_j=m.f64(np.concatenate([c.passivity_w_j for c in cmds])),
+                passivity_damping_nms=m.f64(np.concatenate([c.passivity_damping_nms for c in cmds])),
+                rtt_ms=-1.0 if self.round_trip.rtt_s is None else self.round_trip.rtt_s * 1e3,
             )
         )
 
@@ -643,9 +664,12 @@ class StationService:
         # What the driver really sent (a threaded driver's frames trail the write by up to one of its ticks).
         self._pedal_clamped, clamps = pedal_driver_clamps(self.dev.pedal)
         self.pedal_clamp.update(clamps)
+        header = self._cmd_pub.header()
+        self.round_trip.sent(header.seq, time.monotonic_ns())  # the clock the echo arrives on
+        ledgers = [r.passivity.ledger for r in self.reflection]
         self._cmd_pub.put(
             m.WholeBodyCommand(
-                header=self._cmd_pub.header(),
+                header=header,
                 base_twist=u_b,
                 base_twist_pedal=u_pedal,
                 base_twist_intent=intent,
@@ -655,6 +679,8 @@ class StationService:
                 gripper_names=desc.GRIPPER_NAMES,
                 gripper_m=m.f64(leader.gripper_m),
                 teleop=not hold,
+                arm_energy_in_j=m.f64(np.concatenate([g.e_in_j for g in ledgers])),
+                arm_energy_out_j=m.f64(np.concatenate([g.e_out_j for g in ledgers])),
             )
         )
         self._commands_sent += 1

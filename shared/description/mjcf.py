@@ -361,6 +361,9 @@ def robot_mjcf(scene: str = "empty", *, camera_width: int = 320, camera_height: 
     eq = sub(root, "equality")
     for side in SIDES:
         _finger_equality(eq, side)
+    if sc.base_braked:
+        # The base parked with its wheels braked: welded where it starts, so a push on an arm cannot turn it.
+        sub(eq, "weld", name="base_brake", body1="base")
     act = sub(root, "actuator")
     for side in SIDES:
         _arm_actuators(act, side, desc.piper)
@@ -375,15 +378,25 @@ def robot_mjcf(scene: str = "empty", *, camera_width: int = 320, camera_height: 
     return _to_text(root)
 
 
-def arm_mjcf() -> str:
+def arm_mjcf(floor_z_m: float = 0.0) -> str:
     """A single PiPER arm with its gripper on a fixed base at the world origin (upright, x forward).
 
     For Pinocchio (:class:`tripilot.shared.dynamics.ArmModel`) and simulated leader arms.
     Joint names are bare (``joint1`` ... ``joint6``, ``finger1``, ``finger2``); the wrist
-    camera is ``wrist``.
+    camera is ``wrist``. The floor (the desk the arm stands on) is at ``floor_z_m``: an arm clamped on
+    a riser at the desk's edge reaches below its own base.
     """
     root, world = _header("piper_arm", *MIN_OFFSCREEN)
-    sub(world, "geom", name="floor", type="plane", size=(0.0, 0.0, 0.05), material="floor_mat", class_="env")
+    sub(
+        world,
+        "geom",
+        name="floor",
+        type="plane",
+        size=(0.0, 0.0, 0.05),
+        pos=(0.0, 0.0, floor_z_m),
+        material="floor_mat",
+        class_="env",
+    )
     wrist = ROBOT.camera("left_wrist")
     _arm(world, "", (0.0, 0.0, 0.0), PIPER, wrist)
     _finger_equality(sub(root, "equality"), "")

@@ -14,6 +14,7 @@ group and collide with the robot. Names of documented positions are in ``landmar
   (CubeTransfer; the task randomises the cube within the documented box at reset).
 * ``cube_pick_place``: the same start table and cube, and a goal table 1.0 m to the robot's left
   with a marked 12 cm goal square (CubePickPlace: base motion and both arms).
+* ``reflection_wall``: a stiff wall beside the right gripper, for force reflection under delay.
 """
 
 from __future__ import annotations
@@ -41,6 +42,8 @@ class Scene:
     build: Callable[[ET.Element], None]
     start_pose: Pose2D = field(default_factory=Pose2D)
     landmarks: Mapping[str, float] = field(default_factory=lambda: MappingProxyType({}))
+    #: The base stays where it starts whatever pushes on the robot (its wheels braked); base commands do nothing.
+    base_braked: bool = False
 
 
 def _build_empty(world: ET.Element) -> None:
@@ -238,6 +241,38 @@ def _build_cube_pick_place(world: ET.Element) -> None:
     )
 
 
+# --------------------------------------------------------------------------- reflection wall
+
+REFLECTION_WALL = MappingProxyType(
+    {
+        # The wall's face, 1.5 cm right of the right gripper at home (its outer side is at y = -0.25, 10 cm ahead
+        # of joint 1's axis): turning joint 1 by about -0.12 rad brings the gripper against it.
+        "wall_face_y_m": -0.265,
+        "wall_x_min_m": 0.33,
+        "wall_x_max_m": 0.70,
+        "wall_z_min_m": 0.90,
+        "wall_z_max_m": 1.15,
+        "wall_timeconst_s": 0.002,  # MuJoCo solref time constant: a stiff contact (the default is 0.02)
+    }
+)
+
+
+def _build_reflection_wall(world: ET.Element) -> None:
+    w = REFLECTION_WALL
+    x0, x1, z0, z1 = w["wall_x_min_m"], w["wall_x_max_m"], w["wall_z_min_m"], w["wall_z_max_m"]
+    wall = env_box(
+        world,
+        "wall",
+        (0.5 * (x0 + x1), w["wall_face_y_m"] - 0.15, 0.5 * (z0 + z1)),
+        (0.5 * (x1 - x0), 0.15, 0.5 * (z1 - z0)),  # 30 cm thick: nothing pushed into it comes out the far side
+        (0.70, 0.72, 0.78, 1.0),
+    )
+    # Its own contact parameters, not a mix with the robot's softer defaults (priority), and a hard impedance.
+    wall.set("priority", "1")
+    wall.set("solref", f"{w['wall_timeconst_s']} 1")
+    wall.set("solimp", "0.99 0.999 0.001")
+
+
 SCENES: dict[str, Scene] = {
     "empty": Scene("empty", "Floor only.", _build_empty),
     "room": Scene(
@@ -260,6 +295,15 @@ SCENES: dict[str, Scene] = {
         "right arm.",
         _build_cube_transfer,
         landmarks=TASK_TABLE,
+    ),
+    "reflection_wall": Scene(
+        "reflection_wall",
+        "A stiff wall 1.5 cm right of the right gripper at home: turning the right arm's joint 1 by about "
+        "-0.12 rad presses the gripper into it (force reflection under delay, docs/feedback.md); the base is "
+        "braked.",
+        _build_reflection_wall,
+        landmarks=REFLECTION_WALL,
+        base_braked=True,
     ),
     "cube_pick_place": Scene(
         "cube_pick_place",

@@ -59,18 +59,22 @@ service); this module only renders the leader side.
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
 
 from ..config import setting
+from ..description import PIPER
 from ..hardware.piper.firmware import FirmwareProfile, joint_tau_limits_nm, profile_for, quantize_mit_torque
 from ..hardware.piper.protocol import encode_mit_batch
+from .passivity import LeaderPassivity, PassivityConfig, delay_scheduled
 
 log = logging.getLogger(__name__)
 
 _J = 6
+_SWITCH_LOG_S = 5.0  # at most one stale/reflecting line this often
 
 
 class GravityModel(Protocol):
@@ -144,6 +148,8 @@ class ReflectionOutput:
     q_target_rad: np.ndarray
     kp: np.ndarray
     kd: np.ndarray
+    passivity_w_j: np.ndarray  # the observed energy balance W (passivity.py), J
+    passivity_damping_nms: np.ndarray  # the damping the passivity controller adds this tick
 
     @property
     def limited(self) -> np.ndarray:
@@ -156,16 +162,23 @@ class ForceReflection:
     """Eq. (1) for one leader arm, with the effort filter's state. One instance per arm, one thread."""
 
     def __init__(
-        self, model: GravityModel, cfg: ReflectionConfig | None = None, *, firmware: str | None = None
+        self,
+        model: GravityModel,
+        cfg: ReflectionConfig | None = None,
+        *,
+        firmware: str | None = None,
+        passivity: PassivityConfig | None = None,
     ) -> None:
         """``firmware``: the version the leader reported (0x4AF); None uses ``cfg.firmware``."""
         self.cfg = cfg or ReflectionConfig()
+        self.passivity = LeaderPassivity(passivity)
         self.firmware = firmware or self.cfg.firmware
         self.profile: FirmwareProfile = profile_for(self.firmware)
         self.model = model
         self._s = np.asarray(self.cfg.scale, dtype=np.float64)
         self._kp = np.asarray(self.cfg.leader_kp, dtype=np.float64)
         self._kd = np.asarray(self.cfg.leader_kd, dtype=np.float64)
+        self._kd_scale = np.asarray(PIPER.mit_kd_scale, dtype=np.float64)  # joint damping per unit of wire kd
         self._field_limit = joint_tau_limits_nm(self.profile)
         # One code of the MIT torque field, in joint N·m.
         self._code_nm = self._field_limit * 2.0 / float((1 << self.profile.mit_t_bits) - 1)
@@ -179,6 +192,8 @@ class ForceReflection:
         self._last_sample: np.ndarray | None = None
         self._last_id: int | None = None
         self._was_stale: bool | None = None
+        self._switches = 0
+        self._switch_logged_s = -math.inf
         log.info(
             "force reflection on firmware %s (%s): MIT field up to %s N·m per joint",
             self.firmware,
@@ -241,6 +256,9 @@ class ForceReflection:
         *,
         sample_id: int | None = None,
         enabled: bool = True,
+        dq_lead: np.ndarray | None = None,
+        follower_energy_in_j: np.ndarray | None = None,
+        rtt_s: float | None = None,
     ) -> ReflectionOutput:
         """Leader feed-forward for this tick.
 
@@ -248,10 +266,15 @@ class ForceReflection:
         positions (one RobotState), or None when stale. ``sample_id`` (e.g. the
         state's header seq) marks a new effort sample for the filter; without it
         a change of value does. ``now_s`` is the caller's monotonic time (the
-        filter is per sample, so it is only kept for symmetry with the other cues).
+        filter is per sample; the rate limit and the passivity controller use it).
+        ``dq_lead``, ``follower_energy_in_j`` (that state's follower-port input
+        energy) and ``rtt_s`` (the measured round trip) feed the passivity
+        observer/controller and the delay scheduling (:mod:`.passivity`); without
+        them eq. (1) is rendered as it stands.
         """
         q_lead = np.asarray(q_lead, dtype=np.float64)
         g_lead = self.model.gravity(q_lead)
+        scale, kd = delay_scheduled(self._s, self._kd, rtt_s, self.passivity.cfg)
         if tau_fol is not None and enabled and self._implausible(np.asarray(tau_fol, dtype=np.float64), now_s):
             tau_fol = None
         dt = None if self._t_last_s is None else max(0.0, now_s - self._t_last_s)
@@ -259,23 +282,43 @@ class ForceReflection:
         stale = tau_fol is None or q_fol is None
         if stale or not enabled:
             self.reset()
+            self.passivity.idle(q_lead)
             requested = g_lead
             tau_r = self._zeros
             residual = self._zeros
             g_fol = self._zeros
+            w, damping = self.passivity.w_j(), self._zeros
         else:
             assert tau_fol is not None and q_fol is not None
             tau_r = self._filter(np.asarray(tau_fol, dtype=np.float64), sample_id)
             g_fol = self.model.gravity(np.asarray(q_fol, dtype=np.float64))
             residual = tau_r - g_fol
-            target = residual * self._s
+            target = residual * scale
             if dt is not None and self.cfg.tau_rate_max_nmps > 0.0:
                 step = self.cfg.tau_rate_max_nmps * dt
                 target = self._reflected + np.clip(target - self._reflected, -step, step)
             self._reflected = target
+            # The network's torque on the leader is -target; the passivity controller adds damping to it when
+            # rendering it would take more energy out of the network than the environment put in.
+            self.passivity.remote(follower_energy_in_j, scale)
+            pc = self.passivity.step(q_lead, self._zeros if dq_lead is None else dq_lead, -target, dt or 0.0)
+            w, damping = pc.w_j, pc.damping_nms
+            kd = kd + damping / self._kd_scale  # the joint's driver damps (dq* = 0): tau = -kd dq, at its own rate
             requested = g_lead - target
         if enabled and stale != self._was_stale and self._was_stale is not None:
-            log.info("force reflection %s", "gravity only: an input is stale" if stale else "reflecting again")
+            # A state stream at the edge of its budget flips this every few ms: one line per _SWITCH_LOG_S, with
+            # the count (the freshness monitor reports the flapping itself).
+            self._switches += 1
+            if now_s - self._switch_logged_s >= _SWITCH_LOG_S:
+                more = (
+                    f" ({self._switches} switches in {now_s - self._switch_logged_s:.0f} s)"
+                    if self._switches > 1
+                    else ""
+                )
+                log.info(
+                    "force reflection %s%s", "gravity only: an input is stale" if stale else "reflecting again", more
+                )
+                self._switches, self._switch_logged_s = 0, now_s
         self._was_stale = stale if enabled else None
         eq1 = np.asarray(requested, dtype=np.float64).copy()
         lim = self.cfg.tau_max_nm
@@ -302,7 +345,9 @@ class ForceReflection:
             enabled=enabled,
             q_target_rad=q_lead.copy(),
             kp=self._kp.copy(),
-            kd=self._kd.copy(),
+            kd=np.asarray(kd, dtype=np.float64).copy(),
+            passivity_w_j=w,
+            passivity_damping_nms=damping,
         )
 
 
