@@ -64,6 +64,16 @@ class Approach:
         return max(self.near_speeds_mps, default=0.0)
 
     @property
+    def speed_near_median_mps(self) -> float:
+        """The typical approach speed inside :data:`NEAR_BAND_M` (0 if the base never got there).
+
+        What the comparison uses: a loaded host can let one clearance profile go stale as the base crosses the
+        band, and a stale input zeroes the cue for that moment, which moves the maximum but not the median.
+        """
+        v = self.near_speeds_mps
+        return float(sorted(v)[len(v) // 2]) if v else 0.0
+
+    @property
     def closest_gap_m(self) -> float:
         return min(self.gaps_m, default=float("nan"))
 

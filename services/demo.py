@@ -156,8 +156,9 @@ class Summary:
 
 
 class Demo:
-    def __init__(self, args: argparse.Namespace) -> None:
+    def __init__(self, args: argparse.Namespace, extra_argv: dict[str, list[str]] | None = None) -> None:
         self.args = args
+        self.extra_argv = extra_argv or {}  # more arguments per service (tripilot collect's recorder settings)
         self.port = args.router_port or _free_port()
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
         self.children: list[Child] = []
@@ -183,7 +184,7 @@ class Demo:
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         env.setdefault("MUJOCO_GL", "egl")
         proc = subprocess.Popen(
-            [sys.executable, "-m", "tripilot.services.cli", *argv],
+            [sys.executable, "-m", "tripilot.services.cli", *argv, *self.extra_argv.get(name, [])],
             stdout=logf,
             stderr=subprocess.STDOUT,
             env=env,
@@ -272,20 +273,19 @@ class Demo:
 
     def shutdown(self) -> dict[str, int]:
         codes: dict[str, int] = {}
+        # Clients first (any this demo does not know by name, e.g. tripilot eval's policy), the router last.
         order = ["recorder", "station", "ui", "robot", "router"]
-        for name in order:
-            for c in self.children:
-                if c.name != name:
-                    continue
-                if c.proc.poll() is None:
-                    c.proc.send_signal(signal.SIGTERM)
-                    try:
-                        c.proc.wait(15)
-                    except subprocess.TimeoutExpired:
-                        log.warning("%s did not stop within 15 s: killing it", name)
-                        c.proc.kill()
-                        c.proc.wait(5)
-                codes[name] = int(c.proc.returncode)
+        rank = {name: i for i, name in enumerate(order)}
+        for c in sorted(self.children, key=lambda c: rank.get(c.name, -1)):
+            if c.proc.poll() is None:
+                c.proc.send_signal(signal.SIGTERM)
+                try:
+                    c.proc.wait(15)
+                except subprocess.TimeoutExpired:
+                    log.warning("%s did not stop within 15 s: killing it", c.name)
+                    c.proc.kill()
+                    c.proc.wait(5)
+            codes[c.name] = int(c.proc.returncode)
         return codes
 
 

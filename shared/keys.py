@@ -145,9 +145,9 @@ OPERATOR_INPUT = KeySpec(
     f"{_P}/station/operator",
     "OperatorInput",
     "ui",
-    "30 Hz",
+    "30-50 Hz",
     "control",
-    "Virtual operator's pedal and hand targets (simulated station only).",
+    "Virtual operator's pedal and hand targets (simulated station only): the dashboard, or `tripilot collect`.",
 )
 ESTOP = KeySpec(
     "estop",
@@ -167,6 +167,16 @@ MODE = KeySpec(
     "query",
     "Mode change: HOLD, TELEOP, POLICY, ESTOP, RESET, QUERY. Answers the mode applied.",
     ("station", "ui"),
+)
+TASK = KeySpec(
+    "task",
+    f"{_P}/robot/task",
+    "TaskRequest -> TaskReply",
+    "robot (queryable, simulated task scenes)",
+    "on request",
+    "query",
+    "Simulated policy task: reset (re-randomise the cube, seeded) or query its pose and staged reward.",
+    ("ui",),  # the dashboard's role; `tripilot collect` and `tripilot eval` run with it
 )
 CARRY = KeySpec(
     "carry",
@@ -278,6 +288,7 @@ ALL: tuple[KeySpec, ...] = (
     ESTOP,
     MODE,
     CARRY,
+    TASK,
     CHANNELS,
     STATS,
     PING,

@@ -69,7 +69,7 @@ def write_episode(path: Path, n: int = 40, seed: int = 0, hw: tuple[int, int] = 
                 "clock_offsets": "{}",
                 "status": "complete",
                 "success": True,
-                "camera_names": list(CAMS),
+                "camera_names": json.dumps(list(CAMS)),  # as the recorder writes it
             }
         )
         f["timestamp_s"] = np.arange(n) / 50.0

@@ -291,9 +291,9 @@ def test_every_scene_builds_and_steps_without_nan(scene: str) -> None:
 
 
 def test_unknown_scene_and_kind_raise_config_errors_naming_the_valid_ones() -> None:
-    with pytest.raises(ConfigError, match="corridor, cube_pick_place, cube_transfer, empty, room"):
+    with pytest.raises(ConfigError, match="corridor, cube_pick_place, cube_transfer, empty, reflection_wall, room"):
         desc.robot_mjcf("garden")
-    with pytest.raises(ConfigError, match="corridor, cube_pick_place, cube_transfer, empty, room"):
+    with pytest.raises(ConfigError, match="corridor, cube_pick_place, cube_transfer, empty, reflection_wall, room"):
         desc.get_scene("garden")
     with pytest.raises(ConfigError, match="robot, arm"):
         desc.model_file("leg")

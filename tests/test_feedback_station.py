@@ -511,7 +511,8 @@ def test_the_pedal_drivers_own_clamp_reaches_the_firmware_and_the_pedal_cue(sim_
         assert h.run(WAIT_S, lambda: h.last("pedal").clamped.tolist() == [True, False, False])
         motor = _pedal_bus(dev).motors[0]
         sign = StationRigConfig().pedal_motors[0].sign
-        assert motor.last_command.tau_nm == pytest.approx(10.0 * sign)  # the firmware got T_MAX, not 15
+        # the firmware got T_MAX, not 15 (its frame crosses the virtual bus after the station said "clamped")
+        assert h.run(WAIT_S, lambda: motor.last_command.tau_nm == pytest.approx(10.0 * sign))
         assert not h.last("pedal").device_faults
     finally:
         monkeypatch.undo()

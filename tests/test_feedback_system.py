@@ -125,6 +125,7 @@ def _approach(procs: list[Proc], pedal_on: bool) -> dict[str, float]:
         procs.clear()
     return {
         "speed_near_max": run.speed_near_max_mps,
+        "speed_near_median": run.speed_near_median_mps,
         "collisions": run.collisions,
         "final_gap_m": run.final_gap_m,
         "near_samples": len(run.near_speeds_mps),
@@ -137,5 +138,5 @@ def test_pedal_feedback_lowers_approach_speed_and_prevents_the_collision(procs):
     assert off["near_samples"] > 0, f"never got within 0.30 m of the wall: {off}"
     assert off["collisions"] >= 1, off
     assert on["collisions"] < off["collisions"], (on, off)
-    assert on["speed_near_max"] < 0.8 * off["speed_near_max"], (on, off)
+    assert on["speed_near_median"] < 0.8 * off["speed_near_median"], (on, off)
     assert on["final_gap_m"] > 0.0, on

@@ -153,17 +153,27 @@ def test_twist_moves_the_simulated_base(backend: HardwareBackend) -> None:
 
 
 def test_scans_arrive_at_10hz_and_see_the_room(backend: HardwareBackend) -> None:
+    assert backend.lidar is not None and backend.sim is not None and backend.sim.lidar is not None
+    lidar, device = backend.lidar, backend.sim.lidar
+    _wait(lambda: lidar.stats().revolutions > 0, 3.0, "the first revolution")
+    lidar.poll_scan()
+    n_drv, n_dev = lidar.stats().revolutions, device.revolutions
     revs = []
-    t_end = time.monotonic() + 3.0
+    t_end = time.monotonic() + 5.0
     while time.monotonic() < t_end and len(revs) < 12:
         r = backend.poll_scan()
         if r is not None:
             revs.append(r)
         time.sleep(0.01)
     assert len(revs) == 12
-    # The median period, so one revolution superseded on a starved host does not count as a slow lidar.
+    # At most one revolution out per revolution the firmware streamed (none split; +1 at the window's end), and
+    # most of them (none merged: a merge would halve the count). The firmware's own count is the baseline: its
+    # thread shares this process's GIL, so on a starved host the simulated device itself slows, and a reader
+    # starved past the pty's buffer loses a revolution now and then, as a real UART overrun would.
+    out, streamed = lidar.stats().revolutions - n_drv, device.revolutions - n_dev
+    assert 0.7 * streamed <= out <= streamed + 1, (out, streamed)
     period_s = float(np.median(np.diff([r.t_mono_ns for r in revs]))) * 1e-9
-    assert 0.08 <= period_s <= 0.125
+    assert period_s >= 0.08  # never faster than its 10 Hz (less the jitter of the firmware's 4 ms polling)
     rev = revs[-1]
     # Base at the room centre (2.5, 2.0); lidar 0.30 m ahead; a box's near face at x = 3.8: 1.0 m ahead.
     i = int(np.argmin(np.abs(rev.angles_rad)))

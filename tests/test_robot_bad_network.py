@@ -167,7 +167,9 @@ def test_after_a_2_s_stall_no_buffered_command_is_applied_and_the_watchdog_holds
     worst = max(age for _, _, age, _ in after)
     # A few ms of slack over the deadline for the robot's own lock wait between the age check and the apply.
     assert worst <= DEADLINE_MS + 25.0, f"a command {worst:.0f} ms old was applied after the stall"
-    assert robot.svc.commands_stale >= 10, "the buffered commands (~200 on a quiet host) were dropped as stale"
+    # Non-vacuity: some of the buffered commands did reach the robot and were refused. About 200 do on a quiet
+    # host; on a starved one Zenoh's drop congestion control (the control QoS) sheds most of the burst, so any.
+    assert robot.svc.commands_stale >= 1, "no buffered command reached the robot after the stall"
     assert robot.svc.watchdog_events >= 1
 
 

@@ -144,7 +144,13 @@ def _forged_command(source: str, seq: int, vx: float, arm_q: np.ndarray | None =
 
     q = m.f64(np.zeros(12) if arm_q is None else arm_q)
     return m.WholeBodyCommand(
-        header=m.Header(schema=1, source=source, seq=seq, t_mono_ns=time.monotonic_ns(), t_wall_ns=time.time_ns()),
+        header=m.Header(
+            schema=m.WholeBodyCommand.VERSION,
+            source=source,
+            seq=seq,
+            t_mono_ns=time.monotonic_ns(),
+            t_wall_ns=time.time_ns(),
+        ),
         base_twist=m.Twist2D(vx_mps=vx),
         base_twist_pedal=m.Twist2D(vx_mps=vx),
         base_twist_intent=m.Twist2D(),
@@ -308,7 +314,14 @@ def test_a_rogue_with_another_identity_or_none_can_neither_drive_reset_lock_nor_
         as_station = open_session(client(pki, "station", port), what="station identity")
         try:
             teleop = m.ModeRequest(header=m.Stamper("ui@t:1")(), mode="TELEOP", reason="negative control")
-            assert ui.request(keys.MODE.key(rid), teleop, m.ModeReply).mode == "TELEOP"
+            # Granted once the real station's commands are fresh again after the reset (a loaded host may need
+            # a moment): the owner identity can do what the rogue could not.
+            wait_for(
+                lambda: ui.request(keys.MODE.key(rid), teleop, m.ModeReply).mode == "TELEOP",
+                30.0,
+                "TELEOP for the ui identity",
+                interval=0.5,
+            )
             x0 = state.get().msg.base_pose.x_m
             applied = _drive(as_station, keys.COMMAND.key(rid), 2.0, state)
             moved = abs(state.get().msg.base_pose.x_m - x0)

@@ -45,7 +45,9 @@ def stack() -> Iterator[dict[str, Any]]:
     rport, hport = free_port(), free_port()
     ep = f"tcp/127.0.0.1:{rport}"
     procs.append(Proc("router", ["router", "--listen", ep]))
-    procs.append(Proc("robot", ["robot", "--connect", ep, "--scene", "empty"]))
+    # No cameras: the page shows none of them, and their rendering would take the core the page's software
+    # WebGL needs (the module took 6 min with them on a 2-core CI host).
+    procs.append(Proc("robot", ["robot", "--connect", ep, "--scene", "empty", "--set", "mujoco.cameras_enabled=false"]))
     procs.append(Proc("station", ["station", "--connect", ep, "--set", "operator_source=dashboard"]))
     procs.append(Proc("ui", ["ui", "--connect", ep, "--set", f"ui.port={hport}"]))
     node = Node("test", "robot", zenoh_cfg(rport))

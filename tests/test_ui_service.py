@@ -962,7 +962,8 @@ def test_hands_show_their_m_hat(ui: UiUnderTest) -> None:
         hands = dict(dash._hands)
         labels = {s: sc.hand_labels[s].text for s in desc.SIDES}
         colours = {s: tuple(int(c) for c in sc.hands[s].color) for s in desc.SIDES}
-        positions = {s: np.asarray(sc.hands[s].position, dtype=np.float64) for s in desc.SIDES}
+        # A copy: viser updates a node's position array in place at the next tick, after the lock is released.
+        positions = {s: np.array(sc.hands[s].position, dtype=np.float64) for s in desc.SIDES}
     assert dash.field is not None
     for side in desc.SIDES:
         hand = hands[side]

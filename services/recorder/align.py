@@ -551,6 +551,7 @@ def align(ep: LoadedEpisode, cfg: AlignConfig, cameras: tuple[str, ...]) -> Alig
         arrays["state/fault_active"] = _pick(sm, newest, lambda x: np.asarray(bool(x.faults)))
         arrays["sim/contacts"] = _pick(sm, newest, lambda x: np.asarray(int(x.contacts)))
         arrays["sim/collision_events"] = _pick(sm, newest, lambda x: np.asarray(int(x.collision_events)))
+        arrays["sim/reward"] = _pick(sm, newest, lambda x: np.asarray(int(x.task_reward), dtype=np.int8))
         arrays["state/valid"] = st_valid
         faults = sorted({f for x in sm for f in x.faults})
     else:

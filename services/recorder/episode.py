@@ -24,7 +24,7 @@ Layout (``/tmp/helpers/INTERFACES.md`` pins the first part; readers written agai
     /action (N,14), /base_action (N,3)       commanded joints + grippers, fused base twist
     /command/*, /cues/<pedal|arm|guidance|status>/*, /cues/channels (N,3), /clearance/*,
     /lidar/angles_rad (B,), /lidar/ranges_m (S,B), /lidar/t_s (S,), /lidar/index (N,),
-    /state/*, /sim/contacts, /sim/collision_events
+    /state/*, /sim/contacts, /sim/collision_events, /sim/reward
 """
 
 from __future__ import annotations

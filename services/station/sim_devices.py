@@ -30,6 +30,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import mujoco
@@ -39,8 +40,8 @@ from tripilot.shared import description as desc
 from tripilot.shared.config import setting
 from tripilot.shared.hardware.damiao import DmMitSent
 from tripilot.shared.hardware.damiao import protocol as dp
-from tripilot.shared.hardware.piper.firmware import V183_TO_V187
-from tripilot.shared.hardware.piper.protocol import encode_mit_batch
+from tripilot.shared.hardware.piper.firmware import MIT_CODE_EPS
+from tripilot.shared.hardware.piper.protocol import MIT_KD_RANGE, MIT_KP_RANGE
 
 from .devices import LeaderCommand, LeaderSample, PedalCommand, PedalSample
 
@@ -159,35 +160,65 @@ class SimPedal:
         n = int(span / _DT_S)
         if n <= 0:
             return
-        c, cmd, dq_des = self.cfg, self._cmd, self._dq_des
-        for _ in range(n):
-            motor = cmd.kp * (cmd.centre_rad - self._q) + cmd.kd * (dq_des - self._dq) + cmd.tau_ff_nm
-            motor = np.clip(motor, -c.tau_max_nm, c.tau_max_nm)
-            acc = (motor + self._foot_torque() - c.friction_nms * self._dq) / c.rotor_inertia_kgm2
-            self._dq = self._dq + acc * _DT_S
-            self._q = self._q + self._dq * _DT_S
-            hit = np.abs(self._q) > self._stop
-            if hit.any():
-                self._q = np.clip(self._q, -self._stop, self._stop)
-                self._dq = np.where(hit, 0.0, self._dq)
-            self._tau = motor
+        c, cmd = self.cfg, self._cmd
+        t_max, inertia, friction = c.tau_max_nm, c.rotor_inertia_kgm2, c.friction_nms
+        k_foot, d_foot = c.foot_stiffness_nm_per_rad, c.foot_damping_nms
+        q, dq, tau = self._q.tolist(), self._dq.tolist(), self._tau.tolist()
+        # Each axis on its own, in Python floats: three of them at 1 kHz cost numpy more in calls than in work.
+        for a, (kp, kd, centre, ff, dq_des, foot, on, stop) in enumerate(
+            zip(
+                cmd.kp.tolist(),
+                cmd.kd.tolist(),
+                cmd.centre_rad.tolist(),
+                cmd.tau_ff_nm.tolist(),
+                self._dq_des.tolist(),
+                self._foot.tolist(),
+                self._foot_on.tolist(),
+                self._stop.tolist(),
+                strict=True,
+            )
+        ):
+            qa, va, motor = q[a], dq[a], tau[a]
+            for _ in range(n):
+                motor = min(max(kp * (centre - qa) + kd * (dq_des - va) + ff, -t_max), t_max)
+                foot_tau = k_foot * (foot - qa) - d_foot * va if on else 0.0
+                va += (motor + foot_tau - friction * va) / inertia * _DT_S
+                qa += va * _DT_S
+                if abs(qa) > stop:
+                    qa, va = min(max(qa, -stop), stop), 0.0
+            q[a], dq[a], tau[a] = qa, va, motor
+        self._q, self._dq, self._tau = np.array(q), np.array(dq), np.array(tau)
         self._t += n * _DT_S
 
 
 def _wire_gains(values: np.ndarray, row: int = 2) -> np.ndarray:
-    """kp (row 2) or kd (row 3) of both arms as the PiPER MIT frame carries them (12 bits over 0-500 / -5..5)."""
+    """kp (row 2) or kd (row 3) of both arms as the PiPER MIT frame carries them (12 bits over 0-500 / -5..5).
+
+    The encoder's arithmetic (:func:`~tripilot.shared.hardware.piper.protocol.encode_mit_batch`: clamp, the SDK's
+    ``FloatToUint``, truncate), vectorised: the station's passivity controller changes the leaders' kd on most
+    ticks, and encoding two full MIT frames per write cost 0.2 ms.
+    """
     v = np.asarray(values, dtype=np.float64)
-    z = np.zeros(6)
-    out = []
-    for k in range(v.shape[0] // 6):
-        part = v[6 * k : 6 * k + 6]
-        kp, kd = (part, z) if row == 2 else (z, part)
-        out.append(encode_mit_batch(z, z, kp, kd, z, V183_TO_V187).sent[row])
-    return np.concatenate(out)
+    if not np.isfinite(v).all():
+        raise ValueError(f"MIT {'kp' if row == 2 else 'kd'} is not finite: {v}")
+    lo, hi = MIT_KP_RANGE if row == 2 else MIT_KD_RANGE
+    levels = 4095.0
+    span = hi - lo
+    u = np.minimum(np.floor((np.clip(v, lo, hi) - lo) * levels / span + MIT_CODE_EPS), levels)
+    out: np.ndarray = u * span / levels + lo
+    return out
 
 
 @dataclass(frozen=True)
 class SimLeaderConfig:
+    desk_below_base_m: float = setting(
+        0.0,
+        "How far below the leader arms' bases their desk is (0: standing on it; more: clamped on a riser at the "
+        "desk's edge, so the grippers reach below the bases, as table-height tasks need)",
+        min=0.0,
+        max=1.0,
+        unit="m",
+    )
     hand_stiffness_nm_per_rad: tuple[float, float, float, float, float, float] = setting(
         (25.0, 25.0, 20.0, 6.0, 6.0, 3.0), "Operator's hand: joint stiffness toward the intended pose", unit="N m/rad"
     )
@@ -205,14 +236,21 @@ class SimLeaderArms:
 
     name = "sim-leaders"
 
-    def __init__(self, cfg: SimLeaderConfig | None = None, q0: np.ndarray | None = None) -> None:
+    def __init__(
+        self, cfg: SimLeaderConfig | None = None, q0: np.ndarray | None = None, clock: Callable[[], float] | None = None
+    ) -> None:
+        """``clock``: monotonic seconds the arms advance on (default the host's; a test may run them faster)."""
         self.cfg = cfg or SimLeaderConfig()
+        self._clock = clock or time.monotonic
         self._lock = threading.Lock()
-        self._model = mujoco.MjModel.from_xml_string(desc.arm_mjcf())
+        self._model = mujoco.MjModel.from_xml_string(desc.arm_mjcf(floor_z_m=-self.cfg.desk_below_base_m))
         self._model.opt.timestep = _DT_S
         self._data = [mujoco.MjData(self._model) for _ in desc.SIDES]
         self._qadr = np.array([self._model.joint(n).qposadr[0] for n in desc.ARM_JOINTS])
         self._vadr = np.array([self._model.joint(n).dofadr[0] for n in desc.ARM_JOINTS])
+        # The arm joints lead qpos and qvel (the fingers follow): slices, not copies, in the 1 kHz loop.
+        if not (np.array_equal(self._qadr, np.arange(6)) and np.array_equal(self._vadr, np.arange(6))):
+            raise RuntimeError(f"leader arm joints at qpos {self._qadr}, qvel {self._vadr}; expected 0-5")
         q_init = np.zeros(12) if q0 is None else np.asarray(q0, dtype=np.float64)
         for i, d in enumerate(self._data):
             d.qpos[self._qadr] = q_init[6 * i : 6 * i + 6]
@@ -234,7 +272,7 @@ class SimLeaderArms:
         self._t: float | None = None
 
     def connect(self) -> None:
-        self._t = time.monotonic()
+        self._t = self._clock()
         log.info("sim leaders: connected (two PiPER arms in MuJoCo)")
 
     def close(self) -> None:
@@ -256,7 +294,7 @@ class SimLeaderArms:
         with self._lock:
             self._advance()
             return LeaderSample(
-                t_mono_ns=time.monotonic_ns(),
+                t_mono_ns=int(self._clock() * 1e9),
                 q_rad=self._q(),
                 dq_radps=self._dq(),
                 tau_nm=self._motor.copy(),
@@ -276,13 +314,13 @@ class SimLeaderArms:
                 self._gripper = np.clip(np.asarray(gripper_m, dtype=np.float64), 0.0, desc.PIPER.gripper_max_m)
 
     def _q(self) -> np.ndarray:
-        return np.concatenate([d.qpos[self._qadr] for d in self._data])
+        return np.concatenate([d.qpos[:6] for d in self._data])
 
     def _dq(self) -> np.ndarray:
-        return np.concatenate([d.qvel[self._vadr] for d in self._data])
+        return np.concatenate([d.qvel[:6] for d in self._data])
 
     def _advance(self) -> None:
-        now = time.monotonic()
+        now = self._clock()
         if self._t is None:
             self._t = now
             return
@@ -291,18 +329,36 @@ class SimLeaderArms:
         if n <= 0:
             return
         cmd = self._cmd
+        model = self._model
         kp = cmd.kp * self._kp_scale
         kd = cmd.kd * self._kd_scale
-        for _ in range(n):
-            q, dq = self._q(), self._dq()
-            motor = np.clip(
-                kp * (cmd.q_rad - q) + kd * (cmd.dq_radps - dq) + cmd.tau_ff_nm, -self._tau_max, self._tau_max
+        # Per arm, its six-joint slices of every gain and target (the same law as one 12-joint expression).
+        arms = []
+        for i, d in enumerate(self._data):
+            sl = slice(6 * i, 6 * i + 6)
+            d.qfrc_applied[:] = 0.0
+            arms.append(
+                (
+                    d,
+                    sl,
+                    kp[sl],
+                    kd[sl],
+                    cmd.q_rad[sl],
+                    cmd.dq_radps[sl],
+                    cmd.tau_ff_nm[sl],
+                    self._tau_max[sl],
+                    self._k_hand[sl],
+                    self._d_hand[sl],
+                    self._hand_q[sl],
+                )
             )
-            hand = self._k_hand * (self._hand_q - q) - self._d_hand * dq if self._hand_on else np.zeros(12)
-            total = motor + hand
-            for i, d in enumerate(self._data):
-                d.qfrc_applied[:] = 0.0
-                d.qfrc_applied[self._vadr] = total[6 * i : 6 * i + 6]
-                mujoco.mj_step(self._model, d)
-            self._motor = motor
+        hand_on = self._hand_on
+        motor = self._motor
+        for _ in range(n):
+            for d, sl, kp_i, kd_i, q_i, dq_i, ff_i, lim, k_h, d_h, hq in arms:
+                q, dq = d.qpos[:6], d.qvel[:6]
+                m_i = np.minimum(np.maximum(kp_i * (q_i - q) + kd_i * (dq_i - dq) + ff_i, -lim), lim)
+                d.qfrc_applied[:6] = m_i + (k_h * (hq - q) - d_h * dq) if hand_on else m_i
+                mujoco.mj_step(model, d)
+                motor[sl] = m_i
         self._t += n * _DT_S

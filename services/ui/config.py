@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 from tripilot.shared.config import section, setting
 from tripilot.shared.feedback.pedal import PedalCueConfig
@@ -101,6 +102,11 @@ class SceneConfig:
         "",
         "Draw this simulation scene's static geometry (e.g. room, corridor; empty: "
         "none, as on the real robot, where only the lidar shows the world)",
+    )
+    lighting: Literal["lights", "environment"] = setting(
+        "lights",
+        "Scene lighting: viser's default lights without shadows (cheap, also in software WebGL), or its HDR "
+        "environment map (nicer with a GPU; its prefiltering took tens of seconds of a page's load in software WebGL)",
     )
     follow_robot: bool = setting(
         True,

@@ -144,6 +144,9 @@ class DashboardScene:
         self.colours = colours
         sc = server.scene
         sc.set_up_direction("+z")
+        if cfg.lighting == "lights":
+            sc.configure_environment_map(None)
+            sc.configure_default_lights(enabled=True, cast_shadow=False)
         sc.add_grid("/grid", width=20.0, height=20.0, cell_size=0.5, section_size=1.0, plane="xy", position=(0, 0, 0))
         self.base = sc.add_frame("/base", show_axes=True, axes_length=0.25, axes_radius=0.008)
         fp = footprint

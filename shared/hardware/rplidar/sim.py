@@ -167,6 +167,8 @@ class SimC1:
         self._rev_angles: np.ndarray = np.zeros(0)
         self._rev_idx = 0
         self._first_capsule = True
+        #: Revolutions begun streaming: the rate the firmware really kept, which a starved host slows.
+        self.revolutions = 0
         self._capsule: list[float] = []
         self._capsule_start_deg = 0.0
 
@@ -434,6 +436,7 @@ class SimC1:
         self._rev_angles = dev_deg
         self._rev_ranges_mm = np.where(valid, r * 1000.0, 0.0)
         self._rev_idx = 0
+        self.revolutions += 1
 
     def _stream(self, now: float) -> None:
         if not self._scan or self._master < 0:
