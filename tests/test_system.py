@@ -7,8 +7,10 @@ the robot's state stream from the test process.
 
 from __future__ import annotations
 
+import math
 import os
 import shutil
+import struct
 import subprocess
 import time
 import uuid
@@ -169,20 +171,112 @@ def test_killing_the_station_stops_the_base_within_the_deadline_and_restarting_r
         node.close()
 
 
-def test_garbage_on_the_command_key_is_counted_and_never_moves_the_robot(system):
+#: What the robot and the station read (subscriptions and queryables that decode a request): the storm's
+#: bad payloads on these must each be counted by that service. The storm itself covers every key in the table.
+ROBOT_READS = (keys.COMMAND, keys.ESTOP, keys.POLICY_CHUNK, keys.MODE, keys.CARRY, keys.TASK)
+STATION_READS = (keys.ROBOT_STATE, keys.CLEARANCE, keys.OPERATOR_INPUT, keys.CHANNELS)
+
+
+def _poisoned(body: object) -> object:
+    """The body with every float NaN and every float array's data NaN (what no constructor lets through)."""
+    if isinstance(body, dict):
+        if set(body) == {"dtype", "shape", "data"} and str(body["dtype"]).endswith("f8"):
+            return {**body, "data": struct.pack("<d", math.nan) * max(1, len(body["data"]) // 8)}
+        return {k: (v if k == "header" else _poisoned(v)) for k, v in body.items()}
+    if isinstance(body, list):
+        return [_poisoned(v) for v in body]
+    return math.nan if isinstance(body, float) else body
+
+
+def _bad_payloads(spec: keys.KeySpec, rng: np.random.Generator) -> list[bytes]:
+    """Random bytes, truncated, oversized, the wrong type, the wrong version, non-finite numbers, a nesting bomb."""
+    import msgspec
+
+    from tests.test_messages import examples
+
+    by_type = {type(x).TYPE: x for x in examples()}
+    valid = m.encode(by_type.get(spec.message, by_type["WholeBodyCommand"]))
+    magic, type_name, version, body = msgspec.msgpack.decode(valid)
+    other = m.encode(by_type["EStop" if spec.message != "EStop" else "WholeBodyCommand"])
+    nil_body = msgspec.msgpack.encode([magic, type_name, version, None])
+    bomb = nil_body[:-1] + b"\x91" * 3000 + b"\xc0"  # the body nested in 3000 one-element arrays
+    out = [
+        b"",
+        rng.bytes(7),
+        rng.bytes(300),
+        valid[: len(valid) // 2],
+        valid[:-1],
+        b"\x00" * (m.MAX_PAYLOAD_BYTES + 1),
+        other,
+        msgspec.msgpack.encode([magic, type_name, version + 7, body]),
+        msgspec.msgpack.encode(["XX", type_name, version, body]),
+        bomb,
+    ]
+    poisoned = msgspec.msgpack.encode([magic, type_name, version, _poisoned(body)])
+    if poisoned != valid:
+        out.append(poisoned)
+    return out
+
+
+def _bad_total(node: Node, service: str) -> int:
+    stats = node.request(keys.STATS.key(node.robot_id, service=service), None, m.ServiceStats, timeout_s=10.0)
+    return sum(stats.bad_messages.values())
+
+
+def test_a_malformed_storm_on_every_key_moves_nothing_and_each_service_counts_what_it_read(procs):
+    """An outside client without credentials storms every key in the table (queryables asked, the rest put):
+    random bytes, truncated, oversized, wrong type and version, non-finite numbers, nesting bombs. The robot,
+    in TELEOP under a station that holds still, stays put and keeps streaming state; the station keeps
+    commanding; each counts every bad payload on what it reads, and neither logs a handler failure."""
+    import zenoh
+
+    system = System(procs, f"t{uuid.uuid4().hex[:8]}", script="hold")
     system.start_router()
-    system.start_robot()
+    robot = system.start_robot()
+    station = system.start_station()
     node = system.monitor()
+    rng = np.random.default_rng(7)
     try:
         sub = node.latest(keys.ROBOT_STATE, m.RobotState)
-        wait_for(lambda: sub.get() is not None, 60, "robot state")
-        key = keys.COMMAND.key(system.robot_id)
-        before = _state(sub).base_pose
-        for payload in (b"", b"\x00" * 10, os.urandom(300), b"\x94\xa2TP\xb0WholeBodyCommand\x01\xc0"):
-            node.session.put(key, payload)
-        wait_for(lambda: _state(sub).bad_messages >= 4, 5, "rejections counted in the state")
-        s = _state(sub)
-        assert s.mode == "HOLD" and abs(s.base_pose.x_m - before.x_m) < 1e-3
+        cmd = node.latest(keys.COMMAND, m.WholeBodyCommand)
+        wait_for(lambda: sub.get() is not None and _state(sub).mode == "TELEOP", 90, "the station engages TELEOP")
+        home = np.asarray(POSES["home"])
+        wait_for(lambda: np.abs(_state(sub).arm_q_rad - home).max() < 0.02, 60, "the arms hold 'home'")
+        before = _state(sub)
+        bad0 = {svc: _bad_total(node, svc) for svc in ("robot", "station")}
+        sent = {"robot": 0, "station": 0}
+        reads = {s.name: svc for svc, specs in (("robot", ROBOT_READS), ("station", STATION_READS)) for s in specs}
+        n_states, n_cmds = before.header.seq, cmd.get().msg.header.seq
+        for spec in keys.ALL:
+            if spec.qos in ("raw", "liveliness"):
+                continue
+            params = {"camera": "head", "stream": "color", "service": "robot"}
+            key = spec.key(system.robot_id, **{k: v for k, v in params.items() if "{" + k + "}" in spec.template})
+            payloads = _bad_payloads(spec, rng)
+            cheap = [p for p in payloads if len(p) < 65536]
+            for payload in payloads + cheap * 9:  # each kind once, the small ones nine times more
+                if spec.qos == "query":
+                    list(node.session.get(key, payload=payload, timeout=5.0))
+                else:
+                    node.session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
+                if spec.name in reads:
+                    sent[reads[spec.name]] += 1
+        for svc in ("robot", "station"):
+            wait_for(
+                lambda svc=svc: _bad_total(node, svc) - bad0[svc] >= sent[svc],
+                30,
+                f"the {svc} counting the {sent[svc]} bad payloads on what it reads",
+            )
+        after = _state(sub)
+        assert after.mode != "ESTOP", "a bad payload latched the e-stop"
+        assert after.header.seq > n_states + 10, "the robot stopped streaming its state"
+        assert cmd.get().msg.header.seq > n_cmds + 10, "the station stopped commanding"
+        moved = np.hypot(after.base_pose.x_m - before.base_pose.x_m, after.base_pose.y_m - before.base_pose.y_m)
+        assert moved < 0.005 and np.abs(after.arm_q_rad - before.arm_q_rad).max() < 0.02, _describe(sub, procs)
+        wait_for(lambda: _state(sub).mode == "TELEOP", 60, "TELEOP after the storm")
+        for p in (robot, station):
+            assert "handler for" not in p.output(), p.output()[-3000:]
+        print(f"storm: {sent} bad payloads on what robot and station read; all counted")
     finally:
         node.close()
 
