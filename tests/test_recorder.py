@@ -219,10 +219,22 @@ class _At:
         return self.t
 
 
-def test_prewritten_images_equal_a_close_from_scratch_even_for_a_late_frame(tmp_path, caplog):
-    """Image rows written while recording are the rows a close from the raw log writes, late frames included."""
+def test_prewritten_images_equal_a_close_from_scratch_even_for_a_late_frame(tmp_path, caplog, monkeypatch):
+    """Image rows written while recording are the rows a close from the raw log writes, late frames included;
+    every HDF5 call of the prewriter and the close runs on the one HDF5 thread."""
     import logging
     import shutil
+    import threading
+
+    threads: set[str] = set()
+    for cls, name in ((h5py.File, "__init__"), (h5py.Dataset, "__setitem__"), (h5py.Dataset, "resize")):
+        real = getattr(cls, name)
+
+        def spy(*a, _real=real, **kw):
+            threads.add(threading.current_thread().name)
+            return _real(*a, **kw)
+
+        monkeypatch.setattr(cls, name, spy)
 
     from tripilot.services.recorder.align import AlignConfig, Collector, camera_stream, frame_key
     from tripilot.services.recorder.rawlog import LogWriter
@@ -307,6 +319,8 @@ def test_prewritten_images_equal_a_close_from_scratch_even_for_a_late_frame(tmp_
     caplog.set_level(logging.INFO, logger="tripilot.services.recorder.episode")
     res = ep_mod.close_log(log_path, cfg, ("head",), keep_raw=True, loaded=col.finish(), prewritten=pre)
     assert "late rows rewritten" in caplog.text and ", 0 late rows" not in caplog.text
+    assert threads and all(t.startswith("hdf5") for t in threads), threads
+    monkeypatch.undo()
     # The same raw log closed from scratch (recovery's path).
     scratch = tmp_path / "scratch" / "episode_000000.tplog"
     scratch.parent.mkdir()

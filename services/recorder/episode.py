@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import atexit
 import contextlib
+import functools
 import json
 import logging
 import os
@@ -40,9 +41,10 @@ import threading
 import time
 import weakref
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, ParamSpec, TypeVar
 
 import numpy as np
 
@@ -56,6 +58,40 @@ log = logging.getLogger(__name__)
 FORMAT = "tripilot-episode"
 FORMAT_VERSION = 1
 _NAME = re.compile(r"^episode_(\d{6})\.(hdf5|tplog)$")
+
+
+_P = ParamSpec("_P")
+_R = TypeVar("_R")
+_HDF5_LOCAL = threading.local()
+_HDF5_POOL: tuple[int, ThreadPoolExecutor] | None = None
+_HDF5_POOL_LOCK = threading.Lock()
+
+
+def _hdf5_pool() -> ThreadPoolExecutor:
+    global _HDF5_POOL
+    with _HDF5_POOL_LOCK:
+        if _HDF5_POOL is None or _HDF5_POOL[0] != os.getpid():  # a forked child gets its own thread
+            pool = ThreadPoolExecutor(1, "hdf5", initializer=lambda: setattr(_HDF5_LOCAL, "inside", True))
+            _HDF5_POOL = (os.getpid(), pool)
+        return _HDF5_POOL[1]
+
+
+def on_hdf5_thread(fn: Callable[_P, _R]) -> Callable[_P, _R]:
+    """Run ``fn`` on the process's one HDF5 thread (directly when already on it).
+
+    Why: the HDF5 library in h5py's wheels is built without thread safety, and h5py's global lock
+    has not kept several threads apart reliably (h5py#1764, #2920); a CI run crashed with the
+    prewriter's thread and the recorder's close both inside HDF5. Every episode-file call of the
+    recorder goes through here, so only one thread ever touches HDF5.
+    """
+
+    @functools.wraps(fn)
+    def run(*args: _P.args, **kwargs: _P.kwargs) -> _R:
+        if getattr(_HDF5_LOCAL, "inside", False):
+            return fn(*args, **kwargs)
+        return _hdf5_pool().submit(fn, *args, **kwargs).result()
+
+    return run
 
 
 def episode_path(dataset: Path, index: int, suffix: str = "hdf5") -> Path:
@@ -138,6 +174,7 @@ def _frame_data(f: Any, offset: int, length: int) -> bytes:
 RAW_SUFFIX = "raw"
 
 
+@on_hdf5_thread
 def read_depth_mm(episode: Path, camera: str, row: int) -> np.ndarray:
     """Depth frame ``row`` of ``/observations/depth_index`` for ``camera`` as (H, W) uint16 mm."""
     import zlib
@@ -203,32 +240,46 @@ class ImagePrewriter:
         #: per camera, the log offset of the frame each written row holds (-1: none), and its JPEG's length
         self.written: dict[str, list[int]] = {cam: [] for cam in cameras}
         self.jpeg_len: dict[str, list[int]] = {cam: [] for cam in cameras}
-        self.h: Any = h5py.File(self.path, "w")
+        self.h, self.images = self._create(h5py)
         self._logf = open(log_path, "rb")  # noqa: SIM115 - closed in stop()
         self._fd = os.open(self.path, os.O_RDONLY)
-        obs = self.h.require_group("observations")
-        self.images = {
-            cam: obs.create_dataset(
-                f"images/{cam}", shape=(0, 1), maxshape=(None, None), dtype=np.uint8, chunks=(1, 1 << 16)
-            )
-            for cam in cameras
-        }
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._main, name=f"prewrite-{out.name}", daemon=True)
         self._thread.start()
         _LIVE.add(self)
 
+    @on_hdf5_thread
+    def _create(self, h5py: Any) -> tuple[Any, dict[str, Any]]:
+        h = h5py.File(self.path, "w")
+        obs = h.require_group("observations")
+        images = {
+            cam: obs.create_dataset(
+                f"images/{cam}", shape=(0, 1), maxshape=(None, None), dtype=np.uint8, chunks=(1, 1 << 16)
+            )
+            for cam in self.cameras
+        }
+        return h, images
+
+    @on_hdf5_thread
+    def _settle(self) -> None:
+        self._pass(self._collector.t_last - self._settle_ns)
+        self.h.flush()
+        os.fsync(self._fd)
+
+    @on_hdf5_thread
+    def _close_file(self) -> None:
+        self.h.close()
+
     def _main(self) -> None:
         while not self._stop.wait(self._period_s):
             try:
-                self._pass(self._collector.t_last - self._settle_ns)
-                self.h.flush()
-                os.fsync(self._fd)
+                self._settle()
             except Exception as exc:  # a full disk, an I/O error: the close writes everything instead
                 self.error = exc
                 log.warning("recorder: prewriting %s stopped (%s); the close writes the images", self.path.name, exc)
                 return
 
+    @on_hdf5_thread
     def _pass(self, settled_ns: float) -> None:
         t_start, tc, frames = self._collector.preview(self.cameras)
         if tc.size == 0:
@@ -261,6 +312,7 @@ class ImagePrewriter:
             self.written[cam].extend(offs)
         self.rows = upto
 
+    @on_hdf5_thread
     def put_rows(self, cam: str, first: int, blobs: list[bytes]) -> list[int]:
         """Rows ``first``.. of a camera's image dataset (grown, rows and width, as needed); their lengths."""
         ds = self.images[cam]
@@ -288,7 +340,7 @@ class ImagePrewriter:
         """Stop and remove the prewritten file (a discarded or failed episode)."""
         self.stop()
         with contextlib.suppress(Exception):
-            self.h.close()
+            self._close_file()
         self.path.unlink(missing_ok=True)
 
 
@@ -341,6 +393,7 @@ def _images_from_prewritten(
     return np.asarray(lens, dtype=np.int32), fixed
 
 
+@on_hdf5_thread
 def write_hdf5(
     out: Path,
     ep: LoadedEpisode,
@@ -538,6 +591,7 @@ def close_log(
 # --------------------------------------------------------------------------- reading
 
 
+@on_hdf5_thread
 def read_attrs(path: Path) -> dict[str, Any]:
     """The root attributes of an episode, JSON ones decoded."""
     import h5py
@@ -560,6 +614,7 @@ def _attrs(h: Any) -> dict[str, Any]:
     return out
 
 
+@on_hdf5_thread
 def set_tlx(path: Path, tlx: dict[str, float]) -> None:
     """Store a NASA-TLX with the episode (raw TLX = mean of the six subscales)."""
     import h5py
@@ -583,6 +638,7 @@ REQUIRED = (
 )
 
 
+@on_hdf5_thread
 def validate(path: Path) -> list[str]:
     """Problems with an episode file (empty: it is well-formed)."""
     import h5py

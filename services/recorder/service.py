@@ -77,9 +77,9 @@ class RecordingConfig:
     max_queue_mb: float = setting(512.0, "Camera frames are dropped (and counted) beyond this much unwritten", min=8)
     keep_raw: bool = setting(False, "Keep each episode's raw log beside its HDF5 file (as episode_NNNNNN.raw)")
     prewrite_images: bool = setting(
-        False,
+        True,
         "Write the episode's camera rows into its HDF5 file while recording, so that closing it only adds the "
-        "last second and the small arrays (off by default: a CI run crashed in h5py with it on, not yet explained)",
+        "last second and the small arrays (false: the close writes them all)",
     )
     depth: Literal["raw_log", "hdf5", "off"] = setting(
         "raw_log",
