@@ -20,6 +20,7 @@ Figures, each beside a same-run baseline:
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import re
 import shutil
@@ -74,6 +75,12 @@ def main() -> int:
     ap.add_argument("--height", type=int, default=480)
     ap.add_argument("--depth", choices=("raw_log", "hdf5", "off"), default="raw_log", help="recording.depth")
     ap.add_argument("--dir", type=Path, help="dataset folder (default: a temporary one, removed afterwards)")
+    ap.add_argument(
+        "--bulk-queue-batches",
+        type=int,
+        default=ZenohConfig().bulk_queue_batches,
+        help="zenoh.bulk_queue_batches for every session (router, publishers, recorder); Zenoh's own default is 2",
+    )
     args = ap.parse_args()
 
     # A SIGTERM (a timeout, a kill) runs the cleanup below too: the recorder is its own process group.
@@ -81,12 +88,17 @@ def main() -> int:
     work = args.dir or Path(tempfile.mkdtemp(prefix="bench-recorder-"))
     ds = work / "ds"
     port = free_port()
-    router = open_session(ZenohConfig(mode="peer", connect=(), listen=(f"tcp/127.0.0.1:{port}",)), mode="router")
+    queue = args.bulk_queue_batches
+    router = open_session(
+        ZenohConfig(mode="peer", connect=(), listen=(f"tcp/127.0.0.1:{port}",), bulk_queue_batches=queue),
+        mode="router",
+    )
     rid = "bench"
     rates = Rates(state_hz=200.0, command_hz=100.0, cue_hz=50.0, status_hz=10.0, lidar_hz=10.0, camera_hz=30.0)
-    robot_node = Node("robot", rid, zenoh_cfg(port))
-    station_node = Node("station", rid, zenoh_cfg(port))
-    client_node = Node("bench", rid, zenoh_cfg(port))
+    net = dataclasses.replace(zenoh_cfg(port), bulk_queue_batches=queue)
+    robot_node = Node("robot", rid, net)
+    station_node = Node("station", rid, net)
+    client_node = Node("bench", rid, net)
     robot = SyntheticRobot(robot_node, rates, width=args.width, height=args.height)
     station = SyntheticStation(station_node, rates)
     rec = Proc(
@@ -103,6 +115,8 @@ def main() -> int:
             "recording.reset_s=0",
             "--set",
             "recording.keep_raw=true",
+            "--set",
+            f"zenoh.bulk_queue_batches={queue}",
             "--log-level",
             "INFO",
         ],
@@ -153,23 +167,21 @@ def main() -> int:
             f"\nthroughput: {args.seconds:.0f} s episode, {last.tuples} tuples at {last.achieved_hz:.1f} Hz "
             f"(below rate: {last.below_rate})"
         )
-        print(f"  {'stream':<26}{'published':>10}{'logged':>10}{'dropped':>9}")
-        total_drop_cam = 0
+        # "lost" is what the recorder itself counts inside the episode: sequence numbers that never arrived
+        # plus its own queue's drops. published - logged adds the edges (messages sent while the start and
+        # stop requests were in flight), so it bounds the loss from above.
+        print(f"  {'stream':<26}{'published':>10}{'logged':>10}{'pub-log':>9}{'lost':>7}")
+        sent["command"] = cmd_at_stop - cmd0
+        lost_cam = 0
         for k in sorted(sent):
-            key = "state" if k == "state" else ("lidar" if k == "lidar" else k)
-            got = received.get(key, 0)
-            # Publishing a message the recorder has not heard yet (startup) is not a drop: count from the first.
-            drop = max(0, sent[k] - got)
+            got = received.get(k, 0)
+            lost = int(last.dropped.get(k, 0))
             if k.startswith("camera/"):
-                total_drop_cam += drop
-            print(f"  {k:<26}{sent[k]:>10}{got:>10}{drop:>9}")
+                lost_cam += lost
+            print(f"  {k:<26}{sent[k]:>10}{got:>10}{max(0, sent[k] - got):>9}{lost:>7}")
         print(
-            f"  {'command':<26}{cmd_at_stop - cmd0:>10}{received.get('command', 0):>10}"
-            f"{max(0, cmd_at_stop - cmd0 - received.get('command', 0)):>9}"
-        )
-        print(
-            f"  camera frames dropped in total: {total_drop_cam}; recorder's own queue drops: "
-            f"{sum(v for k, v in last.dropped.items() if k.startswith('camera'))} (sequence gaps included)"
+            f"  camera frames lost inside the episode: {lost_cam} of {sum(v for k, v in sent.items() if 'camera' in k)}"
+            f" (zenoh.bulk_queue_batches={queue})"
         )
         print(
             f"  recorder CPU: {100 * cpu / wall:.0f} % of one core; raw log {raw_mb:.0f} MB = "
@@ -214,6 +226,8 @@ def main() -> int:
         from tripilot.services.recorder.lerobot import _decode_jpeg, export
 
         eps = sorted(ds.glob("*.hdf5"))[1:]  # the short ones
+        if not eps:
+            return 0
         res = export(eps, work / "lerobot", overwrite=True, progress=False)
         t_d = time.perf_counter()
         n_dec = 0

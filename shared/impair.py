@@ -12,9 +12,10 @@ network misbehaves, with no root, no netem and no network namespace::
 
 API (all thread-safe, callable while traffic flows):
 
-* ``ImpairedLink(target_port, *, target_host="127.0.0.1", listen_port=0, delay_ms=0, jitter_ms=0,
-  bandwidth_bps=None, seed=None)``: forward ``127.0.0.1:listen_port`` (0 = pick a free one) to the target.
-* ``start()`` / ``close()``, or use it as a context manager. ``port`` and ``endpoint`` ("tcp/127.0.0.1:PORT")
+* ``ImpairedLink(target_port, *, target_host="127.0.0.1", listen_host="127.0.0.1", listen_port=0, delay_ms=0,
+  jitter_ms=0, bandwidth_bps=None, seed=None)``: forward ``listen_host:listen_port`` (0 = pick a free one) to
+  the target.
+* ``start()`` / ``close()``, or use it as a context manager. ``port`` and ``endpoint`` ("tcp/HOST:PORT")
   say where to connect.
 * ``set(delay_ms=, jitter_ms=, bandwidth_bps=)``: change the impairment; None leaves a value as it is
   (``bandwidth_bps=0`` removes the cap).
@@ -30,9 +31,10 @@ Semantics. Each direction of each connection is a FIFO of chunks stamped with a 
 never reordered: jitter bunches bytes, it does not shuffle them). The bandwidth cap is a token bucket per
 direction. Delay applies one way, so a round trip sees twice the delay.
 
-Loopback only, on purpose: it listens on 127.0.0.1 and refuses non-loopback targets. Emulating links
-between network-namespace hosts (loss, per-packet effects) needs ``tc netem`` inside the namespaces; this
-class is the portable, unprivileged part of that toolkit and is meant to grow the same controls there.
+Local only, on purpose: the target must be a loopback address, and it listens on loopback or on a private
+address (RFC 1918: the veth end of a network-namespace host a test created), never on a public one. Between
+namespace hosts it is the link from one host to the router host: the host connects to the proxy's address on
+its veth, the proxy forwards to the router on loopback (tests/test_system.py, the 50 ms scenario).
 """
 
 from __future__ import annotations
@@ -92,6 +94,7 @@ class ImpairedLink:
         target_port: int,
         *,
         target_host: str = "127.0.0.1",
+        listen_host: str = "127.0.0.1",
         listen_port: int = 0,
         delay_ms: float = 0.0,
         jitter_ms: float = 0.0,
@@ -100,8 +103,10 @@ class ImpairedLink:
     ) -> None:
         if not _is_loopback(target_host):
             raise ValueError(f"ImpairedLink is loopback only; {target_host!r} is not a loopback address")
+        if not (_is_loopback(listen_host) or ipaddress.ip_address(listen_host).is_private):
+            raise ValueError(f"ImpairedLink listens on loopback or a private address only, not {listen_host!r}")
         self.target = (target_host, int(target_port))
-        self._listen_port = listen_port
+        self._listen = (listen_host, listen_port)
         self._lock = threading.Lock()
         self._delay_s = 0.0
         self._jitter_s = 0.0
@@ -122,18 +127,18 @@ class ImpairedLink:
     @property
     def endpoint(self) -> str:
         """The Zenoh locator to connect to instead of the target."""
-        return f"tcp/127.0.0.1:{self.port}"
+        return f"tcp/{self._listen[0]}:{self.port}"
 
     def start(self) -> ImpairedLink:
         srv = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
         srv.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        srv.bind(("127.0.0.1", self._listen_port))
+        srv.bind(self._listen)
         srv.listen(16)
         srv.settimeout(0.2)
         self._server = srv
         self.port = srv.getsockname()[1]
         self._spawn(self._accept_loop, "impair-accept")
-        log.info("impaired link 127.0.0.1:%d -> %s:%d up", self.port, *self.target)
+        log.info("impaired link %s:%d -> %s:%d up", self._listen[0], self.port, *self.target)
         return self
 
     def close(self) -> None:

@@ -99,6 +99,14 @@ class ZenohConfig:
     connect_timeout_s: float = setting(
         0.0, "Give up connecting after this long (0 = keep retrying until stopped)", min=0.0, unit="s"
     )
+    bulk_queue_batches: int = setting(
+        16,
+        "Transmit queue per link for bulk data (cameras, lidar), in Zenoh batches of 64 KB (16 is Zenoh's most): "
+        "a few depth frames, so that a receiver that falls behind for a moment does not lose them (Zenoh's default, "
+        "2, holds a third of one); control traffic has its own queues and goes first",
+        min=1,
+        max=16,
+    )
     tls: TlsConfig = section(TlsConfig, "Certificates for tls/ and quic/ endpoints (mutual authentication)")
 
     def security(self) -> str:
@@ -178,6 +186,7 @@ def zenoh_config(
     zc.insert_json5("transport/shared_memory/enabled", json.dumps(cfg.shared_memory))
     zc.insert_json5("transport/link/tx/lease", json.dumps(cfg.lease_ms))
     zc.insert_json5("transport/link/tx/keep_alive", json.dumps(4))
+    zc.insert_json5("transport/link/tx/queue/size/data_low", json.dumps(cfg.bulk_queue_batches))
     if cfg.tls.configured:
         tls = {
             "root_ca_certificate": cfg.tls.root_ca,

@@ -407,6 +407,119 @@ def test_two_hosts_talk_only_through_the_router(procs, two_hosts):
         node.close()
 
 
+@pytest.mark.netns
+def test_at_50_ms_rtt_between_hosts_teleop_and_cues_work_and_the_command_path_adds_only_the_link(procs, two_hosts):
+    """The station host reaches the router host through a proxy adding 25 ms each way (shared memory is off, so
+    every byte crosses it); the robot host is on its own link. The station engages and drives the base, every
+    cue input is fresh at the station, and the robot applies commands 25 ms after the station stamped them
+    plus only what the services themselves add (one host's CLOCK_MONOTONIC spans the namespaces)."""
+    from tripilot.shared.impair import ImpairedLink
+    from tripilot.shared.transport import ZenohConfig
+
+    robot_ns, robot_net = two_hosts["robot"]
+    station_ns, station_net = two_hosts["station"]
+    port = free_port()
+    rid = f"d{uuid.uuid4().hex[:6]}"
+    listen = ["--listen", f"tcp/{robot_net}.1:{port}", "--listen", f"tcp/127.0.0.1:{port}"]
+    procs.append(Proc("router", ["router", "--robot-id", rid, *listen]))
+    link = ImpairedLink(port, listen_host=f"{station_net}.1", delay_ms=25.0).start()
+    robot_cmd = ["robot", "--robot-id", rid, "--connect", f"tcp/{robot_net}.1:{port}", "--scene", "empty"]
+    procs.append(Proc("robot", [*robot_cmd, "--set", "mujoco.cameras_enabled=false"], netns=robot_ns))
+    station_cmd = ["station", "--robot-id", rid, "--connect", link.endpoint, "--set", "operator.script=cruise"]
+    procs.append(Proc("station", station_cmd, netns=station_ns))
+    node = Node("test", rid, ZenohConfig(connect=(f"tcp/127.0.0.1:{port}",), connect_timeout_s=20))
+    try:
+        sub = node.latest(keys.ROBOT_STATE, m.RobotState)
+        status = node.latest(keys.CUE_STATUS, m.CueStatus)
+        pedal = node.latest(keys.PEDAL_CUE, m.PedalCue)
+        arm = node.latest(keys.ARM_CUE, m.ArmCue)
+        wait_for(lambda: sub.get() is not None and _state(sub).mode == "TELEOP", 90, "the station engages at 50 ms")
+        x0 = _state(sub).base_pose.x_m
+        wait_for(lambda: _state(sub).base_pose.x_m > x0 + 0.3, 60, "the base drives at 50 ms RTT")
+        wait_for(lambda: status.get() is not None and not status.get().msg.stale.any(), 30, "every cue input fresh")
+        wait_for(lambda: all(c.get() and not c.get().msg.stale for c in (pedal, arm)), 30, "pedal and arm cues")
+        assert link.stats().bytes_up > 0 and link.stats().bytes_down > 0
+        stats = node.request(keys.STATS.key(rid, service="robot"), None, m.ServiceStats, timeout_s=10.0)
+        p50, p99, _mx, n = stats.latencies_ms["command_apply_ms"]
+        print(f"50 ms RTT: command stamp -> applied p50 {p50:.1f} ms, p99 {p99:.1f} ms over {n} (link adds 25 ms)")
+        assert n > 100 and 25.0 <= p50 <= 25.0 + 10.0, f"p50 {p50:.1f} ms against the link's 25 ms"
+    finally:
+        node.close()
+        link.close()
+
+
+def _rss_mb(pid: int) -> float:
+    """Resident memory of a process and its children (the CLI may run a service in a child), in MB."""
+    from pathlib import Path
+
+    total = 0.0
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            stat = (d / "stat").read_text().rsplit(")", 1)[1].split()
+            if int(d.name) != pid and int(stat[1]) != pid:
+                continue
+            rss = [ln for ln in (d / "status").read_text().splitlines() if ln.startswith("VmRSS:")]
+        except (OSError, ValueError, IndexError):
+            continue
+        total += int(rss[0].split()[1]) / 1024 if rss else 0.0
+    return total
+
+
+@pytest.mark.netns
+def test_a_minute_of_link_flaps_crashes_nothing_leaks_nothing_logs_each_transition_and_control_resumes(
+    procs, two_hosts
+):
+    """The station host's link to the router host goes down for 1 s every 4 s, for a minute. Every service keeps
+    running, none grows its memory without bound, the station logs each loss and return of the router (one line
+    each), and afterwards the station engages again and drives the base."""
+    from tripilot.shared.impair import ImpairedLink
+    from tripilot.shared.transport import ZenohConfig
+
+    robot_ns, robot_net = two_hosts["robot"]
+    station_ns, station_net = two_hosts["station"]
+    port = free_port()
+    rid = f"f{uuid.uuid4().hex[:6]}"
+    listen = ["--listen", f"tcp/{robot_net}.1:{port}", "--listen", f"tcp/127.0.0.1:{port}"]
+    router = Proc("router", ["router", "--robot-id", rid, *listen])
+    procs.append(router)
+    link = ImpairedLink(port, listen_host=f"{station_net}.1").start()
+    robot_cmd = ["robot", "--robot-id", rid, "--connect", f"tcp/{robot_net}.1:{port}", "--scene", "empty"]
+    robot = Proc("robot", [*robot_cmd, "--set", "mujoco.cameras_enabled=false"], netns=robot_ns)
+    station_cmd = ["station", "--robot-id", rid, "--connect", link.endpoint, "--set", "operator.script=cruise"]
+    station = Proc("station", station_cmd, netns=station_ns)
+    procs += [robot, station]
+    services = (router, robot, station)
+    node = Node("test", rid, ZenohConfig(connect=(f"tcp/127.0.0.1:{port}",), connect_timeout_s=20))
+    try:
+        sub = node.latest(keys.ROBOT_STATE, m.RobotState)
+        wait_for(lambda: sub.get() is not None and _state(sub).mode == "TELEOP", 90, "the station engages")
+        rss: list[list[float]] = []
+        t_end = time.monotonic() + 60.0
+        flaps = 0
+        while time.monotonic() < t_end:
+            link.flap(1.0)
+            flaps += 1
+            time.sleep(4.0)
+            rss.append([_rss_mb(p.p.pid) for p in services])
+            assert all(p.alive() for p in services), "\n".join(p.output()[-2000:] for p in services)
+        growth = [rss[-1][k] - rss[1][k] for k in range(len(services))]  # from after the first flaps settled
+        print(f"{flaps} flaps; RSS MB first {[round(v) for v in rss[1]]}, last {[round(v) for v in rss[-1]]}")
+        assert max(growth) < 40.0, f"memory grew by {growth} MB over a minute of flaps"
+        wait_for(lambda: _state(sub).mode == "TELEOP", 90, "TELEOP after the flaps")
+        x0 = _state(sub).base_pose.x_m
+        wait_for(lambda: _state(sub).base_pose.x_m > x0 + 0.2, 60, "the base drives after the flaps")
+        out = station.output()
+        lost, back = out.count("lost the router"), out.count("router back after")
+        print(f"station logged {lost} router losses and {back} returns")
+        assert lost >= flaps // 2 and abs(lost - back) <= 1, f"{flaps} flaps: {lost} losses and {back} returns logged"
+        assert link.stats().cut >= flaps // 2
+    finally:
+        node.close()
+        link.close()
+
+
 @pytest.mark.skipif(
     (os.cpu_count() or 1) <= 2,
     reason="needs more than 2 cores: with their simulated firmware in-process the robot takes about 95 % of a core "

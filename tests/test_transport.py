@@ -179,6 +179,22 @@ def test_connect_timeout_gives_a_clear_error():
         open_session(cfg, what="test")
 
 
+def test_the_bulk_queue_setting_reaches_zenoh_and_a_value_zenoh_would_panic_on_is_refused():
+    """Zenoh's default bulk queue (2 batches) lost 2 % of camera frames in benchmarks/bench_recorder.py; beyond 16
+    its transport asserts and the process dies at the first connection, so the config stops it first."""
+    import json
+
+    from tripilot.shared.config import load
+    from tripilot.shared.errors import ConfigError
+    from tripilot.shared.transport import zenoh_config
+
+    assert json.loads(zenoh_config(ZenohConfig()).get_json("transport/link/tx/queue/size/data_low")) == 16
+    cfg = load(ZenohConfig, overrides={"bulk_queue_batches": 4})
+    assert json.loads(zenoh_config(cfg).get_json("transport/link/tx/queue/size/data_low")) == 4
+    with pytest.raises(ConfigError, match="bulk_queue_batches"):
+        load(ZenohConfig, overrides={"bulk_queue_batches": 17})
+
+
 def test_array_messages_cross_the_wire_intact(router):
     a = Node("ui", "r1", zenoh_cfg(router))
     b = Node("station", "r1", zenoh_cfg(router))
