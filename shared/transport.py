@@ -99,6 +99,14 @@ class ZenohConfig:
     connect_timeout_s: float = setting(
         0.0, "Give up connecting after this long (0 = keep retrying until stopped)", min=0.0, unit="s"
     )
+    reconnect_ms: int = setting(
+        250,
+        "After a link drops, try the router again this often (Zenoh's own default backs off from 1 s to 4 s, so "
+        "control came back about 1.1 s after a 2 s outage ended; with 250 ms, within about 0.3 s)",
+        min=50,
+        max=10_000,
+        unit="ms",
+    )
     bulk_queue_batches: int = setting(
         16,
         "Transmit queue per link for bulk data (cameras, lidar), in Zenoh batches of 64 KB (16 is Zenoh's most): "
@@ -187,6 +195,8 @@ def zenoh_config(
     zc.insert_json5("transport/link/tx/lease", json.dumps(cfg.lease_ms))
     zc.insert_json5("transport/link/tx/keep_alive", json.dumps(4))
     zc.insert_json5("transport/link/tx/queue/size/data_low", json.dumps(cfg.bulk_queue_batches))
+    retry = {"period_init_ms": cfg.reconnect_ms, "period_max_ms": cfg.reconnect_ms, "period_increase_factor": 1.0}
+    zc.insert_json5("connect/retry", json.dumps(retry))
     if cfg.tls.configured:
         tls = {
             "root_ca_certificate": cfg.tls.root_ca,

@@ -179,7 +179,7 @@ def test_connect_timeout_gives_a_clear_error():
         open_session(cfg, what="test")
 
 
-def test_the_bulk_queue_setting_reaches_zenoh_and_a_value_zenoh_would_panic_on_is_refused():
+def test_the_bulk_queue_and_reconnect_settings_reach_zenoh_and_a_queue_zenoh_would_panic_on_is_refused():
     """Zenoh's default bulk queue (2 batches) lost 2 % of camera frames in benchmarks/bench_recorder.py; beyond 16
     its transport asserts and the process dies at the first connection, so the config stops it first."""
     import json
@@ -193,6 +193,9 @@ def test_the_bulk_queue_setting_reaches_zenoh_and_a_value_zenoh_would_panic_on_i
     assert json.loads(zenoh_config(cfg).get_json("transport/link/tx/queue/size/data_low")) == 4
     with pytest.raises(ConfigError, match="bulk_queue_batches"):
         load(ZenohConfig, overrides={"bulk_queue_batches": 17})
+    # A dropped link is retried at a steady period, not Zenoh's 1 s -> 4 s back-off.
+    retry = json.loads(zenoh_config(ZenohConfig()).get_json("connect/retry"))
+    assert retry["period_init_ms"] == retry["period_max_ms"] == 250
 
 
 def test_array_messages_cross_the_wire_intact(router):
