@@ -32,7 +32,7 @@ from tripilot.shared import keys
 from tripilot.shared import messages as m
 from tripilot.shared.errors import ConfigError, TransportError, TripilotError
 from tripilot.shared.runtime import install_stop_signals, port_in_use, setup_logging
-from tripilot.shared.transport import Node, ZenohConfig
+from tripilot.shared.transport import DEFAULT_ROUTER, Node, ZenohConfig
 
 log = logging.getLogger("tripilot.demo")
 
@@ -74,7 +74,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "rendering of three RGB-D cameras costs about 40-50 ms of CPU a frame set, 1.2-1.5 cores at 30 Hz)",
     )
     p.add_argument("--robot-id", default="demo", help="robot id (default: demo)")
-    p.add_argument("--router-port", type=int, default=0, help="router TCP port on 127.0.0.1 (default: a free one)")
+    p.add_argument(
+        "--router-port",
+        type=int,
+        default=0,
+        help="router TCP port on 127.0.0.1 (default: 7447 if free, else a free one)",
+    )
     p.add_argument("--ui-port", type=int, default=8080, help="dashboard port on 127.0.0.1 (default: 8080)")
     p.add_argument("--log-dir", type=Path, help="write each service's log here (default: a temporary folder)")
     p.add_argument(
@@ -105,6 +110,21 @@ def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
+
+
+DEFAULT_PORT = int(DEFAULT_ROUTER.rsplit(":", 1)[1])
+
+
+def _router_port() -> int:
+    """Zenoh's usual 7447 when it is free, so that `tripilot record`, `episodes` and the rest reach the demo with
+    their default --connect; else any free port (the demo then says which --connect to use)."""
+    with socket.socket() as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as Zenoh's listener: a past demo's TIME_WAIT is fine
+        try:
+            s.bind(("127.0.0.1", DEFAULT_PORT))
+        except OSError:
+            return _free_port()
+    return DEFAULT_PORT
 
 
 @dataclass
@@ -159,7 +179,7 @@ class Demo:
     def __init__(self, args: argparse.Namespace, extra_argv: dict[str, list[str]] | None = None) -> None:
         self.args = args
         self.extra_argv = extra_argv or {}  # more arguments per service (tripilot collect's recorder settings)
-        self.port = args.router_port or _free_port()
+        self.port = args.router_port or _router_port()
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
         self.children: list[Child] = []
         if args.log_dir:
@@ -216,6 +236,8 @@ class Demo:
         if a.record is not None:
             rig = f"simulation: MuJoCo scene {a.scene}, script {a.script}"
             self._spawn("recorder", ["recorder", *net, "--dataset", str(a.record), "--set", f"recording.rig={rig}"])
+            where = "" if self.port == DEFAULT_PORT else f"--connect {self.endpoint} "
+            log.info("recording to %s: drive it with `tripilot record %s--robot-id %s`", a.record, where, a.robot_id)
         if not a.headless:
             self._spawn("ui", ["ui", *net, "--set", f"ui.port={a.ui_port}", "--scene", a.scene])
 

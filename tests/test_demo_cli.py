@@ -1,12 +1,13 @@
-"""`tripilot demo`'s own choices: camera rate by host size, and refusals of bad arguments."""
+"""`tripilot demo`'s own choices: camera rate by host size, its router port, and refusals of bad arguments."""
 
 from __future__ import annotations
 
+import socket
 import subprocess
 
 import pytest
 
-from tripilot.services.demo import camera_rate_hz
+from tripilot.services.demo import DEFAULT_PORT, _router_port, camera_rate_hz
 from tripilot.shared.errors import ConfigError
 
 
@@ -25,3 +26,14 @@ def test_camera_rate_is_the_papers_unless_the_host_is_small_or_the_user_says():
 def test_bad_demo_arguments_exit_2_with_a_clear_message(args, message):
     out = subprocess.run(["tripilot", "demo", "--headless", *args], capture_output=True, text=True, timeout=60)
     assert out.returncode == 2 and message in out.stderr, out.stderr
+
+
+def test_the_demo_router_takes_zenohs_usual_port_so_record_and_the_other_tools_reach_it_by_default():
+    """`tripilot record --robot-id demo` (no --connect) must reach a running demo; if 7447 is taken, another."""
+    with socket.socket() as s:
+        try:
+            s.bind(("127.0.0.1", DEFAULT_PORT))
+        except OSError:
+            pytest.skip(f"port {DEFAULT_PORT} is in use on this host")
+        assert _router_port() != DEFAULT_PORT
+    assert _router_port() == DEFAULT_PORT

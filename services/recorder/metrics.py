@@ -277,18 +277,21 @@ def plot_conditions(conds: dict[str, Any], out: Path) -> None:
     names = list(conds)
     fig, axes = plt.subplots(2, 3, figsize=(11, 6))
     for ax, (key, label, scale) in zip(axes.ravel(), BARS, strict=True):
-        means = [conds[c][key]["mean"] * scale for c in names]
-        cis = [0.0 if math.isnan(conds[c][key]["ci95"]) else conds[c][key]["ci95"] * scale for c in names]
+        means = np.nan_to_num([conds[c][key]["mean"] * scale for c in names])
+        cis = np.asarray([0.0 if math.isnan(conds[c][key]["ci95"]) else conds[c][key]["ci95"] * scale for c in names])
+        # Every metric here is >= 0 (and a percentage <= 100): a t-interval of two episodes would otherwise draw
+        # "-200 %", so the bars stop at the metric's range.
+        top = 100.0 if scale == 100.0 else np.inf
+        yerr = np.vstack([np.minimum(cis, means), np.minimum(cis, top - means)])
         labels = [f"{c}\n(n={conds[c][key]['n']})" for c in names]
-        ax.bar(labels, np.nan_to_num(means), yerr=cis, capsize=4, color="tab:blue", alpha=0.8)
+        ax.bar(labels, means, yerr=yerr, capsize=4, color="tab:blue", alpha=0.8)
         if all(conds[c][key]["n"] == 0 for c in names):
             ax.text(0.5, 0.5, "no data", transform=ax.transAxes, ha="center", va="center", color="gray")
-        if scale == 100.0:
-            ax.set_ylim(bottom=min(0.0, ax.get_ylim()[0]), top=max(100.0, float(np.nanmax(np.nan_to_num(means)))))
+        ax.set_ylim(bottom=0.0, top=100.0 if scale == 100.0 else None)
         ax.set_title(label, fontsize=10)
         ax.tick_params(axis="x", rotation=30, labelsize=8)
         ax.grid(axis="y", alpha=0.3)
-    fig.suptitle("Conditions (mean, 95 % CI)")
+    fig.suptitle("Conditions (mean, 95 % CI within the metric's range)")
     fig.tight_layout()
     fig.savefig(out, dpi=90)
     plt.close(fig)
