@@ -31,9 +31,11 @@ def test_bad_demo_arguments_exit_2_with_a_clear_message(args, message):
 def test_the_demo_router_takes_zenohs_usual_port_so_record_and_the_other_tools_reach_it_by_default():
     """`tripilot record --robot-id demo` (no --connect) must reach a running demo; if 7447 is taken, another."""
     with socket.socket() as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # an earlier test's demo may leave a TIME_WAIT
         try:
             s.bind(("127.0.0.1", DEFAULT_PORT))
         except OSError:
             pytest.skip(f"port {DEFAULT_PORT} is in use on this host")
+        s.listen()  # as a router would: taken
         assert _router_port() != DEFAULT_PORT
     assert _router_port() == DEFAULT_PORT

@@ -171,6 +171,65 @@ def test_killing_the_station_stops_the_base_within_the_deadline_and_restarting_r
         node.close()
 
 
+def test_each_service_killed_and_restarted_reconnects_by_itself_and_the_dashboard_presence_shows_it(system, tmp_path):
+    """SIGKILL each of robot, station, recorder and ui in turn, then the router, while the rest run; restart only
+    the one killed. The dashboard's presence view (the ui's own code) shows it gone, then up as a new instance;
+    nobody else restarted; teleoperation resumes after the robot, station and router come back."""
+    from tripilot.services.ui.feeds import Presence as DashboardPresence
+
+    starts = {
+        "robot": system.start_robot,
+        "station": system.start_station,
+        "recorder": lambda: _start(system, "recorder", ["--dataset", str(tmp_path / "ds")]),
+        "ui": lambda: _start(system, "ui", ["--set", f"ui.port={free_port()}", "--scene", "empty"]),
+    }
+    router = system.start_router()
+    live = {name: start() for name, start in starts.items()}
+    node = system.monitor()
+    try:
+        sub = node.latest(keys.ROBOT_STATE, m.RobotState)
+        view = DashboardPresence(node, ("router", *starts))
+
+        def row(svc: str):  # type: ignore[no-untyped-def]
+            return next(e for e in view.snapshot() if e.service == svc)
+
+        def engaged_and_driving(what: str) -> None:
+            wait_for(lambda: sub.get() is not None and _state(sub).mode == "TELEOP", 90, f"TELEOP {what}")
+            x0 = _state(sub).base_pose.x_m
+            wait_for(lambda: _state(sub).base_pose.x_m > x0 + 0.1, 60, f"the base driving {what}")
+
+        wait_for(lambda: all(row(s).up for s in ("router", *starts)), 90, "every service up in the presence view")
+        engaged_and_driving("at start")
+        for name in starts:
+            before = row(name).instances
+            others = {n: p.p.pid for n, p in live.items() if n != name}
+            live[name].kill()
+            wait_for(lambda name=name: not row(name).up, 30, f"the presence view showing {name} gone")
+            live[name] = starts[name]()
+            wait_for(
+                lambda name=name, before=before: row(name).up and row(name).instances != before,
+                90,
+                f"the presence view showing {name} up again, as a new instance",
+            )
+            assert all(live[n].alive() and live[n].p.pid == pid for n, pid in others.items()), f"{name}: others"
+            if name in ("robot", "station"):
+                engaged_and_driving(f"after the {name} restarted")
+        router.kill()
+        wait_for(lambda: not row("station").up, 30, "the presence view losing the services with the router")
+        router = system.start_router()
+        wait_for(lambda: all(row(s).up for s in ("router", *starts)), 90, "every service back after the router")
+        assert all(p.alive() for p in live.values()), "a service died with the router"
+        engaged_and_driving("after the router restarted")
+    finally:
+        node.close()
+
+
+def _start(system: System, service: str, extra: list[str]) -> Proc:
+    p = Proc(service, [service, *system.net, *extra])
+    system.procs.append(p)
+    return p
+
+
 #: What the robot and the station read (subscriptions and queryables that decode a request): the storm's
 #: bad payloads on these must each be counted by that service. The storm itself covers every key in the table.
 ROBOT_READS = (keys.COMMAND, keys.ESTOP, keys.POLICY_CHUNK, keys.MODE, keys.CARRY, keys.TASK)
