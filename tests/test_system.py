@@ -14,6 +14,8 @@ import struct
 import subprocess
 import time
 import uuid
+from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import pytest
@@ -466,27 +468,47 @@ def test_two_hosts_talk_only_through_the_router(procs, two_hosts):
         node.close()
 
 
-@pytest.mark.netns
-def test_at_50_ms_rtt_between_hosts_teleop_and_cues_work_and_the_command_path_adds_only_the_link(procs, two_hosts):
-    """The station host reaches the router host through a proxy adding 25 ms each way (shared memory is off, so
-    every byte crosses it); the robot host is on its own link. The station engages and drives the base, every
-    cue input is fresh at the station, and the robot applies commands 25 ms after the station stamped them
-    plus only what the services themselves add (one host's CLOCK_MONOTONIC spans the namespaces)."""
+@dataclass
+class LinkedHosts:
+    """Router host (this namespace), robot host on its own veth, station host behind an ImpairedLink on its veth."""
+
+    rid: str
+    link: Any
+    router: Proc
+    robot: Proc
+    station: Proc
+    node: Node
+
+
+def _linked_hosts(procs: list[Proc], two_hosts: dict, tag: str, delay_ms: float = 0.0) -> LinkedHosts:
     from tripilot.shared.impair import ImpairedLink
     from tripilot.shared.transport import ZenohConfig
 
     robot_ns, robot_net = two_hosts["robot"]
     station_ns, station_net = two_hosts["station"]
     port = free_port()
-    rid = f"d{uuid.uuid4().hex[:6]}"
+    rid = f"{tag}{uuid.uuid4().hex[:6]}"
     listen = ["--listen", f"tcp/{robot_net}.1:{port}", "--listen", f"tcp/127.0.0.1:{port}"]
-    procs.append(Proc("router", ["router", "--robot-id", rid, *listen]))
-    link = ImpairedLink(port, listen_host=f"{station_net}.1", delay_ms=25.0).start()
+    router = Proc("router", ["router", "--robot-id", rid, *listen])
+    procs.append(router)
+    link = ImpairedLink(port, listen_host=f"{station_net}.1", delay_ms=delay_ms).start()
     robot_cmd = ["robot", "--robot-id", rid, "--connect", f"tcp/{robot_net}.1:{port}", "--scene", "empty"]
-    procs.append(Proc("robot", [*robot_cmd, "--set", "mujoco.cameras_enabled=false"], netns=robot_ns))
+    robot = Proc("robot", [*robot_cmd, "--set", "mujoco.cameras_enabled=false"], netns=robot_ns)
     station_cmd = ["station", "--robot-id", rid, "--connect", link.endpoint, "--set", "operator.script=cruise"]
-    procs.append(Proc("station", station_cmd, netns=station_ns))
+    station = Proc("station", station_cmd, netns=station_ns)
+    procs += [robot, station]
     node = Node("test", rid, ZenohConfig(connect=(f"tcp/127.0.0.1:{port}",), connect_timeout_s=20))
+    return LinkedHosts(rid, link, router, robot, station, node)
+
+
+@pytest.mark.netns
+def test_at_50_ms_rtt_between_hosts_teleop_and_cues_work_and_the_command_path_adds_only_the_link(procs, two_hosts):
+    """The station host reaches the router host through a proxy adding 25 ms each way (shared memory is off, so
+    every byte crosses it); the robot host is on its own link. The station engages and drives the base, every
+    cue input is fresh at the station, and the robot applies commands 25 ms after the station stamped them
+    plus only what the services themselves add (one host's CLOCK_MONOTONIC spans the namespaces)."""
+    hosts = _linked_hosts(procs, two_hosts, "d", delay_ms=25.0)
+    node, link, rid = hosts.node, hosts.link, hosts.rid
     try:
         sub = node.latest(keys.ROBOT_STATE, m.RobotState)
         status = node.latest(keys.CUE_STATUS, m.CueStatus)
@@ -533,24 +555,9 @@ def test_a_minute_of_link_flaps_crashes_nothing_leaks_nothing_logs_each_transiti
     """The station host's link to the router host goes down for 1 s every 4 s, for a minute. Every service keeps
     running, none grows its memory without bound, the station logs each loss and return of the router (one line
     each), and afterwards the station engages again and drives the base."""
-    from tripilot.shared.impair import ImpairedLink
-    from tripilot.shared.transport import ZenohConfig
-
-    robot_ns, robot_net = two_hosts["robot"]
-    station_ns, station_net = two_hosts["station"]
-    port = free_port()
-    rid = f"f{uuid.uuid4().hex[:6]}"
-    listen = ["--listen", f"tcp/{robot_net}.1:{port}", "--listen", f"tcp/127.0.0.1:{port}"]
-    router = Proc("router", ["router", "--robot-id", rid, *listen])
-    procs.append(router)
-    link = ImpairedLink(port, listen_host=f"{station_net}.1").start()
-    robot_cmd = ["robot", "--robot-id", rid, "--connect", f"tcp/{robot_net}.1:{port}", "--scene", "empty"]
-    robot = Proc("robot", [*robot_cmd, "--set", "mujoco.cameras_enabled=false"], netns=robot_ns)
-    station_cmd = ["station", "--robot-id", rid, "--connect", link.endpoint, "--set", "operator.script=cruise"]
-    station = Proc("station", station_cmd, netns=station_ns)
-    procs += [robot, station]
-    services = (router, robot, station)
-    node = Node("test", rid, ZenohConfig(connect=(f"tcp/127.0.0.1:{port}",), connect_timeout_s=20))
+    hosts = _linked_hosts(procs, two_hosts, "f")
+    node, link, station = hosts.node, hosts.link, hosts.station
+    services = (hosts.router, hosts.robot, hosts.station)
     try:
         sub = node.latest(keys.ROBOT_STATE, m.RobotState)
         wait_for(lambda: sub.get() is not None and _state(sub).mode == "TELEOP", 90, "the station engages")
@@ -574,6 +581,54 @@ def test_a_minute_of_link_flaps_crashes_nothing_leaks_nothing_logs_each_transiti
         print(f"station logged {lost} router losses and {back} returns")
         assert lost >= flaps // 2 and abs(lost - back) <= 1, f"{flaps} flaps: {lost} losses and {back} returns logged"
         assert link.stats().cut >= flaps // 2
+    finally:
+        node.close()
+        link.close()
+
+
+@pytest.mark.netns
+def test_a_2_s_stall_between_hosts_holds_the_robot_zeroes_the_cues_replays_nothing_and_control_resumes(
+    procs, two_hosts
+):
+    """The station host's link stalls for 2 s (every byte held, then released in order, as a blocked TCP path
+    does). The robot's watchdog holds within its deadline; the station's cues rendered meanwhile are stale and
+    zero; the buffered commands are refused when they arrive; control then resumes on fresh commands."""
+    hosts = _linked_hosts(procs, two_hosts, "s")
+    node, link = hosts.node, hosts.link
+    states: list[m.RobotState] = []
+    cues: list[tuple[int, bool, float]] = []  # station stamp, stale, largest filtered follower effort it reflects
+
+    def on_cue(rec) -> None:  # type: ignore[no-untyped-def]
+        c = rec.msg
+        reflected = np.inf if c.tau_filtered_nm is None else float(np.abs(c.tau_filtered_nm).max())
+        cues.append((c.header.t_mono_ns, c.stale, reflected))
+
+    node.latest(keys.ROBOT_STATE, m.RobotState, on_message=lambda rec: states.append(rec.msg))
+    node.latest(keys.ARM_CUE, m.ArmCue, on_message=on_cue)
+    try:
+        wait_for(lambda: states and states[-1].mode == "TELEOP", 90, "the station engages")
+        wait_for(lambda: states[-1].base_twist_applied.vx_mps > 0.1, 60, "the base cruising")
+        stale0 = node.request(keys.STATS.key(hosts.rid, service="robot"), None, m.ServiceStats).counters
+        t_stall = time.monotonic_ns()
+        link.stall(2.0)
+        wait_for(lambda: not link.stalled, 10, "the stall to end")
+        t_back = time.monotonic_ns()
+        wait_for(
+            lambda: states[-1].mode == "TELEOP" and states[-1].base_twist_applied.vx_mps > 0.1, 60, "control resumes"
+        )
+        during = [x for x in states if t_stall < x.header.t_mono_ns < t_back]
+        held = [x for x in during if x.watchdog_tripped and x.base_twist_applied.vx_mps == 0.0]
+        assert held, "the robot never held during the stall"
+        hold_ms = (held[0].header.t_mono_ns - t_stall) * 1e-6
+        print(f"2 s stall: held {hold_ms:.0f} ms after it began (deadline 100 ms)")
+        assert hold_ms <= 100.0 + 150.0, f"the robot held {hold_ms:.0f} ms into the stall"  # slack: a loaded host
+        assert all(x.base_twist_applied.vx_mps == 0.0 for x in during if x.header.t_mono_ns > held[0].header.t_mono_ns)
+        late = [c for c in cues if t_stall + 300_000_000 < c[0] < t_back]  # the station's 50 ms effort budget, and more
+        # Gravity compensation only: no follower effort is reflected from stale data.
+        assert late and all(stale and tau == 0.0 for _, stale, tau in late), late[:5]
+        stats = node.request(keys.STATS.key(hosts.rid, service="robot"), None, m.ServiceStats)
+        assert stats.counters["commands_stale"] > stale0["commands_stale"], "no buffered command was refused"
+        assert stats.latencies_ms["command_apply_ms"][2] <= 100.0 + 25.0, "a command older than the deadline applied"
     finally:
         node.close()
         link.close()
