@@ -118,13 +118,7 @@ DEFAULT_PORT = int(DEFAULT_ROUTER.rsplit(":", 1)[1])
 def _router_port() -> int:
     """Zenoh's usual 7447 when it is free, so that `tripilot record`, `episodes` and the rest reach the demo with
     their default --connect; else any free port (the demo then says which --connect to use)."""
-    with socket.socket() as s:
-        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as Zenoh's listener: a past demo's TIME_WAIT is fine
-        try:
-            s.bind(("127.0.0.1", DEFAULT_PORT))
-        except OSError:
-            return _free_port()
-    return DEFAULT_PORT
+    return _free_port() if port_in_use("127.0.0.1", DEFAULT_PORT) else DEFAULT_PORT
 
 
 @dataclass
