@@ -37,6 +37,7 @@ from tripilot.shared.runtime import install_stop_signals, setup_logging
 from tripilot.shared.transport import Node, ZenohConfig
 
 from .collect import RATE_HZ, VirtualHands, go_home, reset_task, task_stack
+from .policy.service import ENGINE_NAMES
 
 log = logging.getLogger("tripilot.eval")
 
@@ -60,7 +61,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--engine",
         default="onnx",
-        choices=("eager", "inference", "channels_last", "compile", "onnx"),
+        choices=ENGINE_NAMES,
         help="the policy service's inference engine (default: onnx, the fastest on CPU here)",
     )
     p.add_argument("--camera-hz", type=float, metavar="HZ", help="camera rate (default: as tripilot collect)")

@@ -10,9 +10,9 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from tripilot.services.policy.infer import Observation, Predictor  # noqa: E402
+from tripilot.services.policy.infer import ENGINES, Observation, Predictor  # noqa: E402
 from tripilot.services.policy.model import ACT, TINY  # noqa: E402
-from tripilot.services.policy.service import observation_from  # noqa: E402
+from tripilot.services.policy.service import ENGINE_NAMES, observation_from  # noqa: E402
 from tripilot.services.policy.stats import Stat, Stats  # noqa: E402
 from tripilot.shared import messages as m  # noqa: E402
 
@@ -35,6 +35,10 @@ def _stats() -> Stats:
     return Stats(
         Stat(np.zeros(17), np.ones(17)), Stat(np.zeros(14), np.ones(14)), Stat(np.arange(17.0), np.full(17, 2.0)), 1
     )
+
+
+def test_the_engine_names_the_config_and_clis_offer_are_the_registry() -> None:
+    assert tuple(ENGINES) == ENGINE_NAMES
 
 
 @pytest.mark.parametrize("engine", ["inference", "channels_last", "onnx"])

@@ -16,7 +16,7 @@ import logging
 import threading
 import time
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 import numpy as np
 
@@ -31,15 +31,19 @@ from tripilot.shared.transport import Latest, Node
 log = logging.getLogger(__name__)
 
 
+#: The inference engines of :data:`tripilot.services.policy.infer.ENGINES`, named here without importing torch
+#: (for --help and config checks); a test keeps the two equal.
+Engine = Literal["eager", "inference", "channels_last", "compile", "onnx"]
+ENGINE_NAMES: tuple[str, ...] = get_args(Engine)
+
+
 @dataclass(frozen=True)
 class PolicyServiceConfig(ServiceBase):
     checkpoint: str = setting("", "Checkpoint directory (or a training run directory: its newest checkpoint)")
     rate_hz: float = setting(
         10.0, "Inference rate (tab:app_timing: 10 Hz update, 50 Hz execution)", min=0.1, max=100.0, unit="Hz"
     )
-    engine: Literal["eager", "inference", "channels_last", "compile", "onnx"] = setting(
-        "inference", "Inference engine (benchmarks/bench_policy.py compares them)"
-    )
+    engine: Engine = setting("inference", "Inference engine (benchmarks/bench_policy.py compares them)")
     device: str = setting("auto", "auto (CUDA if present), cpu, cuda, cuda:N")
     threads: int = setting(0, "torch CPU threads (0: torch's default)", min=0, max=256)
     max_obs_age_ms: float = setting(
@@ -60,7 +64,7 @@ class PolicyServiceConfig(ServiceBase):
 
 def add_arguments(p: Any) -> None:
     p.add_argument("--checkpoint", metavar="DIR", help="checkpoint (or run) directory written by `tripilot train`")
-    p.add_argument("--engine", choices=("eager", "inference", "channels_last", "compile", "onnx"))
+    p.add_argument("--engine", choices=ENGINE_NAMES)
     p.add_argument("--device", help="auto, cpu, cuda, cuda:N")
 
 
