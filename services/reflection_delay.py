@@ -13,12 +13,20 @@ loop 250 Hz, commands 100 Hz.
 The hand is a spring-damper (the simulated leader's hand stiffness) pulling the right leader's joint 1 toward
 a target that ramps into the wall, holds, then lets go. Used by ``benchmarks/exp_reflection_delay.py`` (the
 before/after plot in docs/feedback.md) and ``tests/test_reflection_delay.py``.
+
+:func:`push_through_services` is the same push through the real services, in real time: a running ``tripilot
+robot --scene reflection_wall`` and ``tripilot station --set operator_source=dashboard`` (:data:`STATION_OFF` for
+the negative control), wherever they run; the caller's Zenoh node is the operator's hand (OperatorInput hand
+targets for the simulated leaders) and its recorder (the station's commands, its arm cue, the robot's state).
+``tests/test_system.py`` runs it between network-namespace hosts over a lossy UDP link.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -29,10 +37,13 @@ from tripilot.services.robot.mujoco_backend import MujocoBackend, MujocoBackendC
 from tripilot.services.robot.service import RobotServiceConfig, follower_dq
 from tripilot.services.station.sim_devices import SimLeaderArms
 from tripilot.shared import description as desc
+from tripilot.shared import keys
+from tripilot.shared import messages as m
 from tripilot.shared.devices import LeaderCommand
 from tripilot.shared.dynamics import ArmModel
 from tripilot.shared.feedback.passivity import FollowerPort, PassivityConfig, RoundTrip
 from tripilot.shared.feedback.reflection import ForceReflection, ReflectionConfig
+from tripilot.shared.transport import Node
 
 #: The pushing joint: the right arm's joint 1 (its index among the 12 arm joints).
 JOINT = 6
@@ -238,3 +249,117 @@ def wall_figures(r: WallRun) -> dict[str, float]:
 def off(cfg: WallRunConfig) -> WallRunConfig:
     """The same run with the passivity controller and the delay scheduling off (the negative control)."""
     return dataclasses.replace(cfg, passivity=dataclasses.replace(cfg.passivity, enabled=False), schedule=False)
+
+
+#: ``tripilot station`` options for the negative control: no passivity controller, no delay scheduling.
+STATION_OFF = (
+    "--set",
+    "passivity.enabled=false",
+    "--set",
+    "passivity.gain_rtt_ms=0",
+    "--set",
+    "passivity.kd_per_rtt_s=[0,0,0,0,0,0]",
+)
+
+#: The station's hands let go once its newest OperatorInput is this old (``operator_source=dashboard``).
+_HANDS_OFF_AFTER_S = 0.5
+
+
+def push_through_services(
+    node: Node,
+    cfg: WallRunConfig,
+    *,
+    on_engaged: Callable[[], None] | None = None,
+    engage_timeout_s: float = 90.0,
+) -> WallRun:
+    """The hand's push through running services: wait for TELEOP, ramp into the wall, hold, let go.
+
+    ``on_engaged`` runs once the robot is in TELEOP, before the push: where the caller turns the link's loss
+    on. Zenoh does not resend its declarations over a lossy ``udp/`` link, so a session that starts on one
+    can lose, for good, the subscriber declaration that makes a publisher send at all (docs/deploy.md).
+
+    The leader's joint comes from the station's commands as ``node`` receives them, W and the torque sent from
+    its arm cue, the follower and its contacts from the robot's state; times are the senders' stamps (one
+    host's CLOCK_MONOTONIC, network namespaces included) from the start of the ramp."""
+    lead: list[tuple[float, float]] = []
+    cue: list[tuple[float, float, float, float]] = []
+    fol: list[tuple[float, float, int]] = []
+    t0 = [0.0]
+
+    def on_cmd(rec: Any) -> None:
+        lead.append((rec.msg.header.t_mono_ns * 1e-9 - t0[0], float(rec.msg.arm_q_rad[JOINT])))
+
+    def on_cue(rec: Any) -> None:
+        c = rec.msg
+        if c.passivity_w_j is not None:
+            t = c.header.t_mono_ns * 1e-9 - t0[0]
+            cue.append(
+                (t, float(c.passivity_w_j[JOINT]), float(c.tau_ff_nm[JOINT]), float(c.passivity_damping_nms[JOINT]))
+            )
+
+    def on_state(rec: Any) -> None:
+        s = rec.msg
+        fol.append((s.header.t_mono_ns * 1e-9 - t0[0], float(s.arm_q_rad[JOINT]), int(s.contacts)))
+
+    state = node.latest(keys.ROBOT_STATE, m.RobotState, on_message=on_state)
+    commands = node.latest(keys.COMMAND, m.WholeBodyCommand, on_message=on_cmd)
+    arm_cues = node.latest(keys.ARM_CUE, m.ArmCue, on_message=on_cue)
+    pub = node.publisher(keys.OPERATOR_INPUT)
+    hand = np.zeros(12)
+
+    def send(q: np.ndarray) -> None:
+        pub.put(
+            m.OperatorInput(
+                header=pub.header(),
+                pedal_target_rad=m.f64(np.zeros(3)),
+                arm_joint_names=desc.ARM_JOINT_NAMES,
+                arm_q_target_rad=m.f64(q),
+                gripper_m=m.f64(np.full(2, desc.PIPER.gripper_max_m)),
+            )
+        )
+
+    deadline = time.monotonic() + engage_timeout_s
+    while not ((s := state.get()) is not None and s.msg.mode == "TELEOP"):
+        if time.monotonic() > deadline:
+            seen = "no robot state" if s is None else f"the robot in {s.msg.mode}"
+            raise TimeoutError(f"the robot never reached TELEOP within {engage_timeout_s:.0f} s ({seen})")
+        send(hand)
+        time.sleep(0.02)
+    if on_engaged is not None:
+        on_engaged()
+    t0[0] = time.monotonic()
+    for buf in (lead, cue, fol):
+        buf.clear()
+    t_release = cfg.ramp_s + cfg.hold_s
+    while (t := time.monotonic() - t0[0]) < t_release:  # the hand: ramp into the wall, hold
+        hand[JOINT] = cfg.push_rad * min(1.0, t / cfg.ramp_s)
+        send(hand)
+        time.sleep(0.02)
+    # No more hand targets: the station's hands let go; wait for the commands covering the release.
+    end = t_release + _HANDS_OFF_AFTER_S + cfg.release_s
+    deadline = time.monotonic() + end - t_release + 15.0
+    while not (lead and lead[-1][0] > end - 0.3):
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"the station's commands stopped arriving ({len(lead)} received)")
+        time.sleep(0.05)
+    for sub in (state, commands, arm_cues):
+        sub.undeclare()
+    pub.undeclare()
+    a, c, f = (np.asarray(x, dtype=np.float64) for x in (list(lead), list(cue), list(fol)))
+    if not (len(a) and len(c) and len(f)):
+        raise RuntimeError(f"nothing to judge: {len(a)} commands, {len(c)} arm cues, {len(f)} robot states")
+    contact = f[f[:, 2] > 0, 0]
+    contact = contact[contact >= 0.0]
+    run = WallRun(
+        t_s=a[:, 0],
+        q_lead_rad=a[:, 1],
+        q_fol_rad=np.interp(a[:, 0], f[:, 0], f[:, 1]),
+        tau_ff_nm=np.interp(a[:, 0], c[:, 0], c[:, 2]),
+        w_j=np.interp(a[:, 0], c[:, 0], c[:, 1]),
+        damping_nms=np.interp(a[:, 0], c[:, 0], c[:, 3]),
+        contacts=np.interp(a[:, 0], f[:, 0], f[:, 2]),
+        t_contact_s=float(contact[0]) if contact.size else None,
+        t_release_s=t_release + _HANDS_OFF_AFTER_S,
+    )
+    run.figures = wall_figures(run)
+    return run

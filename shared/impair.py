@@ -1,4 +1,4 @@
-"""A user-space TCP proxy that impairs one link on loopback: delay, jitter, stalls, flaps, bandwidth.
+"""User-space proxies that impair one link on loopback: TCP (delay, jitter, stalls, flaps, bandwidth) and UDP (loss).
 
 Tests (and benchmarks) put it between a Zenoh client and its router to see what the services do when the
 network misbehaves, with no root, no netem and no network namespace::
@@ -30,6 +30,13 @@ Semantics. Each direction of each connection is a FIFO of chunks stamped with a 
 ``arrival + delay + uniform(-jitter, +jitter)``, never earlier than the previous chunk's (a TCP stream is
 never reordered: jitter bunches bytes, it does not shuffle them). The bandwidth cap is a token bucket per
 direction. Delay applies one way, so a round trip sees twice the delay.
+
+``ImpairedDatagramLink(target_port, *, target_host=, listen_host=, listen_port=0, delay_ms=0, jitter_ms=0,
+loss=0, seed=None)`` is the same for UDP, which is where *loss* is real: Zenoh's ``udp/`` links carry each batch in
+one datagram and never retransmit, so a dropped datagram is a lost message (on TCP a "lost" segment only comes
+back later). Per datagram: one-way delay and uniform jitter, in order per direction (like the TCP proxy: what is
+measured is loss and delay, not reordering), and independent loss with probability ``loss``. ``endpoint`` is
+"udp/HOST:PORT"; ``set(delay_ms=, jitter_ms=, loss=)``; ``stats()`` counts datagrams forwarded and dropped.
 
 Local only, on purpose: the target must be a loopback address, and it listens on loopback or on a private
 address (RFC 1918: the veth end of a network-namespace host a test created), never on a public one. Between
@@ -86,6 +93,13 @@ def _is_loopback(host: str) -> bool:
         return False
 
 
+def _check_hosts(target_host: str, listen_host: str) -> None:
+    if not _is_loopback(target_host):
+        raise ValueError(f"an impaired link is loopback only; {target_host!r} is not a loopback address")
+    if not (_is_loopback(listen_host) or ipaddress.ip_address(listen_host).is_private):
+        raise ValueError(f"an impaired link listens on loopback or a private address only, not {listen_host!r}")
+
+
 class ImpairedLink:
     """Forward one loopback TCP port to another through delay, jitter, stalls, flaps and a bandwidth cap."""
 
@@ -101,10 +115,7 @@ class ImpairedLink:
         bandwidth_bps: float | None = None,
         seed: int | None = None,
     ) -> None:
-        if not _is_loopback(target_host):
-            raise ValueError(f"ImpairedLink is loopback only; {target_host!r} is not a loopback address")
-        if not (_is_loopback(listen_host) or ipaddress.ip_address(listen_host).is_private):
-            raise ValueError(f"ImpairedLink listens on loopback or a private address only, not {listen_host!r}")
+        _check_hosts(target_host, listen_host)
         self.target = (target_host, int(target_port))
         self._listen = (listen_host, listen_port)
         self._lock = threading.Lock()
@@ -328,3 +339,192 @@ class ImpairedLink:
                 return True
             if self._closed.wait(min((n - p.tokens) / bw, 0.05)) or p.eof:
                 return False
+
+
+@dataclass
+class DatagramStats:
+    up: int = 0  # datagrams forwarded client -> target
+    down: int = 0  # target -> client
+    lost_up: int = 0
+    lost_down: int = 0
+    peers: int = 0
+
+
+class _Lane:
+    """One direction of one peer: datagrams waiting for their release time, in order."""
+
+    def __init__(self) -> None:
+        self.queue: deque[tuple[float, bytes]] = deque()
+        self.last_release_s = 0.0
+
+
+class ImpairedDatagramLink:
+    """Forward one loopback UDP port to another through delay, jitter and datagram loss."""
+
+    def __init__(
+        self,
+        target_port: int,
+        *,
+        target_host: str = "127.0.0.1",
+        listen_host: str = "127.0.0.1",
+        listen_port: int = 0,
+        delay_ms: float = 0.0,
+        jitter_ms: float = 0.0,
+        loss: float = 0.0,
+        seed: int | None = None,
+    ) -> None:
+        _check_hosts(target_host, listen_host)
+        self.target = (target_host, int(target_port))
+        self._listen = (listen_host, listen_port)
+        self._lock = threading.Lock()
+        self._cond = threading.Condition(self._lock)
+        self._delay_s = self._jitter_s = self._loss = 0.0
+        self.set(delay_ms=delay_ms, jitter_ms=jitter_ms, loss=loss)
+        self._rng = random.Random(seed)
+        self._closed = threading.Event()
+        self._sock: socket.socket | None = None
+        self._peers: dict[tuple[str, int], socket.socket] = {}
+        self._lanes: list[tuple[_Lane, socket.socket, tuple[str, int] | None, bool]] = []
+        self._threads: list[threading.Thread] = []
+        self._stats = DatagramStats()
+        self.port = 0
+
+    @property
+    def endpoint(self) -> str:
+        """The Zenoh locator to connect to instead of the target."""
+        return f"udp/{self._listen[0]}:{self.port}"
+
+    def start(self) -> ImpairedDatagramLink:
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        sock.bind(self._listen)
+        sock.settimeout(0.2)
+        self._sock = sock
+        self.port = sock.getsockname()[1]
+        self._spawn(self._from_clients, "impair-udp-up")
+        self._spawn(self._release_loop, "impair-udp-release")
+        log.info("impaired datagram link %s:%d -> %s:%d up", self._listen[0], self.port, *self.target)
+        return self
+
+    def close(self) -> None:
+        self._closed.set()
+        with self._cond:
+            self._cond.notify_all()
+        for t in self._threads:
+            t.join(timeout=2.0)
+        self._threads.clear()
+        with self._lock:
+            socks = [*self._peers.values(), *([self._sock] if self._sock else [])]
+            self._peers.clear()
+        for s in socks:
+            with contextlib.suppress(OSError):
+                s.close()
+
+    def __enter__(self) -> ImpairedDatagramLink:
+        return self.start()
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.close()
+
+    def set(self, *, delay_ms: float | None = None, jitter_ms: float | None = None, loss: float | None = None) -> None:
+        """Change the one-way delay, its jitter, or the per-datagram loss probability (each direction)."""
+        for name, v in (("delay_ms", delay_ms), ("jitter_ms", jitter_ms)):
+            if v is not None and v < 0:
+                raise ValueError(f"{name} must be >= 0")
+        if loss is not None and not 0.0 <= loss < 1.0:
+            raise ValueError("loss must be in [0, 1)")
+        with self._lock:
+            if delay_ms is not None:
+                self._delay_s = delay_ms * 1e-3
+            if jitter_ms is not None:
+                self._jitter_s = jitter_ms * 1e-3
+            if loss is not None:
+                self._loss = float(loss)
+
+    def stats(self) -> DatagramStats:
+        with self._lock:
+            return DatagramStats(**vars(self._stats))
+
+    def _spawn(self, target: object, name: str, *args: object) -> None:
+        t = threading.Thread(target=target, args=args, name=name, daemon=True)  # type: ignore[arg-type]
+        t.start()
+        self._threads.append(t)
+
+    def _enqueue(self, lane: _Lane, data: bytes, up: bool) -> None:
+        now = time.monotonic()
+        with self._cond:
+            if self._rng.random() < self._loss:
+                if up:
+                    self._stats.lost_up += 1
+                else:
+                    self._stats.lost_down += 1
+                return
+            delay = self._delay_s + (self._rng.uniform(-self._jitter_s, self._jitter_s) if self._jitter_s else 0.0)
+            lane.last_release_s = max(now + max(delay, 0.0), lane.last_release_s)
+            lane.queue.append((lane.last_release_s, data))
+            self._cond.notify_all()
+
+    def _from_clients(self) -> None:
+        """Datagrams from clients: each client address gets its own upstream socket, so replies find it."""
+        assert self._sock is not None
+        lanes: dict[tuple[str, int], _Lane] = {}
+        while not self._closed.is_set():
+            try:
+                data, addr = self._sock.recvfrom(65535)
+            except TimeoutError:
+                continue
+            except OSError:
+                return
+            lane = lanes.get(addr)
+            if lane is None:
+                up_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                up_sock.connect(self.target)
+                up_sock.settimeout(0.2)
+                lane, back = _Lane(), _Lane()
+                lanes[addr] = lane
+                with self._lock:
+                    self._peers[addr] = up_sock
+                    self._lanes += [(lane, up_sock, None, True), (back, self._sock, addr, False)]
+                    self._stats.peers += 1
+                self._spawn(self._from_target, "impair-udp-down", up_sock, back)
+            self._enqueue(lane, data, up=True)
+
+    def _from_target(self, up_sock: socket.socket, back: _Lane) -> None:
+        while not self._closed.is_set():
+            try:
+                data = up_sock.recv(65535)
+            except (TimeoutError, ConnectionRefusedError):
+                continue  # nothing yet, or the target's port is not open (yet): the peer's next datagram retries
+            except OSError:
+                return
+            self._enqueue(back, data, up=False)
+
+    def _release_loop(self) -> None:
+        """One thread sends every lane's datagrams at their release times."""
+        while not self._closed.is_set():
+            due: list[tuple[socket.socket, tuple[str, int] | None, bytes, bool]] = []
+            with self._cond:
+                now = time.monotonic()
+                wake = now + 0.2
+                for lane, sock, addr, up in self._lanes:
+                    while lane.queue and lane.queue[0][0] <= now:
+                        due.append((sock, addr, lane.queue.popleft()[1], up))
+                    if lane.queue:
+                        wake = min(wake, lane.queue[0][0])
+                if not due:
+                    self._cond.wait(max(wake - now, 0.0))
+                    continue
+            for sock, addr, data, up in due:
+                try:
+                    if addr is None:
+                        sock.send(data)
+                    else:
+                        sock.sendto(data, addr)
+                except OSError:
+                    continue  # as a network would: the datagram is gone
+                with self._lock:
+                    if up:
+                        self._stats.up += 1
+                    else:
+                        self._stats.down += 1

@@ -112,6 +112,49 @@ def test_injected_delays_and_drops_on_a_100_hz_stream() -> None:
     assert 76 <= stale_ms <= 84  # the 130 ms gap minus the 50 ms budget, +-3 ms of jitter
 
 
+def test_a_jittery_link_widens_the_budget_by_its_jitter_up_to_a_cap_and_a_stall_still_goes_stale() -> None:
+    """At 100 Hz over a link with 0-40 ms of excess delay (+-15 ms of jitter each way, and the hosts' own), the
+    sample after a lost one is up to 60 ms old when it lands: fixed budgets call that stale (and the station drops
+    its reflected torque to gravity for it); the allowance learned from the excess delays does not. A stall is
+    stale after the budget plus at most the cap."""
+
+    def run(cap_ms: float, excess_ms: float) -> tuple[Freshness, list[int]]:
+        f = Freshness({"state": 50.0}, start_ns=0, jitter_allowance_max_ms=cap_ms)
+        rng = np.random.default_rng(3)
+        arrivals = []
+        for k in range(1, 400):  # 4 s; every 25th sample lost; excess uniform in [0, excess_ms]
+            if k % 25 == 0:
+                continue
+            e = float(rng.uniform(0.0, excess_ms))
+            arrivals.append((k * 10.0, e))  # sent at k*10 ms, arrives e ms late
+        stale_at = []
+        i = 0
+        for now in range(0, 4000):
+            while i < len(arrivals) and arrivals[i][0] + arrivals[i][1] <= now:
+                sent, e = arrivals[i]
+                f.update("state", int(sent * MS), int(e * MS))  # t_sent on our clock, and the excess
+                i += 1
+            if now > 2000 and f.check(now * MS)["state"].stale:  # after the allowance has been learned
+                stale_at.append(now)
+        return f, stale_at
+
+    fixed, stale_fixed = run(0.0, 40.0)
+    assert stale_fixed and fixed.budget_ms("state") == 50.0  # the control: fixed budgets flap on this link
+    widened, stale_widened = run(50.0, 40.0)
+    assert not stale_widened
+    assert 34.0 <= widened.budget_ms("state") - 50.0 <= 40.0  # about the link's p95 excess delay
+    quiet, _ = run(50.0, 0.5)
+    assert quiet.budget_ms("state") <= 50.5  # one host: next to nothing
+    # A stall: the budget plus at most the cap, whatever the excess delays were.
+    capped, _ = run(20.0, 80.0)
+    assert capped.budget_ms("state") == pytest.approx(70.0)
+    last = 5000 * MS
+    capped.update("state", last, 0)
+    assert not capped.check(last + 70 * MS)["state"].stale
+    assert capped.check(last + 71 * MS)["state"].stale
+    assert FreshnessConfig().jitter_allowance_max_ms == 50.0
+
+
 def test_a_10_hz_clearance_survives_two_lost_scans_not_three() -> None:
     f = Freshness.from_config(FreshnessConfig(), start_ns=0)
     f.update(CLEARANCE, 0)

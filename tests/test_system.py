@@ -366,8 +366,11 @@ def _sh(*cmd: str) -> None:
 
 
 @pytest.fixture
-def two_hosts():
-    """Two network namespaces (robot host, station host), each linked to the router host by its own veth."""
+def two_hosts(procs):
+    """Two network namespaces (robot host, station host), each linked to the router host by its own veth.
+
+    The services started in them are stopped before the namespaces are deleted: a process whose veth vanished
+    cannot close its links, and Zenoh's session close then waits out its 10 s timeout."""
     if not NETNS_OK:
         pytest.skip("needs root and iproute2 to create network namespaces")
     tag = uuid.uuid4().hex[:5]
@@ -390,6 +393,8 @@ def two_hosts():
             _sh("ip", "netns", "exec", ns, "ip", "link", "set", "lo", "up")
         yield hosts
     finally:
+        for p in reversed(procs):
+            p.stop()
         for ns in made:
             subprocess.run(["ip", "netns", "del", ns], capture_output=True)
         for role in hosts:
@@ -480,8 +485,20 @@ class LinkedHosts:
     node: Node
 
 
-def _linked_hosts(procs: list[Proc], two_hosts: dict, tag: str, delay_ms: float = 0.0) -> LinkedHosts:
-    from tripilot.shared.impair import ImpairedLink
+def _linked_hosts(
+    procs: list[Proc],
+    two_hosts: dict,
+    tag: str,
+    delay_ms: float = 0.0,
+    *,
+    jitter_ms: float = 0.0,
+    udp: bool = False,
+    scene: str = "empty",
+    station_args: tuple[str, ...] = ("--set", "operator.script=cruise"),
+) -> LinkedHosts:
+    """With ``udp``, the station host's link is UDP (an ImpairedDatagramLink, whose ``set(loss=)`` really drops
+    datagrams), else TCP."""
+    from tripilot.shared.impair import ImpairedDatagramLink, ImpairedLink
     from tripilot.shared.transport import ZenohConfig
 
     robot_ns, robot_net = two_hosts["robot"]
@@ -489,13 +506,19 @@ def _linked_hosts(procs: list[Proc], two_hosts: dict, tag: str, delay_ms: float 
     port = free_port()
     rid = f"{tag}{uuid.uuid4().hex[:6]}"
     listen = ["--listen", f"tcp/{robot_net}.1:{port}", "--listen", f"tcp/127.0.0.1:{port}"]
+    impair = dict(listen_host=f"{station_net}.1", delay_ms=delay_ms, jitter_ms=jitter_ms, seed=0)
+    if udp:
+        listen += ["--listen", f"udp/127.0.0.1:{port}"]
+        link: Any = ImpairedDatagramLink(port, **impair).start()
+    else:
+        link = ImpairedLink(port, **impair).start()
     router = Proc("router", ["router", "--robot-id", rid, *listen])
     procs.append(router)
-    link = ImpairedLink(port, listen_host=f"{station_net}.1", delay_ms=delay_ms).start()
-    robot_cmd = ["robot", "--robot-id", rid, "--connect", f"tcp/{robot_net}.1:{port}", "--scene", "empty"]
+    robot_cmd = ["robot", "--robot-id", rid, "--connect", f"tcp/{robot_net}.1:{port}", "--scene", scene]
     robot = Proc("robot", [*robot_cmd, "--set", "mujoco.cameras_enabled=false"], netns=robot_ns)
-    station_cmd = ["station", "--robot-id", rid, "--connect", link.endpoint, "--set", "operator.script=cruise"]
-    station = Proc("station", station_cmd, netns=station_ns)
+    station = Proc(
+        "station", ["station", "--robot-id", rid, "--connect", link.endpoint, *station_args], netns=station_ns
+    )
     procs += [robot, station]
     node = Node("test", rid, ZenohConfig(connect=(f"tcp/127.0.0.1:{port}",), connect_timeout_s=20))
     return LinkedHosts(rid, link, router, robot, station, node)
@@ -632,6 +655,46 @@ def test_a_2_s_stall_between_hosts_holds_the_robot_zeroes_the_cues_replays_nothi
     finally:
         node.close()
         link.close()
+
+
+@pytest.mark.netns
+@pytest.mark.parametrize("passivity", [True, False], ids=["passivity", "negative-control"])
+def test_at_150_ms_rtt_with_jitter_and_loss_between_hosts_force_reflection_into_a_wall_stays_stable(
+    procs, two_hosts, passivity
+):
+    """The robot host presses its right arm into the stiff wall of scene reflection_wall; the station host
+    reaches the router over a Zenoh UDP link through a proxy adding 75 +- 15 ms each way and, from TELEOP on,
+    dropping 3 % of the datagrams each way; this test is the operator's hand on the simulated leader (ramp into
+    the wall, hold 5 s, let go). With the passivity controller and delay scheduling, the leader settles against
+    the wall, the observed energy balance stays above zero and nothing rings after release. The negative control
+    (both off) must fail the first criterion, or the scenario is not hard enough."""
+    from tripilot.services.reflection_delay import STATION_OFF, WallRunConfig, push_through_services
+
+    cfg = WallRunConfig(delay_ms=75.0, jitter_ms=15.0, loss=0.03)
+    args = ("--set", "operator_source=dashboard", *(() if passivity else STATION_OFF))
+    hosts = _linked_hosts(
+        procs, two_hosts, "w", 75.0, jitter_ms=15.0, udp=True, scene="reflection_wall", station_args=args
+    )
+    try:
+        try:
+            # The loss starts once the robot is in TELEOP: Zenoh does not resend a declaration lost on a udp/ link.
+            run = push_through_services(hosts.node, cfg, on_engaged=lambda: hosts.link.set(loss=cfg.loss))
+        except (TimeoutError, RuntimeError) as exc:
+            raise AssertionError(f"{exc}\n{hosts.station.output()[-3000:]}") from None
+        link = hosts.link.stats()
+    finally:
+        hosts.node.close()
+        hosts.link.close()
+    f = run.figures
+    print(f"150 ms RTT, 3 % loss, passivity {'on' if passivity else 'off'}: {f}; link {link}")
+    assert link.lost_up > 0 and link.lost_down > 0 and link.up > 1000, link  # the loss was real, and traffic crossed
+    assert run.t_contact_s is not None, "the follower never reached the wall"
+    if passivity:
+        assert f["held_p2p_rad"] < 0.005, f  # from 3 s after contact until the hand lets go
+        assert f["w_min_j"] > -0.05, f  # the network never pushed meaningful energy into the hand
+        assert f["after_release_ring_rad"] < 0.005, f
+    else:
+        assert f["held_p2p_rad"] > 0.05, f  # the same push, without the controller, bounces off the wall
 
 
 @pytest.mark.skipif(

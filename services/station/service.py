@@ -342,7 +342,6 @@ class StationService:
         self._reflect_lock = threading.Lock()
         self.channels = cfg.channels
         self.freshness = Freshness.from_config(cfg.freshness)
-        self._budgets_s = {k: v * 1e-3 for k, v in cfg.freshness.budgets_ms().items()}
         self.pedal_cue = PedalCue(cfg.pedal)
         from tripilot.shared.dynamics import ArmModel
 
@@ -447,13 +446,13 @@ class StationService:
 
     def _on_state(self, rec: Received[m.RobotState]) -> None:
         # Fresh by the robot's clock (arrival less the excess delay), so states buffered through a stall are old.
-        self.freshness.update(fresh_mod.FOLLOWER_EFFORT, rec.t_sent_ns)
-        self.freshness.update(fresh_mod.JOINT_STATE, rec.t_sent_ns)
+        self.freshness.update(fresh_mod.FOLLOWER_EFFORT, rec.t_sent_ns, rec.excess_ns)
+        self.freshness.update(fresh_mod.JOINT_STATE, rec.t_sent_ns, rec.excess_ns)
         self.round_trip.echo(rec.msg.last_command_seq, rec.t_recv_ns)
         self._on_state_reflect(rec)
 
     def _on_clearance(self, rec: Received[m.ClearanceProfile]) -> None:
-        self.freshness.update(fresh_mod.CLEARANCE, rec.t_sent_ns)
+        self.freshness.update(fresh_mod.CLEARANCE, rec.t_sent_ns, rec.excess_ns)
 
     def _on_channels(self, req: m.ChannelsRequest) -> m.ChannelsReply:
         with self._lock:
@@ -471,7 +470,7 @@ class StationService:
         return m.ChannelsReply(header=self._channels_stamp(), pedal=c.pedal, force=c.force, guidance=c.guidance)
 
     def _fresh_state(self) -> Received[m.RobotState] | None:
-        return self._state.fresh(self._budgets_s[fresh_mod.FOLLOWER_EFFORT])
+        return self._state.fresh(self.freshness.budget_ms(fresh_mod.FOLLOWER_EFFORT) * 1e-3)
 
     def _leader_usable(self, sample: LeaderSample, now_ns: int) -> bool:
         """The leader sample may feed the cues: no device fault and not older than its budget."""
@@ -642,7 +641,7 @@ class StationService:
             qs.append(leader.q_rad[6 * i : 6 * i + 6] if ok else None)
         guide = self.guidance.step(qs[0], qs[1], now_s, enabled=ch.guidance)
         self._guide_out = guide
-        clear_rec = self._clearance.fresh(self._budgets_s[fresh_mod.CLEARANCE])
+        clear_rec = self._clearance.fresh(self.freshness.budget_ms(fresh_mod.CLEARANCE) * 1e-3)
         fresh_clearance = np.asarray(clear_rec.msg.clearance_m) if clear_rec is not None else None
         clearance = fresh_clearance if ch.pedal else None
         if pedal_faults:

@@ -32,6 +32,15 @@ from when the tracker started), but that initial state is not a stale *event*;
 events are fresh-to-stale edges, every one of them is counted, and each
 transition is logged once.
 
+**A link's own jitter.** An input's age counts from its send time (arrival less its excess delay over the
+quickest delivery seen from its sender, ``transport.SenderClock``), so on a jittery link the newest sample can
+already be 30 ms old when it arrives: at 150 ms RTT with +-15 ms jitter each way, one lost state plus one late
+one crossed the 50 ms budget every few seconds, and each time the leaders' reflected torque dropped to gravity
+for 40 ms (a 3 N m step in the operator's hand, tests/test_system.py's wall test). So each budget is widened by
+the input's recent excess delay (its 95th percentile over the last ``JITTER_WINDOW`` samples), at most
+``jitter_allowance_max_ms`` (50 ms): a steady jitter is the link, not staleness. A stall still ends every cue:
+the longest a stalled input stays "fresh" is its budget plus that cap. On one host the allowance is about 0.
+
 The log has hysteresis: an input that flaps (a second stale event within
 ``FLAP_WINDOW_S`` of the previous one: a stream arriving right at its budget on
 a loaded host) gets one line saying so, then one count every ``FLAP_SUMMARY_S``,
@@ -44,6 +53,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections import deque
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import NamedTuple
@@ -64,6 +74,10 @@ INPUTS = (CLEARANCE, FOLLOWER_EFFORT, JOINT_STATE, LEADER_STATE)
 FLAP_WINDOW_S = 2.0
 #: While an input flaps, its stale events are logged as one count this often.
 FLAP_SUMMARY_S = 10.0
+#: The jitter allowance is the 95th percentile of an input's excess delay over this many recent samples ...
+JITTER_WINDOW = 200
+#: ... recomputed every this many samples (a sort of 200 integers), once at least this many have arrived.
+_JITTER_EVERY = 20
 
 
 @dataclass(frozen=True)
@@ -89,6 +103,13 @@ class FreshnessConfig:
     leader_state_slack_periods: float = setting(3.0, "The leader sample is stale after this many periods", min=1.0)
     leader_state_min_budget_ms: float = setting(
         100.0, "Never judge the leader sample stale sooner than this", min=1.0, unit="ms"
+    )
+    jitter_allowance_max_ms: float = setting(
+        50.0,
+        "Each budget is widened by its input's recent excess delay (a link's own jitter: the 95th percentile over "
+        "the last 200 samples), at most this; 0 = fixed budgets",
+        min=0.0,
+        unit="ms",
     )
 
     def budgets_ms(self) -> dict[str, float]:
@@ -202,7 +223,9 @@ class Freshness:
     ``update`` may be called from subscriber callbacks, ``check`` from a loop.
     """
 
-    def __init__(self, budgets_ms: Mapping[str, float], *, start_ns: int | None = None) -> None:
+    def __init__(
+        self, budgets_ms: Mapping[str, float], *, start_ns: int | None = None, jitter_allowance_max_ms: float = 0.0
+    ) -> None:
         if not budgets_ms:
             raise ValueError("Freshness needs at least one input")
         for name, budget in budgets_ms.items():
@@ -216,31 +239,46 @@ class Freshness:
         self._stale = dict.fromkeys(self._names, True)
         self._events = dict.fromkeys(self._names, 0)
         self._log = {name: _TransitionLog(name, self._budget_ns[name] / 1e6) for name in self._names}
+        self._jitter_cap_ns = round(max(0.0, jitter_allowance_max_ms) * 1e6)
+        self._excess: dict[str, deque[int]] = {name: deque(maxlen=JITTER_WINDOW) for name in self._names}
+        self._allow_ns = dict.fromkeys(self._names, 0)
+        self._seen = dict.fromkeys(self._names, 0)
         self._lock = threading.Lock()
 
     @classmethod
     def from_config(cls, cfg: FreshnessConfig, *, start_ns: int | None = None) -> Freshness:
-        return cls(cfg.budgets_ms(), start_ns=start_ns)
+        return cls(cfg.budgets_ms(), start_ns=start_ns, jitter_allowance_max_ms=cfg.jitter_allowance_max_ms)
 
     @property
     def inputs(self) -> tuple[str, ...]:
         return self._names
 
     def budget_ms(self, name: str) -> float:
-        return self._budget_ns[self._known(name)] / 1e6
+        """The budget in force: the configured one plus the input's jitter allowance."""
+        name = self._known(name)
+        with self._lock:
+            return (self._budget_ns[name] + self._allow_ns[name]) / 1e6
 
     def _known(self, name: str) -> str:
         if name not in self._budget_ns:
             raise KeyError(f"unknown cue input {name!r}; known: {', '.join(self._names)}")
         return name
 
-    def update(self, name: str, t_recv_ns: int) -> None:
-        """Record an arrival, stamped on this host's monotonic clock. Older stamps never move time back."""
+    def update(self, name: str, t_recv_ns: int, excess_ns: int = 0) -> None:
+        """Record an arrival, stamped on this host's monotonic clock (``Received.t_sent_ns``: less its excess
+        delay ``excess_ns``, which feeds the jitter allowance). Older stamps never move time back."""
         self._known(name)
         with self._lock:
             last = self._last_ns[name]
             if last is None or t_recv_ns > last:
                 self._last_ns[name] = int(t_recv_ns)
+            if self._jitter_cap_ns:
+                window = self._excess[name]
+                window.append(max(0, int(excess_ns)))
+                self._seen[name] += 1
+                if self._seen[name] % _JITTER_EVERY == 0:
+                    ranked = sorted(window)
+                    self._allow_ns[name] = min(self._jitter_cap_ns, ranked[(95 * (len(ranked) - 1)) // 100])
 
     def check(self, now_ns: int) -> dict[str, InputState]:
         """(stale, age_ms) per input at ``now_ns``; counts and logs transitions."""
@@ -250,7 +288,9 @@ class Freshness:
                 last = self._last_ns[name]
                 ref = self._start_ns if last is None else last
                 age_ns = max(0, now_ns - ref)
-                stale = last is None or age_ns > self._budget_ns[name]
+                budget_ns = self._budget_ns[name] + self._allow_ns[name]
+                stale = last is None or age_ns > budget_ns
+                self._log[name].budget_ms = budget_ns / 1e6  # what the log lines say is the budget in force
                 if stale != self._stale[name]:
                     self._stale[name] = stale
                     if stale:
@@ -279,6 +319,6 @@ class Freshness:
             inputs=self._names,
             stale=np.array([states[n].stale for n in self._names], dtype=bool),
             age_ms=np.array([states[n].age_ms for n in self._names], dtype=np.float64),
-            budget_ms=np.array([self._budget_ns[n] / 1e6 for n in self._names], dtype=np.float64),
+            budget_ms=np.array([self.budget_ms(n) for n in self._names], dtype=np.float64),
             stale_events=np.array([events[n] for n in self._names], dtype=np.int64),
         )
