@@ -81,6 +81,13 @@ def main() -> int:
         default=ZenohConfig().bulk_queue_batches,
         help="zenoh.bulk_queue_batches for every session (router, publishers, recorder); Zenoh's own default is 2",
     )
+    ap.add_argument(
+        "--camera-spread",
+        type=float,
+        default=Rates().camera_spread,
+        help="spread each camera frame set over this fraction of its period, as the robot's rates.camera_spread "
+        "(default 0.5; 0 = back to back)",
+    )
     args = ap.parse_args()
 
     # A SIGTERM (a timeout, a kill) runs the cleanup below too: the recorder is its own process group.
@@ -94,7 +101,15 @@ def main() -> int:
         mode="router",
     )
     rid = "bench"
-    rates = Rates(state_hz=200.0, command_hz=100.0, cue_hz=50.0, status_hz=10.0, lidar_hz=10.0, camera_hz=30.0)
+    rates = Rates(
+        state_hz=200.0,
+        command_hz=100.0,
+        cue_hz=50.0,
+        status_hz=10.0,
+        lidar_hz=10.0,
+        camera_hz=30.0,
+        camera_spread=args.camera_spread,
+    )
     net = dataclasses.replace(zenoh_cfg(port), bulk_queue_batches=queue)
     robot_node = Node("robot", rid, net)
     station_node = Node("station", rid, net)
@@ -181,7 +196,7 @@ def main() -> int:
             print(f"  {k:<26}{sent[k]:>10}{got:>10}{max(0, sent[k] - got):>9}{lost:>7}")
         print(
             f"  camera frames lost inside the episode: {lost_cam} of {sum(v for k, v in sent.items() if 'camera' in k)}"
-            f" (zenoh.bulk_queue_batches={queue})"
+            f" (zenoh.bulk_queue_batches={queue}, camera spread {args.camera_spread:g})"
         )
         print(
             f"  recorder CPU: {100 * cpu / wall:.0f} % of one core; raw log {raw_mb:.0f} MB = "

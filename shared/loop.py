@@ -16,11 +16,14 @@ import os
 import threading
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Iterator, Sequence
+from typing import TypeVar
 
 import numpy as np
 
 from .messages import LoopStats
+
+T = TypeVar("T")
 
 log = logging.getLogger(__name__)
 
@@ -264,3 +267,23 @@ class Every:
         if now_s - self._next > self.period_s:  # fell far behind: resynchronise instead of bursting
             self._next = now_s + self.period_s
         return True
+
+
+def paced(items: Sequence[T], spread_s: float, stop: threading.Event | None = None) -> Iterator[T]:
+    """Yield ``items`` spread evenly over ``spread_s`` (the first at once), so a burst goes out as a trickle.
+
+    For one camera frame set: six frames of up to 0.3 MB put back to back are about 21 Zenoh batches, more
+    than the 16 a link's bulk transmit queue holds (``zenoh.bulk_queue_batches``), so the last camera of a
+    burst was the one a receiver lost whenever the link's sender thread was a moment late. ``stop`` cuts the
+    waits short (the rest is yielded at once)."""
+    n = len(items)
+    gap = spread_s / n if n > 1 and spread_s > 0 else 0.0
+    t0 = time.monotonic()
+    for k, item in enumerate(items):
+        wait = t0 + k * gap - time.monotonic()
+        if wait > 0 and not (stop is not None and stop.is_set()):
+            if stop is not None:
+                stop.wait(wait)
+            else:
+                time.sleep(wait)
+        yield item

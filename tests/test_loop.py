@@ -8,7 +8,7 @@ import time
 
 import pytest
 
-from tripilot.shared.loop import RateLoop, Samples
+from tripilot.shared.loop import RateLoop, Samples, paced
 
 
 def run_for(loop: RateLoop, body, seconds: float) -> None:
@@ -135,3 +135,17 @@ def test_every_keeps_its_rate_and_never_bursts_after_a_stall() -> None:
     assert every.slack_s == 0.05
     assert every.due(0.0) and not every.due(0.04) and every.due(0.051)
     assert every.due(5.0) and not every.due(5.01)  # a stall: one tick, not a burst of the missed ones
+
+
+def test_paced_spreads_a_burst_over_its_span_and_a_stop_releases_the_rest() -> None:
+    """A camera frame set goes out as a trickle: the first item at once, the k-th no sooner than k/n of the span."""
+    t0 = time.monotonic()
+    times = [time.monotonic() - t0 for _ in paced(list(range(6)), 0.06)]
+    for k, t in enumerate(times):
+        assert t >= k * 0.01 - 1e-4, times  # never early (a busy host may make it late)
+    assert list(paced([1, 2, 3], 0.0)) == [1, 2, 3] and list(paced([], 1.0)) == []
+    stop = threading.Event()
+    stop.set()
+    t0 = time.monotonic()
+    assert list(paced(list(range(6)), 10.0, stop)) == list(range(6))
+    assert time.monotonic() - t0 < 5.0  # stopping: no 10 s wait

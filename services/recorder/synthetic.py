@@ -22,7 +22,7 @@ import numpy as np
 from tripilot.shared import description as desc
 from tripilot.shared import keys
 from tripilot.shared import messages as m
-from tripilot.shared.loop import RateLoop
+from tripilot.shared.loop import RateLoop, paced
 from tripilot.shared.transport import Node, Publisher
 
 ARM_NAMES = tuple(desc.ARM_JOINT_NAMES)
@@ -68,6 +68,7 @@ class Rates:
     status_hz: float = 10.0
     lidar_hz: float = 10.0
     camera_hz: float = 30.0
+    camera_spread: float = 0.5  # as the robot's rates.camera_spread: each frame set over half its period
 
 
 class SyntheticRobot:
@@ -169,7 +170,8 @@ class SyntheticRobot:
     def camera_tick(self, _now: float) -> None:
         cap = self.node.clock.mono_ns()
         T = np.eye(4)
-        for (cam, stream), pub in self._cams.items():
+        spread_s = self.rates.camera_spread / self.rates.camera_hz
+        for (cam, stream), pub in paced(list(self._cams.items()), spread_s, self.stop):
             depth = stream == "depth"
             pub.put(
                 m.CameraFrame(

@@ -46,7 +46,7 @@ from tripilot.shared.config import section, setting
 from tripilot.shared.errors import CalibrationError, ConfigError, DeviceError, SafetyError
 from tripilot.shared.feedback.clearance import ClearanceConfig, clearance_profile
 from tripilot.shared.feedback.passivity import FollowerPort
-from tripilot.shared.loop import Every, RateLoop, raise_process_priority
+from tripilot.shared.loop import Every, RateLoop, paced, raise_process_priority
 from tripilot.shared.runtime import ServiceBase
 from tripilot.shared.transport import Node, Received
 
@@ -96,6 +96,13 @@ class RatesConfig:
         30.0, "Camera publish rate (the backend captures at its own rate)", min=0.5, max=60.0, unit="Hz"
     )
     jpeg_quality: int = setting(80, "JPEG quality of colour frames", min=10, max=95)
+    camera_spread: float = setting(
+        0.5,
+        "Spread each camera frame set's publishes over this fraction of the camera period (a burst of six "
+        "frames overfills a link's bulk transmit queue, zenoh.bulk_queue_batches); 0 = back to back",
+        min=0.0,
+        max=0.9,
+    )
     control_nice: int = setting(
         -10,
         "Nice value of the control (watchdog) thread: lower runs first on a busy host (needs CAP_SYS_NICE)",
@@ -765,7 +772,8 @@ class RobotService:
         # The newest frame per camera and stream: `rates.camera_hz` caps what goes on the network, whatever
         # rate the backend captures at (older frames from the same tick would only arrive in bursts).
         newest = {(img.camera, img.stream): img for img in self.backend.poll_images()}
-        for key, img in newest.items():
+        spread_s = self.cfg.rates.camera_spread / self.cfg.rates.camera_hz
+        for key, img in paced(list(newest.items()), spread_s):
             pub = self._cam_pubs.get(key)
             if pub is None:
                 pub = self._cam_pubs[key] = self.node.publisher(keys.CAMERA, camera=img.camera, stream=img.stream)
