@@ -101,15 +101,7 @@ def main() -> int:
         mode="router",
     )
     rid = "bench"
-    rates = Rates(
-        state_hz=200.0,
-        command_hz=100.0,
-        cue_hz=50.0,
-        status_hz=10.0,
-        lidar_hz=10.0,
-        camera_hz=30.0,
-        camera_spread=args.camera_spread,
-    )
+    rates = Rates(camera_spread=args.camera_spread)  # the defaults are the rates: state 200 Hz, cameras 30
     net = dataclasses.replace(zenoh_cfg(port), bulk_queue_batches=queue)
     robot_node = Node("robot", rid, net)
     station_node = Node("station", rid, net)
