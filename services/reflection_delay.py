@@ -283,7 +283,7 @@ def push_through_services(
     host's CLOCK_MONOTONIC, network namespaces included) from the start of the ramp."""
     lead: list[tuple[float, float]] = []
     cue: list[tuple[float, float, float, float]] = []
-    fol: list[tuple[float, float, int]] = []
+    fol: list[tuple[float, float, int, bool]] = []
     t0 = [0.0]
 
     def on_cmd(rec: Any) -> None:
@@ -299,7 +299,8 @@ def push_through_services(
 
     def on_state(rec: Any) -> None:
         s = rec.msg
-        fol.append((s.header.t_mono_ns * 1e-9 - t0[0], float(s.arm_q_rad[JOINT]), int(s.contacts)))
+        t = s.header.t_mono_ns * 1e-9 - t0[0]
+        fol.append((t, float(s.arm_q_rad[JOINT]), int(s.contacts), s.mode != "TELEOP"))
 
     state = node.latest(keys.ROBOT_STATE, m.RobotState, on_message=on_state)
     commands = node.latest(keys.COMMAND, m.WholeBodyCommand, on_message=on_cmd)
@@ -362,4 +363,9 @@ def push_through_services(
         t_release_s=t_release + _HANDS_OFF_AFTER_S,
     )
     run.figures = wall_figures(run)
+    # The robot leaving TELEOP inside the judged span (from 3 s after contact on): a command over the watchdog's
+    # 100 ms late by its sender's clock, which a link with 30 ms of jitter does not make; a host that stalled did.
+    judged = f[:, 0] >= (run.t_contact_s if run.t_contact_s is not None else run.t_release_s) + 3.0
+    held = f[judged, 3] > 0
+    run.figures["holds_judged"] = float(np.count_nonzero(held[1:] & ~held[:-1]) + (1 if held.size and held[0] else 0))
     return run
