@@ -39,6 +39,7 @@ import re
 import subprocess
 import threading
 import time
+import traceback
 import weakref
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
@@ -89,9 +90,24 @@ def on_hdf5_thread(fn: Callable[_P, _R]) -> Callable[_P, _R]:
     def run(*args: _P.args, **kwargs: _P.kwargs) -> _R:
         if getattr(_HDF5_LOCAL, "inside", False):
             return fn(*args, **kwargs)
-        return _hdf5_pool().submit(fn, *args, **kwargs).result()
+        return _hdf5_pool().submit(_dropping_locals_on_error, fn, *args, **kwargs).result()
 
     return run
+
+
+def _dropping_locals_on_error(fn: Callable[_P, _R], *args: _P.args, **kwargs: _P.kwargs) -> _R:
+    """On the HDF5 thread: a failure's traceback leaves that thread without the failed frames' locals.
+
+    Why: a traceback keeps every frame's locals (h5py files and datasets among them) alive, and an error
+    stored where those frames can reach it (a prewriter keeping its own failure) is a reference cycle.
+    The garbage collector then frees the h5py objects on whichever thread it happens to run, inside HDF5
+    beside this thread: a CI run segfaulted that way, collecting in a Zenoh callback after a disk-full
+    test. Clearing the frames here drops those objects on this thread, and breaks the cycle."""
+    try:
+        return fn(*args, **kwargs)
+    except BaseException as exc:
+        traceback.clear_frames(exc.__traceback__)
+        raise
 
 
 def episode_path(dataset: Path, index: int, suffix: str = "hdf5") -> Path:
@@ -275,7 +291,7 @@ class ImagePrewriter:
             try:
                 self._settle()
             except Exception as exc:  # a full disk, an I/O error: the close writes everything instead
-                self.error = exc
+                self.error = exc.with_traceback(None)  # kept without frames: no cycle back to this prewriter
                 log.warning("recorder: prewriting %s stopped (%s); the close writes the images", self.path.name, exc)
                 return
 
