@@ -90,12 +90,13 @@ def on_hdf5_thread(fn: Callable[_P, _R]) -> Callable[_P, _R]:
     def run(*args: _P.args, **kwargs: _P.kwargs) -> _R:
         if getattr(_HDF5_LOCAL, "inside", False):
             return fn(*args, **kwargs)
-        return _hdf5_pool().submit(_dropping_locals_on_error, fn, *args, **kwargs).result()
+        out: _R = _hdf5_pool().submit(_dropping_locals_on_error, fn, *args, **kwargs).result()
+        return out
 
     return run
 
 
-def _dropping_locals_on_error(fn: Callable[_P, _R], *args: _P.args, **kwargs: _P.kwargs) -> _R:
+def _dropping_locals_on_error(fn: Callable[..., Any], *args: Any, **kwargs: Any) -> Any:
     """On the HDF5 thread: a failure's traceback leaves that thread without the failed frames' locals.
 
     Why: a traceback keeps every frame's locals (h5py files and datasets among them) alive, and an error
