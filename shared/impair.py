@@ -56,6 +56,7 @@ import time
 from collections import deque
 from dataclasses import dataclass, field
 from types import TracebackType
+from typing import Self
 
 log = logging.getLogger(__name__)
 
@@ -100,8 +101,77 @@ def _check_hosts(target_host: str, listen_host: str) -> None:
         raise ValueError(f"an impaired link listens on loopback or a private address only, not {listen_host!r}")
 
 
-class ImpairedLink:
+class _Proxy:
+    """What both proxies share: local addresses only, a one-way delay with jitter, their threads, ``with``."""
+
+    _SCHEME = ""
+
+    def __init__(
+        self,
+        target_port: int,
+        target_host: str,
+        listen_host: str,
+        listen_port: int,
+        delay_ms: float,
+        jitter_ms: float,
+        seed: int | None,
+    ) -> None:
+        _check_hosts(target_host, listen_host)
+        self.target = (target_host, int(target_port))
+        self._listen = (listen_host, listen_port)
+        self._lock = threading.Lock()
+        self._delay_s = self._jitter_s = 0.0
+        self._set_delay(delay_ms, jitter_ms)
+        self._rng = random.Random(seed)
+        self._closed = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self.port = 0
+
+    @property
+    def endpoint(self) -> str:
+        """The Zenoh locator to connect to instead of the target."""
+        return f"{self._SCHEME}/{self._listen[0]}:{self.port}"
+
+    def start(self) -> Self:
+        raise NotImplementedError
+
+    def close(self) -> None:
+        raise NotImplementedError
+
+    def __enter__(self) -> Self:
+        return self.start()
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.close()
+
+    def _set_delay(self, delay_ms: float | None, jitter_ms: float | None) -> None:
+        for name, v in (("delay_ms", delay_ms), ("jitter_ms", jitter_ms)):
+            if v is not None and v < 0:
+                raise ValueError(f"{name} must be >= 0")
+        with self._lock:
+            if delay_ms is not None:
+                self._delay_s = delay_ms * 1e-3
+            if jitter_ms is not None:
+                self._jitter_s = jitter_ms * 1e-3
+
+    def _release_s(self, now_s: float, last_s: float) -> float:
+        """When a chunk read at ``now_s`` goes out: the delay and a uniform jitter, never before ``last_s`` (a
+        direction is never reordered). Call with the lock held."""
+        delay = self._delay_s + (self._rng.uniform(-self._jitter_s, self._jitter_s) if self._jitter_s else 0.0)
+        return max(now_s + max(delay, 0.0), last_s)
+
+    def _spawn(self, target: object, name: str, *args: object) -> None:
+        t = threading.Thread(target=target, args=args, name=name, daemon=True)  # type: ignore[arg-type]
+        t.start()
+        self._threads.append(t)
+
+
+class ImpairedLink(_Proxy):
     """Forward one loopback TCP port to another through delay, jitter, stalls, flaps and a bandwidth cap."""
+
+    _SCHEME = "tcp"
 
     def __init__(
         self,
@@ -115,32 +185,18 @@ class ImpairedLink:
         bandwidth_bps: float | None = None,
         seed: int | None = None,
     ) -> None:
-        _check_hosts(target_host, listen_host)
-        self.target = (target_host, int(target_port))
-        self._listen = (listen_host, listen_port)
-        self._lock = threading.Lock()
-        self._delay_s = 0.0
-        self._jitter_s = 0.0
+        super().__init__(target_port, target_host, listen_host, listen_port, delay_ms, jitter_ms, seed)
         self._bw: float | None = None
-        self.set(delay_ms=delay_ms, jitter_ms=jitter_ms, bandwidth_bps=bandwidth_bps or 0)
-        self._rng = random.Random(seed)
+        self.set(bandwidth_bps=bandwidth_bps or 0)
         self._stall_until_s = 0.0
         self._refuse_until_s = 0.0
-        self._closed = threading.Event()
         self._server: socket.socket | None = None
-        self._threads: list[threading.Thread] = []
         self._conns: list[tuple[socket.socket, socket.socket, list[_Pipe]]] = []
         self._stats = LinkStats()
-        self.port = 0
 
     # -- lifecycle -------------------------------------------------------------------
 
-    @property
-    def endpoint(self) -> str:
-        """The Zenoh locator to connect to instead of the target."""
-        return f"tcp/{self._listen[0]}:{self.port}"
-
-    def start(self) -> ImpairedLink:
+    def start(self) -> Self:
         srv = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
         srv.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         srv.bind(self._listen)
@@ -162,32 +218,17 @@ class ImpairedLink:
             t.join(timeout=2.0)
         self._threads.clear()
 
-    def __enter__(self) -> ImpairedLink:
-        return self.start()
-
-    def __exit__(
-        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
-    ) -> None:
-        self.close()
-
     # -- controls --------------------------------------------------------------------
 
     def set(
         self, *, delay_ms: float | None = None, jitter_ms: float | None = None, bandwidth_bps: float | None = None
     ) -> None:
         """Change the one-way delay, its jitter, or the per-direction bandwidth cap (0 = no cap)."""
-        with self._lock:
-            if delay_ms is not None:
-                if delay_ms < 0:
-                    raise ValueError("delay_ms must be >= 0")
-                self._delay_s = delay_ms * 1e-3
-            if jitter_ms is not None:
-                if jitter_ms < 0:
-                    raise ValueError("jitter_ms must be >= 0")
-                self._jitter_s = jitter_ms * 1e-3
-            if bandwidth_bps is not None:
-                if bandwidth_bps < 0:
-                    raise ValueError("bandwidth_bps must be >= 0")
+        if bandwidth_bps is not None and bandwidth_bps < 0:
+            raise ValueError("bandwidth_bps must be >= 0")
+        self._set_delay(delay_ms, jitter_ms)
+        if bandwidth_bps is not None:
+            with self._lock:
                 self._bw = float(bandwidth_bps) or None
 
     def stall(self, seconds: float) -> None:
@@ -230,11 +271,6 @@ class ImpairedLink:
             return LinkStats(**vars(self._stats))
 
     # -- machinery -------------------------------------------------------------------
-
-    def _spawn(self, target: object, name: str, *args: object) -> None:
-        t = threading.Thread(target=target, args=args, name=name, daemon=True)  # type: ignore[arg-type]
-        t.start()
-        self._threads.append(t)
 
     def _wake_all(self) -> None:
         with self._lock:
@@ -283,13 +319,12 @@ class ImpairedLink:
                 data = b""
             now = time.monotonic()
             with self._lock:
-                delay = self._delay_s + (self._rng.uniform(-self._jitter_s, self._jitter_s) if self._jitter_s else 0.0)
+                release = self._release_s(now, p.last_release_s)  # only this reader moves last_release_s
             with p.cond:
                 if not data:
                     p.eof = True
                     p.cond.notify_all()
                     return
-                release = max(now + max(delay, 0.0), p.last_release_s)
                 p.last_release_s = release
                 p.queue.append((release, data))
                 p.cond.notify_all()
@@ -358,8 +393,10 @@ class _Lane:
         self.last_release_s = 0.0
 
 
-class ImpairedDatagramLink:
+class ImpairedDatagramLink(_Proxy):
     """Forward one loopback UDP port to another through delay, jitter and datagram loss."""
+
+    _SCHEME = "udp"
 
     def __init__(
         self,
@@ -373,28 +410,16 @@ class ImpairedDatagramLink:
         loss: float = 0.0,
         seed: int | None = None,
     ) -> None:
-        _check_hosts(target_host, listen_host)
-        self.target = (target_host, int(target_port))
-        self._listen = (listen_host, listen_port)
-        self._lock = threading.Lock()
+        super().__init__(target_port, target_host, listen_host, listen_port, delay_ms, jitter_ms, seed)
         self._cond = threading.Condition(self._lock)
-        self._delay_s = self._jitter_s = self._loss = 0.0
-        self.set(delay_ms=delay_ms, jitter_ms=jitter_ms, loss=loss)
-        self._rng = random.Random(seed)
-        self._closed = threading.Event()
+        self._loss = 0.0
+        self.set(loss=loss)
         self._sock: socket.socket | None = None
         self._peers: dict[tuple[str, int], socket.socket] = {}
         self._lanes: list[tuple[_Lane, socket.socket, tuple[str, int] | None, bool]] = []
-        self._threads: list[threading.Thread] = []
         self._stats = DatagramStats()
-        self.port = 0
 
-    @property
-    def endpoint(self) -> str:
-        """The Zenoh locator to connect to instead of the target."""
-        return f"udp/{self._listen[0]}:{self.port}"
-
-    def start(self) -> ImpairedDatagramLink:
+    def start(self) -> Self:
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         sock.bind(self._listen)
         sock.settimeout(0.2)
@@ -419,37 +444,18 @@ class ImpairedDatagramLink:
             with contextlib.suppress(OSError):
                 s.close()
 
-    def __enter__(self) -> ImpairedDatagramLink:
-        return self.start()
-
-    def __exit__(
-        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
-    ) -> None:
-        self.close()
-
     def set(self, *, delay_ms: float | None = None, jitter_ms: float | None = None, loss: float | None = None) -> None:
         """Change the one-way delay, its jitter, or the per-datagram loss probability (each direction)."""
-        for name, v in (("delay_ms", delay_ms), ("jitter_ms", jitter_ms)):
-            if v is not None and v < 0:
-                raise ValueError(f"{name} must be >= 0")
         if loss is not None and not 0.0 <= loss < 1.0:
             raise ValueError("loss must be in [0, 1)")
-        with self._lock:
-            if delay_ms is not None:
-                self._delay_s = delay_ms * 1e-3
-            if jitter_ms is not None:
-                self._jitter_s = jitter_ms * 1e-3
-            if loss is not None:
+        self._set_delay(delay_ms, jitter_ms)
+        if loss is not None:
+            with self._lock:
                 self._loss = float(loss)
 
     def stats(self) -> DatagramStats:
         with self._lock:
             return DatagramStats(**vars(self._stats))
-
-    def _spawn(self, target: object, name: str, *args: object) -> None:
-        t = threading.Thread(target=target, args=args, name=name, daemon=True)  # type: ignore[arg-type]
-        t.start()
-        self._threads.append(t)
 
     def _enqueue(self, lane: _Lane, data: bytes, up: bool) -> None:
         now = time.monotonic()
@@ -460,8 +466,7 @@ class ImpairedDatagramLink:
                 else:
                     self._stats.lost_down += 1
                 return
-            delay = self._delay_s + (self._rng.uniform(-self._jitter_s, self._jitter_s) if self._jitter_s else 0.0)
-            lane.last_release_s = max(now + max(delay, 0.0), lane.last_release_s)
+            lane.last_release_s = self._release_s(now, lane.last_release_s)
             lane.queue.append((lane.last_release_s, data))
             self._cond.notify_all()
 

@@ -14,9 +14,10 @@ import struct
 import subprocess
 import time
 import uuid
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -554,20 +555,28 @@ def test_at_50_ms_rtt_between_hosts_teleop_and_cues_work_and_the_command_path_ad
         link.close()
 
 
-def _rss_mb(pid: int) -> float:
-    """Resident memory of a process and its children (the CLI may run a service in a child), in MB."""
-    from pathlib import Path
-
-    total = 0.0
+def _family(pids: Iterable[int]) -> Iterator[tuple[Path, list[str]]]:
+    """Each process among ``pids`` or their children (the CLI may run a service in a child): its /proc folder
+    and the fields of its stat after the command name."""
+    wanted = set(pids)
     for d in Path("/proc").iterdir():
         if not d.name.isdigit():
             continue
         try:
             stat = (d / "stat").read_text().rsplit(")", 1)[1].split()
-            if int(d.name) != pid and int(stat[1]) != pid:
-                continue
+        except (OSError, IndexError):
+            continue
+        if int(d.name) in wanted or int(stat[1]) in wanted:
+            yield d, stat
+
+
+def _rss_mb(pid: int) -> float:
+    """Resident memory of a process and its children, in MB."""
+    total = 0.0
+    for d, _stat in _family([pid]):
+        try:
             rss = [ln for ln in (d / "status").read_text().splitlines() if ln.startswith("VmRSS:")]
-        except (OSError, ValueError, IndexError):
+        except OSError:
             continue
         total += int(rss[0].split()[1]) / 1024 if rss else 0.0
     return total
@@ -661,21 +670,9 @@ def test_a_2_s_stall_between_hosts_holds_the_robot_zeroes_the_cues_replays_nothi
 
 def _cpu_jiffies(pids: list[int]) -> tuple[int, int]:
     """(busy jiffies of the whole host, jiffies of ``pids`` and their children), from /proc."""
-    from pathlib import Path
-
     fields = [int(v) for v in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:]]
     host = sum(fields) - fields[3] - fields[4]  # all but idle and iowait
-    ours = 0
-    for d in Path("/proc").iterdir():
-        if not d.name.isdigit():
-            continue
-        try:
-            stat = (d / "stat").read_text().rsplit(")", 1)[1].split()
-        except OSError:
-            continue
-        if int(d.name) in pids or int(stat[1]) in pids:
-            ours += int(stat[11]) + int(stat[12])
-    return host, ours
+    return host, sum(int(stat[11]) + int(stat[12]) for _d, stat in _family(pids))
 
 
 @contextmanager
@@ -683,14 +680,15 @@ def _link_priority() -> Iterator[None]:
     """This process (the impairment proxy's threads, and the hand that reads and writes through Zenoh) at the
     services' priority for the duration. The proxy stands in for a network, whose delay does not grow when the
     hosts are busy: at normal priority beside two busy loops it added its own stalls of over 100 ms, so the
-    robot's watchdog held and restarted the push. Threads are back at nice 0 afterwards."""
+    robot's watchdog held and restarted the push. Threads are back at their nice value afterwards."""
     from tripilot.shared.loop import raise_process_priority
 
+    before = os.getpriority(os.PRIO_PROCESS, 0)
     raise_process_priority(-10, "test (impaired link)")
     try:
         yield
     finally:
-        raise_process_priority(0, "test")
+        raise_process_priority(before, "test")
 
 
 @pytest.mark.netns
