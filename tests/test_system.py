@@ -32,30 +32,53 @@ from tripilot.shared.transport import Node
 pytestmark = pytest.mark.slow
 
 
+#: The namespace host each service runs on when a System is spread over hosts: the recorder beside the robot,
+#: the dashboard beside the operator. The router runs on the router host (this namespace), with the test.
+HOST_OF = {"robot": "robot", "recorder": "robot", "station": "station", "ui": "station"}
+
+
 class System:
-    def __init__(self, procs: list[Proc], robot_id: str, script: str = "cruise", scene: str = "empty") -> None:
+    """Router, services and a monitor for one robot id. With ``hosts`` (from ``_namespaces``) the robot and the
+    station each run on their own network-namespace host, reaching the router only over their veth."""
+
+    def __init__(
+        self,
+        procs: list[Proc],
+        robot_id: str,
+        script: str = "cruise",
+        scene: str = "empty",
+        hosts: dict[str, tuple[str, str]] | None = None,
+    ) -> None:
         self.procs = procs
         self.robot_id = robot_id
         self.port = free_port()
-        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        self.endpoint = f"tcp/127.0.0.1:{self.port}"  # the router host's own: the monitor's
         self.script = script
         self.scene = scene
-        self.net = ["--connect", self.endpoint, "--robot-id", robot_id]
+        self.hosts = hosts
+        self.listen = [self.endpoint, *(f"tcp/{net}.1:{self.port}" for _ns, net in (hosts or {}).values())]
 
     def start_router(self) -> Proc:
-        p = Proc("router", ["router", "--listen", self.endpoint, "--robot-id", self.robot_id])
+        listen = [arg for e in self.listen for arg in ("--listen", e)]
+        p = Proc("router", ["router", *listen, "--robot-id", self.robot_id])
+        self.procs.append(p)
+        return p
+
+    def start(self, service: str, *args: str) -> Proc:
+        """``tripilot <service>`` on its host, connected to the router's address on that host's link."""
+        netns, endpoint = None, self.endpoint
+        if self.hosts:
+            netns, net = self.hosts[HOST_OF[service]]
+            endpoint = f"tcp/{net}.1:{self.port}"
+        p = Proc(service, [service, "--connect", endpoint, "--robot-id", self.robot_id, *args], netns=netns)
         self.procs.append(p)
         return p
 
     def start_robot(self, *extra: str) -> Proc:
-        p = Proc("robot", ["robot", *self.net, "--scene", self.scene, "--set", "mujoco.cameras_enabled=false", *extra])
-        self.procs.append(p)
-        return p
+        return self.start("robot", "--scene", self.scene, "--set", "mujoco.cameras_enabled=false", *extra)
 
     def start_station(self, *extra: str) -> Proc:
-        p = Proc("station", ["station", *self.net, "--set", f"operator.script={self.script}", *extra])
-        self.procs.append(p)
-        return p
+        return self.start("station", "--set", f"operator.script={self.script}", *extra)
 
     def monitor(self) -> Node:
         return Node("test", self.robot_id, zenoh_cfg(self.port))
@@ -176,17 +199,20 @@ def test_killing_the_station_stops_the_base_within_the_deadline_and_restarting_r
         node.close()
 
 
-def test_each_service_killed_and_restarted_reconnects_by_itself_and_the_dashboard_presence_shows_it(system, tmp_path):
-    """SIGKILL each of robot, station, recorder and ui in turn, then the router, while the rest run; restart only
-    the one killed. The dashboard's presence view (the ui's own code) shows it gone, then up as a new instance;
-    nobody else restarted; teleoperation resumes after the robot, station and router come back."""
+def test_each_service_killed_and_restarted_reconnects_by_itself_and_the_dashboard_presence_shows_it(spread, tmp_path):
+    """Robot and recorder on one namespace host, station and ui on another, the router on a third: SIGKILL each
+    service in turn, then the router, while the rest run; restart only the one killed. The dashboard's presence
+    view (the ui's own code) shows it gone, then up as a new instance; nobody else restarted; teleoperation
+    resumes after the robot, station and router come back."""
     from tripilot.services.ui.feeds import Presence as DashboardPresence
+
+    system = spread()
 
     starts = {
         "robot": system.start_robot,
         "station": system.start_station,
-        "recorder": lambda: _start(system, "recorder", ["--dataset", str(tmp_path / "ds")]),
-        "ui": lambda: _start(system, "ui", ["--set", f"ui.port={free_port()}", "--scene", "empty"]),
+        "recorder": lambda: system.start("recorder", "--dataset", str(tmp_path / "ds")),
+        "ui": lambda: system.start("ui", "--set", f"ui.port={free_port()}", "--scene", "empty"),
     }
     router = system.start_router()
     live = {name: start() for name, start in starts.items()}
@@ -227,12 +253,6 @@ def test_each_service_killed_and_restarted_reconnects_by_itself_and_the_dashboar
         engaged_and_driving("after the router restarted")
     finally:
         node.close()
-
-
-def _start(system: System, service: str, extra: list[str]) -> Proc:
-    p = Proc(service, [service, *system.net, *extra])
-    system.procs.append(p)
-    return p
 
 
 #: What the robot and the station read (subscriptions and queryables that decode a request): the storm's
@@ -287,14 +307,15 @@ def _bad_total(node: Node, service: str) -> int:
     return sum(stats.bad_messages.values())
 
 
-def test_a_malformed_storm_on_every_key_moves_nothing_and_each_service_counts_what_it_read(procs):
-    """An outside client without credentials storms every key in the table (queryables asked, the rest put):
+def test_a_malformed_storm_on_every_key_moves_nothing_and_each_service_counts_what_it_read(spread):
+    """Robot and station on their own namespace hosts; from the router host, an outside client without
+    credentials storms every key in the table (queryables asked, the rest put):
     random bytes, truncated, oversized, wrong type and version, non-finite numbers, nesting bombs. The robot,
     in TELEOP under a station that holds still, stays put and keeps streaming state; the station keeps
     commanding; each counts every bad payload on what it reads, and neither logs a handler failure."""
     import zenoh
 
-    system = System(procs, f"t{uuid.uuid4().hex[:8]}", script="hold")
+    system = spread(script="hold")
     system.start_router()
     robot = system.start_robot()
     station = system.start_station()
@@ -336,7 +357,7 @@ def test_a_malformed_storm_on_every_key_moves_nothing_and_each_service_counts_wh
         assert after.header.seq > n_states + 10, "the robot stopped streaming its state"
         assert cmd.get().msg.header.seq > n_cmds + 10, "the station stopped commanding"
         moved = np.hypot(after.base_pose.x_m - before.base_pose.x_m, after.base_pose.y_m - before.base_pose.y_m)
-        assert moved < 0.005 and np.abs(after.arm_q_rad - before.arm_q_rad).max() < 0.02, _describe(sub, procs)
+        assert moved < 0.005 and np.abs(after.arm_q_rad - before.arm_q_rad).max() < 0.02, _describe(sub, system.procs)
         wait_for(lambda: _state(sub).mode == "TELEOP", 60, "TELEOP after the storm")
         for p in (robot, station):
             assert "handler for" not in p.output(), p.output()[-3000:]
@@ -368,33 +389,38 @@ def _sh(*cmd: str) -> None:
     subprocess.run(cmd, check=True, capture_output=True)
 
 
-@pytest.fixture
-def two_hosts(procs):
-    """Two network namespaces (robot host, station host), each linked to the router host by its own veth.
+@contextmanager
+def _namespaces(procs: list[Proc]) -> Iterator[dict[str, tuple[str, str]] | None]:
+    """Two network namespaces (robot host, station host), each linked to the router host by its own veth; None
+    where this machine cannot make them (not root, no iproute2).
 
     The services started in them are stopped before the namespaces are deleted: a process whose veth vanished
     cannot close its links, and Zenoh's session close then waits out its 10 s timeout."""
     if not NETNS_OK:
-        pytest.skip("needs root and iproute2 to create network namespaces")
+        yield None
+        return
     tag = uuid.uuid4().hex[:5]
     hosts = {"robot": (f"tpr{tag}", "10.231.1"), "station": (f"tps{tag}", "10.231.2")}
     made: list[str] = []
     try:
-        for role, (ns, net) in hosts.items():
-            try:
+        try:
+            for role, (ns, net) in hosts.items():
                 _sh("ip", "netns", "add", ns)
-            except subprocess.CalledProcessError as exc:
-                pytest.skip(f"cannot create network namespaces here: {exc.stderr.decode().strip()}")
-            made.append(ns)
-            outer, inner = f"v{role[0]}{tag}o", f"v{role[0]}{tag}i"
-            _sh("ip", "link", "add", outer, "type", "veth", "peer", "name", inner)
-            _sh("ip", "link", "set", inner, "netns", ns)
-            _sh("ip", "addr", "add", f"{net}.1/24", "dev", outer)
-            _sh("ip", "link", "set", outer, "up")
-            _sh("ip", "netns", "exec", ns, "ip", "addr", "add", f"{net}.2/24", "dev", inner)
-            _sh("ip", "netns", "exec", ns, "ip", "link", "set", inner, "up")
-            _sh("ip", "netns", "exec", ns, "ip", "link", "set", "lo", "up")
-        yield hosts
+                made.append(ns)
+                outer, inner = f"v{role[0]}{tag}o", f"v{role[0]}{tag}i"
+                _sh("ip", "link", "add", outer, "type", "veth", "peer", "name", inner)
+                _sh("ip", "link", "set", inner, "netns", ns)
+                _sh("ip", "addr", "add", f"{net}.1/24", "dev", outer)
+                _sh("ip", "link", "set", outer, "up")
+                _sh("ip", "netns", "exec", ns, "ip", "addr", "add", f"{net}.2/24", "dev", inner)
+                _sh("ip", "netns", "exec", ns, "ip", "link", "set", inner, "up")
+                _sh("ip", "netns", "exec", ns, "ip", "link", "set", "lo", "up")
+        except subprocess.CalledProcessError as exc:
+            print(f"cannot create network namespaces here: {exc.stderr.decode().strip()}")
+            made_ok = None
+        else:
+            made_ok = hosts
+        yield made_ok
     finally:
         for p in reversed(procs):
             p.stop()
@@ -402,6 +428,23 @@ def two_hosts(procs):
             subprocess.run(["ip", "netns", "del", ns], capture_output=True)
         for role in hosts:
             subprocess.run(["ip", "link", "del", f"v{role[0]}{tag}o"], capture_output=True)
+
+
+@pytest.fixture
+def two_hosts(procs):
+    """The two namespace hosts, or a skip where this machine cannot make them."""
+    with _namespaces(procs) as hosts:
+        if hosts is None:
+            pytest.skip("needs root and iproute2 to create network namespaces")
+        yield hosts
+
+
+@pytest.fixture
+def spread(procs):
+    """Makes a System with the robot (and recorder) on one namespace host and the station (and ui) on another,
+    each reaching the router host over its own veth; on loopback where this machine cannot make namespaces."""
+    with _namespaces(procs) as hosts:
+        yield lambda **kw: System(procs, f"h{uuid.uuid4().hex[:8]}", hosts=hosts, **kw)
 
 
 @pytest.mark.netns
@@ -757,10 +800,8 @@ def test_at_150_ms_rtt_with_jitter_and_loss_between_hosts_force_reflection_into_
 def test_both_services_run_end_to_end_on_the_simulated_buses(system):
     """`--hardware sim-can`: the real drivers on python-can's virtual bus and a pty, against simulated firmware."""
     system.start_router()
-    system.procs.append(Proc("robot", ["robot", *system.net, "--hardware", "sim-can"]))
-    system.procs.append(
-        Proc("station", ["station", *system.net, "--hardware", "sim-can", "--set", "operator.script=cruise"])
-    )
+    system.start("robot", "--hardware", "sim-can")
+    system.start("station", "--hardware", "sim-can", "--set", "operator.script=cruise")
     node = system.monitor()
     try:
         sub = node.latest(keys.ROBOT_STATE, m.RobotState)
@@ -801,7 +842,7 @@ def test_a_router_restart_holds_the_robot_then_control_resumes(system):
         events = _state(sub).watchdog_events
         router.kill()
         time.sleep(1.0)
-        system.procs.append(Proc("router", ["router", "--listen", system.endpoint, "--robot-id", system.robot_id]))
+        system.start_router()
         # Everyone reconnects on their own; the robot held meanwhile (no commands could arrive).
         wait_for(
             lambda: _state(sub).watchdog_events > events and _state(sub).mode == "TELEOP",
