@@ -7,8 +7,10 @@ the station's operator input, so every demonstration goes leader arms -> station
 the recorded efforts are the followers' own. Per episode:
 
 1. the hands bring the leaders back to the home pose, grippers open (not recorded);
-2. the robot's ``task`` queryable re-randomises the cube from the episode's seed and reports its pose;
-3. the recorder starts; the demonstrator's plan for that pose plays at 50 Hz;
+2. the robot's ``task`` queryable re-randomises the cube from the episode's seed, puts the base back at its
+   start pose and reports the cube's pose;
+3. the recorder starts; the demonstrator's plan for that pose plays at 50 Hz (the hands' leader targets and,
+   where the plan moves the base, the foot's pedal target);
 4. the episode succeeded if the staged reward (published with the robot's state) reached 4; the recorder
    saves it marked with that outcome (a failed one is discarded unless ``--keep-failed``).
 
@@ -37,13 +39,15 @@ from tripilot.shared import description as desc
 from tripilot.shared import keys
 from tripilot.shared import messages as m
 from tripilot.shared.errors import ConfigError, TransportError, TripilotError
+from tripilot.shared.feedback.pedal import PedalCueConfig, foot_target
 from tripilot.shared.runtime import install_stop_signals, setup_logging
 from tripilot.shared.transport import Node, ZenohConfig
 
 from . import demo as demo_mod
-from .policy.demonstrators import DEMONSTRATORS, OPEN_M, Plan, get_demonstrator
+from .policy.demonstrators import DEMONSTRATORS, OPEN_M, Plan, base_reached, base_twist, get_demonstrator
 from .recorder.record_cli import Client as RecorderClient
 from .recorder.record_cli import _saved_after
+from .station.sim_devices import SimPedalConfig
 
 log = logging.getLogger("tripilot.collect")
 
@@ -58,6 +62,7 @@ SETTLE_TOL_RAD = 0.015  # a settling waypoint is reached when every follower joi
 SETTLE_MAX_S = 1.5  # ... or after waiting this long
 RESYNC_TOL_RAD = 0.03  # after a hold, the plan goes on once the followers are this close to its pose ...
 RESYNC_MAX_S = 10.0  # ... or after this long
+BASE_SETTLE_MAX_S = 5.0  # a base waypoint waits this long at most for the base (the pedal cue may slow it)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -119,8 +124,9 @@ class VirtualHands:
         self._correction = np.zeros(12)
         self._not_following_since: float | None = None
         self._next = time.monotonic()
+        self._pedal_cfg, self._foot_k = PedalCueConfig(), SimPedalConfig().foot_stiffness_nm_per_rad
 
-    def send(self, q: np.ndarray, g: np.ndarray) -> None:
+    def send(self, q: np.ndarray, g: np.ndarray, twist: tuple[float, float, float] | None = None) -> None:
         """Pull the leaders towards ``q`` for one 50 Hz tick, correcting for where the followers really are.
 
         The hands are springs on the leaders, so gravity and the reflected efforts leave the leaders (and the
@@ -149,10 +155,13 @@ class VirtualHands:
             if now - self._not_following_since > ALIGN_AFTER_S:
                 target = np.asarray(rec.msg.arm_q_rad, dtype=np.float64)
                 self._correction = np.zeros(12)
+        foot = np.zeros(3)
+        if twist is not None and rec is not None and rec.msg.mode == "TELEOP":
+            foot = foot_target(m.Twist2D.from_array(twist), self._pedal_cfg, self._foot_k)
         self._pub.put(
             m.OperatorInput(
                 header=self._pub.header(),
-                pedal_target_rad=np.zeros(3),
+                pedal_target_rad=foot,
                 arm_joint_names=desc.ARM_JOINT_NAMES,
                 arm_q_target_rad=target,
                 gripper_m=self.g,
@@ -231,9 +240,20 @@ def collect_episode(
     best, wd = 0, wd0
     t_plan, waited, k, behind = 0.0, 0.0, 0, False
     horizon = plan.duration_s + SETTLE_S
+    advancing = True
     while t_plan < horizon:
         q, g, _ = plan.sample(t_plan, HOME_Q, np.full(2, OPEN_M))
-        hands.send(q, g)
+        twist, pose = None, None
+        seen = hands.state.fresh(0.2)
+        if plan.moves_base and seen is not None:
+            # The foot steers the base along the plan's base path, watching where it really is; while
+            # playback waits, it only holds the base at the present reference.
+            p = seen.msg.base_pose
+            pose = (p.x_m, p.y_m, p.yaw_rad)
+            ref, vel = plan.base_sample(t_plan)
+            twist = base_twist(ref, vel if advancing else np.zeros(3), pose)
+        hands.send(q, g, twist)
+        advancing = False
         rec = hands.state.fresh(0.2)
         if rec is not None:
             best = max(best, int(rec.msg.task_reward))
@@ -257,10 +277,15 @@ def collect_episode(
             if w.settle and off > SETTLE_TOL_RAD and waited < SETTLE_MAX_S:
                 waited += 1.0 / RATE_HZ
                 continue
+            base_off = w.base is not None and not (pose and base_reached(w.base, pose))
+            if w.settle and base_off and waited < BASE_SETTLE_MAX_S:
+                waited += 1.0 / RATE_HZ
+                continue
             if w.label == plan.look_after and plan.refine is not None:
                 plan = _look(node, plan)
             k, waited = k + 1, 0.0
         t_plan += 1.0 / RATE_HZ
+        advancing = True
     success = best >= 4
     path = ""
     if success or args.keep_failed:

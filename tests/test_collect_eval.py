@@ -1,7 +1,8 @@
 """`tripilot collect` and `tripilot eval` as a user runs them: every service its own process, on loopback.
 
-collect: one scripted CubeTransfer demonstration goes leader arms -> station -> robot -> recorder; the saved
-episode carries the task's staged reward and the outcome collect reported. eval: a checkpoint whose
+collect: one scripted CubePickPlace demonstration goes leader arms and pedal -> station -> robot -> recorder
+(the arms pick and place, the foot drives the base to the goal table); the saved episode carries the task's
+staged reward, the outcome collect reported and the base motion. eval: a checkpoint whose
 actions hold the home pose is rolled out in POLICY mode; the rollout is scored (it cannot succeed: the
 cube is never touched) and reported as JSON, Markdown and a plot.
 """
@@ -32,18 +33,21 @@ def _tripilot(*args: str, timeout: float) -> subprocess.CompletedProcess[str]:
     )
 
 
-def test_collect_records_a_scripted_demonstration_with_its_reward(tmp_path: Path) -> None:
+def test_collect_records_a_scripted_demonstration_with_its_reward_and_base_motion(tmp_path: Path) -> None:
     h5py = pytest.importorskip("h5py")
     out = tmp_path / "demos"
     p = _tripilot(
-        "collect", "--episodes", "1", "--keep-failed", "--out", str(out), "--robot-id", "tcollect", timeout=400
+        "collect",
+        *("--task", "cube_pick_place", "--episodes", "1", "--keep-failed"),
+        *("--out", str(out), "--robot-id", "tcollect"),
+        timeout=400,
     )
     assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
     report = json.loads((out / "collect.json").read_text())
     assert report["attempted"] == 1 and report["saved"] == 1
     ep = report["episodes"][0]
     with h5py.File(ep["path"], "r") as f:
-        assert f.attrs["task"] == "cube_transfer" and f.attrs["operator"] == "scripted"
+        assert f.attrs["task"] == "cube_pick_place" and f.attrs["operator"] == "scripted"
         assert bool(f.attrs["success"]) == ep["success"]
         reward = f["sim/reward"][:]
         assert reward.max() >= 1, "the right gripper reached the cube"
@@ -52,6 +56,11 @@ def test_collect_records_a_scripted_demonstration_with_its_reward(tmp_path: Path
         right_j2 = f["action"][:, 8]
         assert right_j2.max() - right_j2.min() > 1.0, "the recorded action is the demonstration's leader motion"
         assert f["observations/images/head"].shape[0] == reward.shape[0]
+        # The foot backed the base away from the start table and slid it left to the goal table, and the
+        # base followed (its measured twist): commanded through the pedal, not teleported.
+        base_cmd, base_vel = f["base_action"][:], f["observations/base_velocity"][:]
+        assert base_cmd[:, 0].min() < -0.15 and base_cmd[:, 1].max() > 0.15, (base_cmd.min(0), base_cmd.max(0))
+        assert base_vel[:, 0].min() < -0.1 and base_vel[:, 1].max() > 0.1, (base_vel.min(0), base_vel.max(0))
     assert "scripted demonstrator succeeded in" in p.stdout
 
 

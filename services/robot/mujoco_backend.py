@@ -703,12 +703,21 @@ class MujocoBackend:
     # -- simulated policy task (scenes cube_transfer, cube_pick_place) ----------------
 
     def task_reset(self, seed: int) -> None:
-        """Put the task's cube at a fresh random pose drawn from ``seed``, at rest (arms are left as they are)."""
+        """Put the task's cube at a fresh random pose drawn from ``seed``, at rest, and the base back at the
+        scene's start pose, stopped (an episode may end with the base anywhere; the arms are left as they are)."""
         if self.task is None:
             raise ConfigError(f"scene {self.cfg.scene!r} is not a policy task scene; tasks: {', '.join(TASKS)}")
         with self._physics_lock:
             d = self._require()
             assert self._model is not None
+            start = desc.get_scene(self.cfg.scene).start_pose
+            with self._targets_lock:
+                self._base_cmd = (0.0, 0.0, 0.0)
+            self._base_f = [0.0, 0.0, 0.0]
+            d.qpos[self._base_q] = (start.x_m, start.y_m, start.yaw_rad)
+            d.qvel[self._base_v] = 0.0
+            for a in self._base_act:
+                d.ctrl[a] = 0.0
             randomise_cube(self._model, d, np.random.default_rng(seed))
         log.info("mujoco backend: task %s reset (seed %d)", self.task.name, seed)
 

@@ -44,7 +44,7 @@ import numpy as np
 from tripilot.shared import description as desc
 from tripilot.shared.config import setting
 from tripilot.shared.errors import ConfigError
-from tripilot.shared.feedback.pedal import PedalCueConfig, twist_to_pedal
+from tripilot.shared.feedback.pedal import PedalCueConfig, foot_target
 from tripilot.shared.messages import Twist2D
 
 log = logging.getLogger(__name__)
@@ -320,11 +320,7 @@ class ScriptedOperator:
 
     def intent(self, twist: tuple[float, float, float]) -> np.ndarray:
         """Foot target for a wanted twist, compensating the neutral centring spring."""
-        q_des = twist_to_pedal(Twist2D.from_array(twist), self.pedal_cfg)
-        kp = np.asarray(self.pedal_cfg.kp, dtype=np.float64)
-        k_f = self.cfg.foot_stiffness_nm_per_rad
-        out: np.ndarray = q_des * (k_f + kp) / k_f
-        return out
+        return foot_target(Twist2D.from_array(twist), self.pedal_cfg, self.cfg.foot_stiffness_nm_per_rad)
 
     def step(
         self,

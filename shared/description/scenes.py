@@ -182,7 +182,7 @@ TASK_TABLE = MappingProxyType(
         "cube_y_range_m": 0.06,
         "goal_table_x_m": 0.0,
         "goal_table_y_m": 1.0,
-        "goal_table_half_m": 0.3,
+        "goal_table_half_m": 0.2,
         "goal_x_m": 0.0,
         "goal_y_m": 1.0,
         "goal_half_m": 0.06,

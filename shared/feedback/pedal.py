@@ -196,6 +196,14 @@ def twist_to_pedal(twist: Twist2D, cfg: PedalCueConfig) -> np.ndarray:
     return out
 
 
+def foot_target(twist: Twist2D, cfg: PedalCueConfig, foot_stiffness_nm_per_rad: float) -> np.ndarray:
+    """Where a foot of this stiffness aims so that the pedal, against its centring spring, commands ``twist``
+    (no cue): scripted and simulated operators."""
+    k_f = foot_stiffness_nm_per_rad
+    out: np.ndarray = twist_to_pedal(twist, cfg) * (k_f + np.asarray(cfg.kp, dtype=np.float64)) / k_f
+    return out
+
+
 # --------------------------------------------------------------------------- proximity weight and potentials
 
 
