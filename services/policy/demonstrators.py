@@ -249,6 +249,17 @@ def _waypoint(pace: float):  # type: ignore[no-untyped-def]
     return wp
 
 
+def _pick(wp, ready: np.ndarray, r_grasp: np.ndarray, r_above: np.ndarray) -> tuple[Waypoint, ...]:  # type: ignore[no-untyped-def]
+    """The right arm over the cube, down, closed on it and back up (the left arm at ``ready``)."""
+    o, c = OPEN_M, CLOSED_M
+    return (
+        wp("over the cube", 2.5, ready, r_above, o, o, True),
+        wp("down to the cube", 1.5, ready, r_grasp, o, o, True),
+        wp("close the right gripper", 1.0, ready, r_grasp, o, c),
+        wp("lift", 1.5, ready, r_above, o, c),
+    )
+
+
 def cube_transfer(cube_x_m: float, cube_y_m: float, cube_yaw_rad: float, *, pace: float = 1.0) -> Plan:
     """The CubeTransfer demonstration for a cube at (x, y, yaw) on the table (world = base frame at reset)."""
     right, left = _Arm("right"), _Arm("left")
@@ -278,10 +289,7 @@ def cube_transfer(cube_x_m: float, cube_y_m: float, cube_yaw_rad: float, *, pace
         return Plan(
             "cube_transfer",
             (
-                wp("over the cube", 2.5, ready, r_above, o, o, True),
-                wp("down to the cube", 1.5, ready, r_grasp, o, o, True),
-                wp("close the right gripper", 1.0, ready, r_grasp, o, c),
-                wp("lift", 1.5, ready, r_lift, o, c),
+                *_pick(wp, ready, r_grasp, r_lift),
                 wp("to the meeting point", 2.5, l_approach, r_meet, o, c, True),
                 wp("left gripper in", 1.5, l_grasp, r_meet, o, c, True),
                 wp("close the left gripper", 1.0, l_grasp, r_meet, c, c),
@@ -331,10 +339,7 @@ def cube_pick_place(cube_x_m: float, cube_y_m: float, cube_yaw_rad: float, *, pa
         return Plan(
             "cube_pick_place",
             (
-                wp("over the cube", 2.5, ready, r_lift, o, o, True),
-                wp("down to the cube", 1.5, ready, r_grasp, o, o, True),
-                wp("close the right gripper", 1.0, ready, r_grasp, o, c),
-                wp("lift", 1.5, ready, r_lift, o, c),
+                *_pick(wp, ready, r_grasp, r_lift),
                 wp("back away from the table", 3.5, ready, r_lift, o, c, True, back),
                 wp("slide to the goal table", 5.0, ready, r_lift, o, c, True, there),
                 wp("over the goal", 2.0, ready, r_over, o, c, True),
