@@ -423,13 +423,21 @@ class PiperArm:
 
     @property
     def faults(self) -> tuple[str, ...]:
-        if self.state in (ArmState.DISCONNECTED, ArmState.CLOSED):
-            return (f"{self.state.value}",)
-        return self._faults
+        with self._state_lock:  # the supervisor sets state, then faults, under this lock: read them together
+            if self.state in (ArmState.DISCONNECTED, ArmState.CLOSED):
+                return (f"{self.state.value}",)
+            return self._faults
 
     @property
     def healthy(self) -> bool:
-        return self.state is ArmState.READY and not self._faults
+        with self._state_lock:
+            return self.state is ArmState.READY and not self._faults
+
+    def _ready(self) -> bool:
+        """READY, read under the supervisor's lock: it sets the state and then the faults in one hold, so once
+        this is True the faults are those of the READY state too."""
+        with self._state_lock:
+            return self.state is ArmState.READY
 
     # ------------------------------------------------------------------ supervisor (receive thread)
 
@@ -799,7 +807,7 @@ class PiperArm:
             self._estop_latched = False
             self.state = ArmState.FAULTED
         deadline = time.monotonic() + timeout_s
-        while self.state is not ArmState.READY:
+        while not self._ready():
             if time.monotonic() > deadline:
                 raise DeviceTimeoutError(
                     f"PiPER {self.name}: not ready {timeout_s:.1f} s after resume: "
