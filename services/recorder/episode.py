@@ -284,8 +284,18 @@ class ImagePrewriter:
         os.fsync(self._fd)
 
     @on_hdf5_thread
-    def _close_file(self) -> None:
-        self.h.close()
+    def release(self) -> None:
+        """Close the file if it is still open and drop every h5py handle, here on the HDF5 thread.
+
+        Why: freeing an h5py object calls into HDF5 (even a closed one's handle is checked). Left to the
+        prewriter's last reference, that happened on whichever thread dropped it: a loaded CI run segfaulted in
+        ``Thread.run``'s ``del self._target`` on the prewrite thread, after a disk-full failure, while the HDF5
+        thread was at work. Idempotent."""
+        h, self.h, self.images = self.h, None, {}
+        if h is not None:
+            with contextlib.suppress(Exception):
+                h.close()
+        del h
 
     def _main(self) -> None:
         while not self._stop.wait(self._period_s):
@@ -356,8 +366,7 @@ class ImagePrewriter:
     def abort(self) -> None:
         """Stop and remove the prewritten file (a discarded or failed episode)."""
         self.stop()
-        with contextlib.suppress(Exception):
-            self._close_file()
+        self.release()
         self.path.unlink(missing_ok=True)
 
 
@@ -583,6 +592,9 @@ def close_log(
         with contextlib.suppress(OSError):
             tmp.unlink()
         raise
+    finally:
+        if prewritten is not None:
+            prewritten.release()
     if keep_raw or depth == "raw_log":
         os.replace(log_path, log_path.with_suffix("." + RAW_SUFFIX))
     else:

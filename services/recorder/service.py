@@ -454,6 +454,13 @@ class Recorder:
         return True, f"episode {ep.index} stopped; saving {ep.log_path.with_suffix('.hdf5').name}"
 
     def _close(self, ep: _Episode) -> None:
+        try:
+            self._close_episode(ep)
+        finally:
+            if ep.prewriter is not None:  # its h5py handles go on the HDF5 thread, whatever happened
+                ep.prewriter.release()
+
+    def _close_episode(self, ep: _Episode) -> None:
         t0 = time.perf_counter()
         ep.writer.close()
         if ep.prewriter is not None:
