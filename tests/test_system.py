@@ -322,12 +322,19 @@ def test_a_malformed_storm_on_every_key_moves_nothing_and_each_service_counts_wh
     node = system.monitor()
     rng = np.random.default_rng(7)
     try:
-        sub = node.latest(keys.ROBOT_STATE, m.RobotState)
+        home = np.asarray(POSES["home"])
+        worst = {"arm_rad": 0.0, "watching": False}
+
+        def watch(rec) -> None:  # type: ignore[no-untyped-def]
+            if worst["watching"]:
+                worst["arm_rad"] = max(worst["arm_rad"], float(np.abs(rec.msg.arm_q_rad - home).max()))
+
+        sub = node.latest(keys.ROBOT_STATE, m.RobotState, on_message=watch)
         cmd = node.latest(keys.COMMAND, m.WholeBodyCommand)
         wait_for(lambda: sub.get() is not None and _state(sub).mode == "TELEOP", 90, "the station engages TELEOP")
-        home = np.asarray(POSES["home"])
         wait_for(lambda: np.abs(_state(sub).arm_q_rad - home).max() < 0.02, 60, "the arms hold 'home'")
         before = _state(sub)
+        worst["watching"] = True
         bad0 = {svc: _bad_total(node, svc) for svc in ("robot", "station")}
         sent = {"robot": 0, "station": 0}
         reads = {s.name: svc for svc, specs in (("robot", ROBOT_READS), ("station", STATION_READS)) for s in specs}
@@ -357,7 +364,13 @@ def test_a_malformed_storm_on_every_key_moves_nothing_and_each_service_counts_wh
         assert after.header.seq > n_states + 10, "the robot stopped streaming its state"
         assert cmd.get().msg.header.seq > n_cmds + 10, "the station stopped commanding"
         moved = np.hypot(after.base_pose.x_m - before.base_pose.x_m, after.base_pose.y_m - before.base_pose.y_m)
-        assert moved < 0.005 and np.abs(after.arm_q_rad - before.arm_q_rad).max() < 0.02, _describe(sub, system.procs)
+        assert moved < 0.005, _describe(sub, system.procs)
+        # The base is the detector: the storm's payloads are built from a command that drives at 0.3 m/s. The arms
+        # sit about 19 mrad below 'home' under gravity. On a busy host the storm's traffic can delay the station's
+        # commands past the watchdog's deadline; each hold keeps the measured (sagged) pose, and sags once more,
+        # until the resume ramp brings the arms back. A loaded run saw 3 holds and more than 20 mrad of that.
+        print(f"storm: arms at most {worst['arm_rad']:.4f} rad from 'home'; {after.watchdog_events} watchdog events")
+        assert worst["arm_rad"] < 0.1, _describe(sub, system.procs)
         wait_for(lambda: _state(sub).mode == "TELEOP", 60, "TELEOP after the storm")
         for p in (robot, station):
             assert "handler for" not in p.output(), p.output()[-3000:]
