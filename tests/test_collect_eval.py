@@ -53,12 +53,12 @@ def test_collect_records_a_scripted_demonstration_with_its_reward_and_base_motio
         assert reward.max() >= 1, "the right gripper reached the cube"
         assert reward.max() == ep["max_reward"] or not ep["success"]
         assert f["observations/effort"].shape[0] == reward.shape[0] > 100
-        right_j2 = f["action"][:, 8]
+        valid = f["valid"][:]  # a gap (no state or command: a stall on a busy host) is NaN
+        right_j2 = f["action"][:, 8][valid]
         assert right_j2.max() - right_j2.min() > 1.0, "the recorded action is the demonstration's leader motion"
         assert f["observations/images/head"].shape[0] == reward.shape[0]
         # The foot backed the base away from the start table and slid it left to the goal table, and the
         # base followed (its measured twist): commanded through the pedal, not teleported.
-        valid = f["valid"][:]  # a gap (no state or command: a stall on a busy host) is NaN
         base_cmd, base_vel = f["base_action"][:][valid], f["observations/base_velocity"][:][valid]
         assert base_cmd[:, 0].min() < -0.15 and base_cmd[:, 1].max() > 0.15, (base_cmd.min(0), base_cmd.max(0))
         assert base_vel[:, 0].min() < -0.1 and base_vel[:, 1].max() > 0.1, (base_vel.min(0), base_vel.max(0))
