@@ -403,6 +403,12 @@ class MujocoBackend:
         with self._targets_lock:
             self._base_cmd = cmd
 
+    def _zero_base_servos(self, d: mujoco.MjData) -> None:
+        """The base's filtered command and velocity servos to zero (under the physics lock)."""
+        self._base_f = [0.0, 0.0, 0.0]
+        for a in self._base_act:
+            d.ctrl[a] = 0.0
+
     def safe_stop(self) -> None:
         """Base command and base servo targets to zero at once; arms hold their measured pose."""
         with self._physics_lock:
@@ -412,9 +418,7 @@ class MujocoBackend:
             if self._data is None:
                 return
             d = self._data
-            self._base_f = [0.0, 0.0, 0.0]
-            for a in self._base_act:
-                d.ctrl[a] = 0.0
+            self._zero_base_servos(d)
             # Hold with the gains in use; a joint that was limp (kp 0) gets the hold gains.
             kp_wire = np.where(self._kp_wire > 0, self._kp_wire, self.cfg.hold_kp_wire)
             kd_wire = np.where(self._kp_wire > 0, self._kd_wire, self.cfg.hold_kd_wire)
@@ -713,11 +717,9 @@ class MujocoBackend:
             start = desc.get_scene(self.cfg.scene).start_pose
             with self._targets_lock:
                 self._base_cmd = (0.0, 0.0, 0.0)
-            self._base_f = [0.0, 0.0, 0.0]
+            self._zero_base_servos(d)
             d.qpos[self._base_q] = (start.x_m, start.y_m, start.yaw_rad)
             d.qvel[self._base_v] = 0.0
-            for a in self._base_act:
-                d.ctrl[a] = 0.0
             randomise_cube(self._model, d, np.random.default_rng(seed))
         log.info("mujoco backend: task %s reset (seed %d)", self.task.name, seed)
 
